@@ -16,6 +16,7 @@ class ObjectNode:
     confidence: 1.0 for a fresh measurement, decaying while the object is only tracked.
     cameras: names of the cameras whose images gave the pose this step (empty when tracked).
     fresh: True if measured this step, False if carried over from an earlier measurement.
+    age: steps since the pose was last measured (0 when fresh).
     """
 
     object_id: int
@@ -25,6 +26,7 @@ class ObjectNode:
     confidence: float = 1.0
     cameras: Tuple[str, ...] = ()
     fresh: bool = True
+    age: int = 0
 
 
 @dataclass(frozen=True)
@@ -35,6 +37,8 @@ class SceneGraph:
     source: str = "perception"
     step: int = 0
     missing: Tuple[str, ...] = ()  # catalogue objects never seen so far
+    stale: Tuple[str, ...] = ()  # tracked objects whose confidence decayed below the tracker's threshold
+    warnings: Tuple[str, ...] = ()  # problems met while building the graph (bad depth, unknown tag ids, ...)
 
     def __iter__(self) -> Iterator[ObjectNode]:
         return iter(self.nodes)

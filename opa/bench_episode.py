@@ -1,0 +1,91 @@
+"""`opa bench episode`: what the closed loop costs on this machine.
+
+* ``ik_ms_median``: one mink IK solve as the loop makes it (every control step of the
+  ground-truth episodes, warm-started from the previous command).
+* ``control_step_ms_median``: one closed-loop OPA step + its IK, per control step: the agent's
+  next carried-object pose from the scene graph, converted to the TCP, solved by IK.
+* ``realtime_factor_gt``: simulated time / wall time of whole episodes (reset, planning, IK,
+  physics) with the ground-truth scene graph; median over the episodes.
+* ``realtime_factor_perception``: the same with the cameras rendered and perception run on every
+  control step.
+"""
+from __future__ import annotations
+
+import time
+from typing import List, Sequence
+
+import numpy as np
+
+BENCH_SCENE_SEEDS = (201, 202, 203)
+
+
+def control_step_times(env, agent, ik, planner, graph, steps: int = 60) -> List[float]:
+    """Times (ms) of `agent.step` + `ik.solve` along the policy's own rollout in the current scene."""
+    from opa.runner import robot_qpos
+
+    u = env.unwrapped
+    g = planner.policy_graph(graph)
+    offset_inv = u.carried_offset.inv()
+    pose, goal = u.carried_pose(), u.goal_carried_pose
+    agent.reset(pose, goal)
+    q = robot_qpos(env)
+    out = []
+    for _ in range(steps):
+        t0 = time.perf_counter()
+        nxt = agent.step(pose, g, goal)
+        res = ik.solve(nxt * offset_inv, q)
+        out.append((time.perf_counter() - t0) * 1e3)
+        pose, q = nxt, res.q
+    return out
+
+
+def run_bench(task: str, agent, seeds: Sequence[int] = BENCH_SCENE_SEEDS, perception_episodes: int = 1) -> dict:
+    import torch
+
+    from opa.dataset_record import make_env
+    from opa.runner import Planner, RunnerConfig, run_episode
+    from opa_tasks.poses import Pose
+    from perception.pipeline import ground_truth_scene_graph
+    from policies.ik import PandaIK
+
+    torch.set_num_threads(1)
+    env = make_env(task)
+    u = env.unwrapped
+    ik = PandaIK(Pose.from_sapien(u.agent.robot.pose))
+    planner = Planner(agent, ik, u.carried_name, u.carried_offset, 1)
+    gt, ik_ms, ctrl_ms = [], [], []
+    # one warm-up episode: first-call costs (allocations, caches) are not what a loop pays per step
+    run_episode(env, agent, ik, RunnerConfig(perception=False), reset_kwargs=dict(seed=0, options={"scene": "train"}))
+    for s in seeds:
+        r = run_episode(env, agent, ik, RunnerConfig(perception=False), reset_kwargs=dict(seed=0, options={"scene": "new", "scene_seed": int(s)}))
+        gt.append(r)
+        ik_ms += r.timings_ms["ik"]
+        env.reset(seed=0, options={"scene": "new", "scene_seed": int(s)})
+        ctrl_ms += control_step_times(env, agent, ik, planner, ground_truth_scene_graph(env))
+    perc = []
+    for s in list(seeds)[:perception_episodes]:
+        perc.append(run_episode(env, agent, ik, RunnerConfig(perception=True, perception_every=1),
+                                reset_kwargs=dict(seed=0, options={"scene": "new", "scene_seed": int(s)})))
+    env.close()
+    med = lambda xs: float(np.median(xs)) if len(xs) else float("nan")  # noqa: E731
+    return {
+        "task": task,
+        "ik_ms_median": med(ik_ms),
+        "control_step_ms_median": med(ctrl_ms),
+        "realtime_factor_gt": med([r.realtime_factor for r in gt]),
+        "realtime_factor_perception": med([r.realtime_factor for r in perc]),
+        "ik_ms_p90": float(np.percentile(ik_ms, 90)) if ik_ms else float("nan"),
+        "env_step_ms_median": med([t for r in gt for t in r.timings_ms["env_step"]]),
+        "plan_ms_median": med([t for r in gt for t in r.timings_ms["plan"]]),
+        "perception_ms_median": med([t for r in perc for t in r.timings_ms["perception"]]),
+        "episodes_gt": len(gt),
+        "episodes_perception": len(perc),
+        "goal_reached_rate_gt": float(np.mean([r.goal_reached for r in gt])),
+        "goal_reached_rate_perception": float(np.mean([r.goal_reached for r in perc])) if perc else float("nan"),
+        "ik_unreached_steps": int(sum(r.ik_unreached_steps for r in gt + perc)),
+        "steps_gt": [r.steps for r in gt],
+        "wall_time_s_gt": [r.wall_time_s for r in gt],
+        "wall_time_s_perception": [r.wall_time_s for r in perc],
+        "scene_seeds": [int(s) for s in seeds],
+        "threads": torch.get_num_threads(),
+    }

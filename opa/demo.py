@@ -1,0 +1,276 @@
+"""`opa demo`: the paper's claim on the simulated Panda, end to end.
+
+1. the pretrained policy (`checkpoints.load`) runs in the training scene and in 5 new scenes
+   (perception in the loop by default): it carries the can to the goal and ignores the inspector;
+2. one shipped perturbation (the simulated human's correction, `opa_tasks/data/<task>.h5`) is
+   replayed; with ``--preference`` (a preference other than the shipped one) the simulated human
+   makes a fresh correction in the training scene instead;
+3. the policy adapts (only the object features change) within the time budget (1 s);
+4. it runs again in the training scene and the same 5 new scenes.
+
+Writes ``OUT/demo.mp4`` (before / human correction / after, training scene), ``OUT/paths.png``
+(carried-object paths) and ``OUT/demo.json`` (or ``--json``): the table below as JSON,
+``{"before"|"after": {"train_scene"|"new_scenes": {position_loss_m, rotation_loss_rad,
+goal_reached_rate, min_distance_m}}}``.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Dict, List, Optional, Sequence
+
+import numpy as np
+
+from opa.runner import EpisodeResult, RunnerConfig
+from opa_tasks.feedback import Perturbation
+from opa_tasks.poses import Pose
+from opa_tasks.preference import Preference
+
+DEFAULT_TASK = "OPA-CanInspection-v1"
+DATA_DIR = Path(__file__).resolve().parent.parent / "opa_tasks" / "data"
+NEW_SCENE_SEEDS = (101, 102, 103, 104, 105)
+
+
+def shipped_dataset(task: str) -> Path:
+    """The perturbation dataset shipped for `task` (``opa_tasks/data/<task>.h5``)."""
+    return DATA_DIR / f"{task}.h5"
+
+
+@dataclass
+class DemoConfig:
+    task: str = DEFAULT_TASK
+    checkpoint: str = "opa_3d"
+    out: Path = Path("runs/demo")
+    json_path: Optional[Path] = None
+    preference: Optional[Preference] = None
+    perception: bool = True
+    perception_every: int = 10
+    new_scene_seeds: Sequence[int] = NEW_SCENE_SEEDS
+    dataset: Optional[Path] = None
+    perturbation_index: int = 0
+    budget_s: float = 1.0
+    video: bool = True
+    progress: bool = True
+
+
+@dataclass
+class DemoResult:
+    table: dict
+    before_train: EpisodeResult
+    after_train: EpisodeResult
+    before_new: List[EpisodeResult]
+    after_new: List[EpisodeResult]
+    perturbation: Perturbation
+    adapt_time_s: float
+    wall_time_s: float
+    files: Dict[str, str] = field(default_factory=dict)
+
+
+def summarise(results: Sequence[EpisodeResult]) -> dict:
+    return {
+        "position_loss_m": float(np.mean([r.position_loss_m for r in results])),
+        "rotation_loss_rad": float(np.mean([r.rotation_loss_rad for r in results])),
+        "goal_reached_rate": float(np.mean([r.goal_reached for r in results])),
+        "min_distance_m": float(np.mean([r.min_distance_m for r in results])),
+        "episodes": len(results),
+    }
+
+
+def format_table(table: dict, target: str) -> str:
+    head = f"{'':7} {'scene':17} {'min dist to ' + target:>24} {'position loss':>14} {'orientation error':>18} {'goal reached':>13}"
+    lines = [head, "-" * len(head)]
+    for when in ("before", "after"):
+        for key, label in (("train_scene", "training scene"), ("new_scenes", "new scenes")):
+            row = table[when][key]
+            n = row["episodes"]
+            label = label if n == 1 else f"{label} (x{n})"
+            lines.append(f"{when:7} {label:17} {row['min_distance_m']:>22.3f} m {row['position_loss_m']:>12.3f} m "
+                         f"{np.rad2deg(row['rotation_loss_rad']):>14.1f} deg {row['goal_reached_rate'] * n:>9.0f}/{n}")
+    return "\n".join(lines)
+
+
+class _Frames:
+    """Collects render-camera frames with a caption burnt in."""
+
+    def __init__(self, env, enabled: bool) -> None:
+        self.env, self.enabled, self.frames, self.caption = env, enabled, [], ""
+
+    def grab(self, *_args) -> None:
+        if not self.enabled:
+            return
+        import cv2
+
+        img = self.env.render()
+        img = np.ascontiguousarray((img.cpu().numpy() if hasattr(img, "cpu") else np.asarray(img)).reshape(-1, *img.shape[-3:])[0])
+        cv2.rectangle(img, (0, 0), (img.shape[1], 34), (0, 0, 0), -1)
+        cv2.putText(img, self.caption, (10, 24), cv2.FONT_HERSHEY_SIMPLEX, 0.7, (255, 255, 255), 2, cv2.LINE_AA)
+        self.frames.append(img)
+
+
+def _carried_frame(pert: Perturbation) -> Perturbation:
+    """The perturbation as carried-object poses (the OPA agent acts on the carried object)."""
+    return dataclasses.replace(pert, poses=tuple(p * pert.carried_offset for p in pert.poses))
+
+
+def replay_perturbation_frames(env, dataset_path: Path, index: int, frames: _Frames):
+    """Restore the shipped episode's recorded states over the correction and render them."""
+    from opa.dataset import load_dataset, load_env_states, state_at
+
+    ds = load_dataset(dataset_path, env.unwrapped.spec.id)
+    if not 0 <= index < len(ds.episodes):
+        raise ValueError(f"--perturbation-index {index} out of range: {dataset_path} holds {len(ds.episodes)} perturbations")
+    ep = ds.episodes[index]
+    if frames.enabled:
+        env.reset(**ep.reset_kwargs)
+        states = load_env_states(ds.h5_path, ep.traj)
+        for t in range(ep.perturbation.start_step, ep.perturbation.end_step + 1):
+            env.unwrapped.set_state_dict(state_at(states, t))
+            frames.grab()
+    return ep.perturbation
+
+
+def run_demo(cfg: DemoConfig, agent=None) -> DemoResult:
+    """Run the demo (see the module docstring). `agent` defaults to `load_agent(cfg.checkpoint)`."""
+    import torch
+    from tqdm import tqdm
+
+    from opa.dataset_record import make_env
+    from opa.runner import Planner, gripper_action, load_agent, run_episode
+    from opa_tasks.human import SimulatedHuman
+    from policies.adapt import adapt
+    from policies.ik import PandaIK
+    from perception.pipeline import ground_truth_scene_graph
+
+    torch.set_num_threads(1)
+    t0 = time.perf_counter()
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    env = make_env(cfg.task, render_mode="rgb_array" if cfg.video else None)
+    u = env.unwrapped
+    agent = agent if agent is not None else load_agent(cfg.checkpoint)
+    ik = PandaIK(Pose.from_sapien(u.agent.robot.pose))
+    rcfg = RunnerConfig(perception=cfg.perception, perception_every=cfg.perception_every)
+    pref = cfg.preference
+    if pref is not None:
+        u.check_preference(pref)
+    pref_opts = {} if pref is None else {"preference": pref.to_dict()}
+    dataset = Path(cfg.dataset) if cfg.dataset else shipped_dataset(cfg.task)
+    n_new = len(cfg.new_scene_seeds)
+    bar = tqdm(total=2 * (n_new + 1) + 2, desc="opa demo", disable=not cfg.progress, unit="step")
+    frames = _Frames(env, cfg.video)
+
+    def episode(scene_seed: Optional[int], caption: str, record: bool) -> EpisodeResult:
+        opts = {"scene": "train"} if scene_seed is None else {"scene": "new", "scene_seed": int(scene_seed)}
+        frames.caption = caption
+        grab = frames.grab if record else None
+        res = run_episode(env, agent, ik, rcfg, reset_kwargs=dict(seed=0, options={**opts, **pref_opts}), on_step=grab)
+        bar.update(1)
+        return res
+
+    bar.set_postfix_str("before adaptation")
+    before_train = episode(None, "BEFORE adaptation - training scene", True)
+    train_graph = Planner(agent, ik, u.carried_name, u.carried_offset, 1).policy_graph(
+        before_train.initial_graph if before_train.initial_graph is not None else ground_truth_scene_graph(env))
+    train_scene = {"target": u.ground_truth_poses()[u.preference.target], "goal": u.goal_carried_pose,
+                   "start": u.start_tcp_pose * u.carried_offset, "preference": u.preference}
+    before_new = [episode(s, "", False) for s in cfg.new_scene_seeds]
+
+    # The human's correction: a shipped one, or a fresh one when the preference is not the shipped one.
+    bar.set_postfix_str("human correction")
+    frames.caption = "HUMAN CORRECTION (simulated human drags the end effector)"
+    env.reset(seed=0, options={"scene": "train", **pref_opts})
+    start_c, goal_c = u.carried_pose(), u.goal_carried_pose
+    shipped_pref = None
+    if dataset.is_file():
+        from opa.dataset import load_dataset
+
+        shipped_pref = load_dataset(dataset, cfg.task).episodes[0].perturbation.preference
+    if pref is None or (shipped_pref is not None and shipped_pref == pref):
+        if not dataset.is_file():
+            raise FileNotFoundError(f"{dataset}: shipped perturbation dataset missing (record one with `opa dataset record`)")
+        pert = replay_perturbation_frames(env, dataset, cfg.perturbation_index, frames)
+        source = f"replayed {dataset.name} #{cfg.perturbation_index}"
+    else:
+        human = SimulatedHuman(seed=cfg.perturbation_index, gripper=gripper_action(env))
+        res = run_episode(env, agent, ik, RunnerConfig(perception=False), reset_kwargs=dict(seed=0, options={"scene": "train", **pref_opts}),
+                          human=human, perturb_at=10, stop_after_perturbation=True, on_step=frames.grab if cfg.video else None)
+        pert = res.perturbation
+        source = "fresh simulated-human correction (custom --preference)"
+    bar.update(1)
+
+    bar.set_postfix_str("adapting")
+    ta = time.perf_counter()
+    adapt_res = adapt(agent, train_graph, _carried_frame(pert), budget_s=cfg.budget_s, start=start_c, goal=goal_c)
+    adapt_time = time.perf_counter() - ta
+    bar.update(1)
+
+    bar.set_postfix_str("after adaptation")
+    after_train = episode(None, "AFTER adaptation - training scene", True)
+    after_new = [episode(s, "", False) for s in cfg.new_scene_seeds]
+    bar.close()
+
+    table = {
+        "before": {"train_scene": summarise([before_train]), "new_scenes": summarise(before_new)},
+        "after": {"train_scene": summarise([after_train]), "new_scenes": summarise(after_new)},
+        "task": cfg.task, "checkpoint": cfg.checkpoint, "preference": u.preference.to_dict(),
+        "perception": cfg.perception, "perception_every": cfg.perception_every,
+        "new_scene_seeds": [int(s) for s in cfg.new_scene_seeds], "perturbation": source,
+        "adapt_time_s": adapt_time, "adapt_stop_reason": getattr(adapt_res, "stop_reason", ""),
+        "per_scene": {
+            when: [dict(r.metrics(), scene_seed=r.scene_seed) for r in rs]
+            for when, rs in (("before", [before_train, *before_new]), ("after", [after_train, *after_new]))
+        },
+    }
+    files = {}
+    if cfg.video and frames.frames:
+        import imageio.v2 as imageio
+
+        files["video"] = str(out / "demo.mp4")
+        imageio.mimwrite(files["video"], frames.frames, fps=int(u.control_freq), macro_block_size=1)
+    files["paths"] = str(out / "paths.png")
+    plot_paths(files["paths"], train_scene, before_train, after_train, pert)
+    wall = time.perf_counter() - t0
+    table["wall_time_s"] = wall
+    files["json"] = str(cfg.json_path or out / "demo.json")
+    Path(files["json"]).parent.mkdir(parents=True, exist_ok=True)
+    Path(files["json"]).write_text(json.dumps(table, indent=2))
+    env.close()
+    return DemoResult(table, before_train, after_train, before_new, after_new, pert, adapt_time, wall, files)
+
+
+def plot_paths(path: str, scene: dict, before: EpisodeResult, after: EpisodeResult, pert: Perturbation) -> None:
+    """Top and side view of the carried object's path in the training scene: before/after adaptation
+    and the human's correction, with the preference object and its preferred distance."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    pref, target = scene["preference"], scene["target"]
+    fig, axes = plt.subplots(1, 2, figsize=(12, 5))
+    corr = np.stack([(p * pert.carried_offset).p for p in pert.poses])
+    for ax, (i, j, names) in zip(axes, ((0, 1, ("x (m)", "y (m)")), (1, 2, ("y (m)", "z (m)")))):
+        for res, colour, label in ((before, "tab:red", "before adaptation"), (after, "tab:green", "after adaptation")):
+            xy = np.stack([p.p for p in res.carried_poses])
+            ax.plot(xy[:, i], xy[:, j], color=colour, lw=2, label=label)
+        ax.plot(corr[:, i], corr[:, j], "--", color="tab:blue", lw=2, label="human correction")
+        for name, p, mk in (("start", scene["start"].p, "ko"), ("goal", scene["goal"].p, "k*")):
+            ax.plot(p[i], p[j], mk, ms=10)
+            ax.annotate(name, (p[i], p[j]), textcoords="offset points", xytext=(5, 5))
+        ax.plot(target.p[i], target.p[j], "s", color="tab:orange", ms=12, label=pref.target)
+        if (i, j) == (0, 1):
+            ax.add_patch(plt.Circle((target.p[0], target.p[1]), pref.distance, color="tab:orange", fill=False, ls=":",
+                                    label=f"preferred distance {pref.distance:.2f} m"))
+        ax.set_xlabel(names[0])
+        ax.set_ylabel(names[1])
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.grid(alpha=0.3)
+    axes[0].set_title("training scene, top view (carried object)")
+    axes[1].set_title("training scene, side view (carried object)")
+    axes[0].legend(loc="best", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

@@ -1,0 +1,1 @@
+"""`opa eval adaptation`: the paper's comparison of adaptation methods (docs/baselines.md)."""

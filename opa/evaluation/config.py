@@ -1,0 +1,121 @@
+"""What one `opa eval adaptation` run is, validated (bad input -> ValueError naming the flag)."""
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field
+from typing import Optional, Tuple
+
+import numpy as np
+
+POSES = ("gt", "perception")
+CLOCKS = ("work", "wall")
+
+
+def budget_key(b: float) -> str:
+    """JSON key of a budget: "1", "120", "0.2"."""
+    return format(float(b), "g")
+
+
+def parse_budgets(text: str) -> Tuple[float, ...]:
+    out = []
+    for tok in str(text).split(","):
+        tok = tok.strip()
+        try:
+            b = float(tok)
+        except ValueError:
+            raise ValueError(f"--budgets: {tok!r} is not a number of seconds (e.g. --budgets 1,10,30,60,120)") from None
+        if not (np.isfinite(b) and b > 0):
+            raise ValueError(f"--budgets: every budget must be > 0 seconds, got {tok}")
+        out.append(b)
+    if not out:
+        raise ValueError("--budgets: give at least one budget, e.g. --budgets 1,120")
+    return tuple(dict.fromkeys(out))
+
+
+def parse_methods(text: str) -> Tuple[str, ...]:
+    from policies.baselines import METHODS
+
+    names = [t.strip() for t in str(text).split(",") if t.strip()]
+    unknown = [n for n in names if n not in METHODS]
+    if unknown or not names:
+        raise ValueError(f"--methods: unknown method(s) {unknown or [text]}; allowed: {','.join(METHODS)}")
+    return tuple(dict.fromkeys(names))
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """One evaluation. Fields in `identity()` decide the numbers of every cell; a results file
+    made with a different identity is refused on resume. methods / budgets / trials only choose
+    which cells are run."""
+
+    task: str
+    methods: Tuple[str, ...]
+    budgets: Tuple[float, ...]
+    scenes: int = 5
+    trials: int = 3
+    seed: int = 0
+    poses: str = "gt"
+    preference: Optional[dict] = None  # the parsed Preference as a dict, None: the task's default
+    clock: str = "work"
+    perturbations: str = "auto"
+    steps: int = 30
+    checkpoint: str = "opa_3d"
+    workers: int = 1
+
+    def __post_init__(self) -> None:
+        if self.poses not in POSES:
+            raise ValueError(f"--poses must be one of {list(POSES)}, got {self.poses!r}")
+        if self.clock not in CLOCKS:
+            raise ValueError(f"--clock must be one of {list(CLOCKS)}, got {self.clock!r}")
+        for name, v, lo in (("--scenes", self.scenes, 0), ("--trials", self.trials, 1), ("--workers", self.workers, 1),
+                            ("--steps", self.steps, 3)):
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo:
+                raise ValueError(f"{name} must be an integer >= {lo}, got {v!r}")
+        if not self.methods:
+            raise ValueError("--methods: give at least one method")
+        if not self.budgets or any(not (b > 0) for b in self.budgets):
+            raise ValueError(f"--budgets must all be > 0 seconds, got {list(self.budgets)}")
+
+    def identity(self) -> dict:
+        return {"task": self.task, "scenes": int(self.scenes), "seed": int(self.seed), "poses": self.poses,
+                "preference": self.preference, "clock": self.clock, "perturbations": self.perturbations,
+                "steps": int(self.steps), "checkpoint": self.checkpoint}
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["methods"], d["budgets"] = list(self.methods), [float(b) for b in self.budgets]
+        return d
+
+    def cells(self):
+        """(method, budget, trial) of every cell, in a fixed order."""
+        return [(m, b, t) for b in self.budgets for m in self.methods for t in range(self.trials)]
+
+
+def cell_key(method: str, budget: float, trial: int) -> str:
+    return f"{method}|{budget_key(budget)}|{trial}"
+
+
+def parse_preference_json(text: Optional[str], task: str):
+    """--preference JSON -> Preference merged with the task's default (THE parser: Preference.from_json)."""
+    if text is None:
+        return None
+    from opa_tasks.preference import Preference
+
+    from opa.evaluation.scenes import task_class
+
+    cls = task_class(task)
+    pref = Preference.from_json(text, base=cls.DEFAULT_PREFERENCE)
+    allowed = [o.name for o in cls.CATALOGUE.objects if o.role != "carried"]
+    if pref.target not in allowed:
+        raise ValueError(f"--preference 'target' {pref.target!r} is not an object of {task}; allowed: {allowed}")
+    return pref
+
+
+def task_default_preference(task: str):
+    from opa.evaluation.scenes import task_class
+
+    return task_class(task).DEFAULT_PREFERENCE
+
+
+def canonical_json(d) -> str:
+    return json.dumps(d, sort_keys=True)

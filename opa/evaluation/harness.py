@@ -1,0 +1,169 @@
+"""Runs the comparison: scenes and perturbations once, then one cell per (method, budget, trial).
+
+A cell builds a fresh method (seeded from run seed, trial and method name), adapts it in the
+training scene within the budget, plans in the training scene and every new scene, and scores each
+plan with `opa.evaluation.metrics` against ground truth. Cells run in worker processes
+(``workers``; each single-threaded), with a progress bar; each finished cell is written to the
+results file at once, so an interrupted run resumes where it stopped.
+"""
+from __future__ import annotations
+
+import os
+import sys
+import time
+import zlib
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Dict, List, Optional, Sequence
+
+import numpy as np
+
+from opa.evaluation.config import EvalConfig, budget_key
+from opa.evaluation.results import ResultsFile
+
+
+def method_seed(seed: int, trial: int, method: str) -> int:
+    return int(np.random.SeedSequence([int(seed), int(trial), zlib.crc32(method.encode())]).generate_state(1)[0] % (2**31))
+
+
+@dataclass(frozen=True)
+class Workload:
+    """Everything a worker needs (picklable): the scenes, the corrections, where the OPA policy is."""
+
+    config: EvalConfig
+    scenes: tuple  # EvalScene, training scene first
+    perturbations: Dict[int, list]
+    checkpoint_path: Optional[str]
+
+
+_WORK: Optional[Workload] = None
+_OPA_POLICY = None
+
+
+def _init_worker(work: Workload) -> None:
+    global _WORK
+    import torch
+
+    torch.set_num_threads(1)
+    _WORK = work
+
+
+def _make_method(name: str, seed: int, work: Workload):
+    from policies.baselines import make_method
+
+    train = work.scenes[0]
+    if name != "opa":
+        return make_method(name, seed=seed, preference=train.preference)
+    global _OPA_POLICY
+    from opa.runner import STEP_M, Planner
+    from policies.agent import OPAAgent
+    from policies.checkpoint_io import load_policy
+    from policies.ik import PandaIK
+
+    if work.checkpoint_path is None:
+        raise ValueError("method 'opa' needs a policy checkpoint (--checkpoint)")
+    if _OPA_POLICY is None:
+        _OPA_POLICY = load_policy(work.checkpoint_path)
+    agent = OPAAgent(_OPA_POLICY, step_m=STEP_M)
+    sc = train.planning
+    planner = Planner(agent, PandaIK(train.robot_base), sc.carried, sc.carried_offset, plan_steps=200)
+    return make_method("opa", seed=seed, agent=agent, planner=planner)
+
+
+def run_cell(method: str, budget: float, trial: int, work: Optional[Workload] = None) -> dict:
+    """Adapt + plan + score one cell; returns its JSON record."""
+    from opa.evaluation.metrics import trajectory_metrics
+    from policies.baselines import Budget
+
+    work = work or _WORK
+    cfg = work.config
+    seed = method_seed(cfg.seed, trial, method)
+    m = _make_method(method, seed, work)
+    train = work.scenes[0]
+    perts = work.perturbations[trial][: m.n_perturbations]
+    t0 = time.perf_counter()
+    report = m.adapt(train.planning, perts, Budget(budget, cfg.clock))
+    t_adapt = time.perf_counter() - t0
+    scenes = []
+    for sc in work.scenes:
+        t1 = time.perf_counter()
+        traj = m.plan(sc.planning)
+        met = trajectory_metrics(traj, sc.planning.carried_offset, sc.gt_poses, sc.preference, sc.goal_carried)
+        scenes.append({"kind": sc.kind, "scene_seed": sc.scene_seed, **met.to_dict(),
+                       "plan_wall_s": time.perf_counter() - t1, "waypoints": len(traj)})
+    return {"method": method, "budget": float(budget), "trial": int(trial), "seed": seed, "scenes": scenes,
+            "adapt": report.to_dict(), "adapt_wall_s": t_adapt, "n_perturbations": len(perts)}
+
+
+def _run_cell_star(args) -> dict:
+    return run_cell(*args)
+
+
+def prepare(config: EvalConfig, out_dir: Optional[Path] = None, log=print) -> Workload:
+    """Build the scenes (simulator, renderer for perception) and the perturbations of every trial."""
+    from opa.evaluation.config import task_default_preference
+    from opa.evaluation.perturbations import dataset_trials, kinematic_trials, resolve_source, save_perturbations
+    from opa.evaluation.scenes import build_scenes
+    from opa_tasks.preference import Preference
+
+    pref = Preference.from_dict(config.preference) if config.preference is not None else task_default_preference(config.task)
+    t0 = time.perf_counter()
+    scenes = build_scenes(config.task, config.scenes, config.seed, config.poses, pref, config.steps)
+    log(f"built {len(scenes)} scenes ({config.poses} poses) in {time.perf_counter() - t0:.1f} s")
+    source = resolve_source(config.perturbations, config.task, pref)
+    if source == "kinematic":
+        perts = kinematic_trials(scenes[0], config.trials, config.seed, config.task)
+    else:
+        perts = dataset_trials(source, config.task, config.trials, pref)
+    log(f"perturbations: {source} ({config.trials} trial(s) x {len(perts[0])})")
+    if out_dir is not None:
+        save_perturbations(Path(out_dir) / "perturbations.json", perts, source)
+    ckpt = None
+    if "opa" in config.methods:
+        import checkpoints
+
+        ckpt = str(checkpoints.path(config.checkpoint) if not Path(config.checkpoint).is_file() else config.checkpoint)
+    return Workload(config, tuple(scenes), perts, ckpt)
+
+
+def run(config: EvalConfig, json_path: Path, *, progress: bool = True, log=print,
+        work: Optional[Workload] = None) -> ResultsFile:
+    """Run every cell of `config` not yet in `json_path` (resuming), saving after each."""
+    results = ResultsFile(json_path, config)  # refuses a file of another configuration before any work
+    todo = [c for c in config.cells() if not results.done(*c)]
+    log(f"{len(config.cells()) - len(todo)} of {len(config.cells())} cells already in {json_path}; running {len(todo)}")
+    if not todo:
+        results.save()
+        return results
+    work = work or prepare(config, Path(json_path).parent, log)
+    from tqdm import tqdm
+
+    bar = tqdm(total=len(todo), desc="cells", unit="cell", disable=not progress, file=sys.stderr)
+    t0 = time.perf_counter()
+    try:
+        if config.workers == 1:
+            _init_worker(work)
+            for c in todo:
+                results.add(run_cell(*c, work=work))
+                results.save()
+                bar.set_postfix_str(f"{c[0]} {budget_key(c[1])}s t{c[2]}")
+                bar.update()
+        else:
+            import multiprocessing as mp
+
+            os.environ.setdefault("OMP_NUM_THREADS", "1")
+            with ProcessPoolExecutor(max_workers=config.workers, mp_context=mp.get_context("spawn"),
+                                     initializer=_init_worker, initargs=(work,)) as pool:
+                futures = {pool.submit(_run_cell_star, c): c for c in todo}
+                for fut in as_completed(futures):
+                    c = futures[fut]
+                    results.add(fut.result())
+                    results.save()
+                    bar.set_postfix_str(f"{c[0]} {budget_key(c[1])}s t{c[2]}")
+                    bar.update()
+    finally:
+        bar.close()
+        results.wall_time_s += time.perf_counter() - t0
+        results.save()
+    return results

@@ -1,0 +1,134 @@
+"""Markdown table and the two figures of the paper (Fig. 5: original vs new; Fig. 6: loss vs time)."""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Dict, List, Optional
+
+import numpy as np
+
+from opa.evaluation.config import budget_key
+from opa.evaluation.results import scene_values
+
+LABELS = {"online_star": "Online*", "online": "Online", "opa": "OPA (ours)", "unified": "Unified", "ferl": "FERL"}
+PAPER_ORDER = ("online_star", "online", "opa", "unified", "ferl")
+
+
+def _ordered(methods) -> List[str]:
+    return [m for m in PAPER_ORDER if m in methods] + [m for m in methods if m not in PAPER_ORDER]
+
+
+def _fmt(s: dict) -> str:
+    return "–" if not s or s.get("n", 0) == 0 else f"{s['mean']:.3f} ± {s['std']:.3f}"
+
+
+def markdown_table(doc: dict, title: str = "") -> str:
+    res = doc["results"]
+    run = doc.get("run", {})
+    lines = [f"## {title}" if title else "", ""]
+    lines.append(f"task `{run.get('task')}`, poses `{run.get('poses')}`, {run.get('scenes')} new scenes, "
+                 f"{run.get('trials')} trial(s), seed {run.get('seed')}, clock `{run.get('clock')}`; "
+                 "mean ± std over trials x scenes (n per cell in the JSON). Losses: lower is better.")
+    lines.append("")
+    lines.append("| method | budget (s) | pos. loss original (m) | pos. loss new (m) | rot. loss original (rad) | "
+                 "rot. loss new (rad) | goal reached (orig / new) |")
+    lines.append("|---|---|---|---|---|---|---|")
+    for m in _ordered(res):
+        for b, r in res[m].items():
+            o, n = r["original"], r["new"]
+            g = f"{_fmt_rate(o['goal_reached_rate'])} / {_fmt_rate(n['goal_reached_rate'])}"
+            lines.append(f"| {LABELS.get(m, m)} | {b} | {_fmt(o['position_loss_m'])} | {_fmt(n['position_loss_m'])} | "
+                         f"{_fmt(o['rotation_loss_rad'])} | {_fmt(n['rotation_loss_rad'])} | {g} |")
+    return "\n".join(lines).strip() + "\n"
+
+
+def _fmt_rate(s: dict) -> str:
+    return "–" if not s or s.get("n", 0) == 0 else f"{s['mean']:.2f}"
+
+
+def plot_generalisation(doc: dict, path: Path) -> None:
+    """Fig. 5 style: per method, position and rotation loss, original vs new; one panel per budget."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    res = doc["results"]
+    methods = _ordered(res)
+    budgets = list(next(iter(res.values())).keys())
+    fig, axes = plt.subplots(1, len(budgets), figsize=(5.5 * len(budgets), 3.6), squeeze=False)
+    bars = (("original", "position_loss_m", "Original position loss (m)", "#f4c7c7"),
+            ("new", "position_loss_m", "New position loss (m)", "#e06666"),
+            ("original", "rotation_loss_rad", "Original rotation loss (rad)", "#c9daf8"),
+            ("new", "rotation_loss_rad", "New rotation loss (rad)", "#6d9eeb"))
+    x = np.arange(len(methods))
+    w = 0.2
+    for ax, b in zip(axes[0], budgets):
+        for i, (kind, met, label, color) in enumerate(bars):
+            mean = [res[m][b][kind][met]["mean"] or 0.0 for m in methods]
+            std = [res[m][b][kind][met]["std"] or 0.0 for m in methods]
+            ax.bar(x + (i - 1.5) * w, mean, w, yerr=std, color=color, edgecolor="black", linewidth=0.5,
+                   capsize=2, label=label)
+        ax.set_xticks(x, [LABELS.get(m, m) for m in methods])
+        ax.set_ylabel("Loss")
+        ax.set_title(f"adaptation budget {b} s")
+        ax.set_ylim(bottom=0)
+    axes[0][0].legend(fontsize=7, ncol=2, loc="upper left")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+
+
+def combined_loss(doc: dict, method: str, budget: str) -> Optional[tuple]:
+    """Mean and std over every scene (original and new) of position + rotation loss."""
+    cells = doc["cells"].values()
+    trials = doc.get("run", {}).get("trials", 10 ** 9)
+    vals = []
+    for kind in ("original", "new"):
+        v = scene_values(cells, method, float(budget), trials, kind)
+        vals += [p + r for p, r in zip(v["position_loss_m"], v["rotation_loss_rad"])]
+    return (float(np.mean(vals)), float(np.std(vals))) if vals else None
+
+
+def plot_loss_vs_time(doc: dict, path: Path) -> None:
+    """Fig. 6 style: combined position + rotation loss against the adaptation budget, per method."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    res = doc["results"]
+    methods = _ordered(res)
+    budgets = list(next(iter(res.values())).keys())
+    colors = ["#f4c7c7", "#e06666", "#c9daf8", "#6d9eeb", "#1c4587", "#999999", "#666666"]
+    fig, ax = plt.subplots(figsize=(max(5.0, 1.3 * len(budgets) + 2), 3.4))
+    x = np.arange(len(budgets))
+    w = 0.8 / max(len(methods), 1)
+    for i, m in enumerate(methods):
+        stats = [combined_loss(doc, m, b) or (0.0, 0.0) for b in budgets]
+        ax.bar(x + (i - (len(methods) - 1) / 2) * w, [s[0] for s in stats], w, yerr=[s[1] for s in stats],
+               color=colors[i % len(colors)], edgecolor="black", linewidth=0.5, capsize=2, label=LABELS.get(m, m))
+    ax.set_xticks(x, budgets)
+    ax.set_xlabel("Adaptation time (s)")
+    ax.set_ylabel("Position + rotation loss")
+    ax.set_ylim(bottom=0)
+    ax.legend(fontsize=7, ncol=len(methods), loc="upper right")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+
+
+def write_outputs(doc: dict, json_path: Path, plots_dir: Optional[Path], markdown_path: Optional[Path],
+                  title: str = "") -> Dict[str, str]:
+    out = {}
+    md = markdown_path or Path(json_path).with_suffix(".md")
+    md.parent.mkdir(parents=True, exist_ok=True)
+    md.write_text(markdown_table(doc, title))
+    out["markdown"] = str(md)
+    if plots_dir is not None:
+        plots_dir = Path(plots_dir)
+        plot_generalisation(doc, plots_dir / "generalization.png")
+        plot_loss_vs_time(doc, plots_dir / "loss_vs_time.png")
+        out["plots"] = [str(plots_dir / "generalization.png"), str(plots_dir / "loss_vs_time.png")]
+    return out

@@ -1,0 +1,350 @@
+"""The closed loop on the simulated Panda: obs -> scene graph -> OPA rollout -> goal-enforcing trajopt -> IK -> env.step.
+
+One episode (`run_episode`):
+
+1. reset; build the scene graph from the observation (perception) or from simulator state
+   (`RunnerConfig.perception=False`, a ground-truth graph flagged ``source="ground_truth"``);
+2. plan: the OPA agent rolls its policy out open loop from the current TCP pose (step size in metres
+   set once on the agent), the rollout is clamped into the arm's workspace, and
+   `policies.trajopt.project_to_goal` returns the trajectory closest to it that ends exactly at the
+   task's goal with per-step translation/rotation limits (the paper's goal guarantee);
+3. every control step: the next waypoint -> mink IK -> ``pd_joint_pos`` action -> env.step;
+   perception runs every `perception_every` steps and the plan is redone from the current pose when
+   an object moved by more than `replan_move_m` (or after a human perturbation);
+4. the episode ends when the plan is exhausted and the TCP is at the goal, or at `max_steps`.
+
+Metrics are the task's own `evaluate()` per step: position loss = the smallest
+|distance(carried, preference object) - preferred distance| over the episode, rotation loss = the
+smallest angle to the preferred orientation (as in the paper's evaluation).
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Dict, List, Optional
+
+import numpy as np
+
+from opa_tasks.feedback import Perturbation
+from opa_tasks.poses import Pose
+from perception.scene_graph import SceneGraph
+
+
+@dataclass(frozen=True)
+class RunnerConfig:
+    """perception: scene graph from the cameras (True) or from simulator state (False).
+    perception_every: control steps between scene-graph updates (1 = every step).
+    max_steps: timeout in control steps. replan_move_m: replan when an object moved this much.
+    goal_pos_tol_m / goal_rot_tol_rad: TCP this close to the goal pose ends the episode.
+    plan_steps: length cap of the policy's open-loop rollout (control steps)."""
+
+    perception: bool = True
+    perception_every: int = 1
+    max_steps: int = 200  # the tasks' max_episode_steps
+    replan_move_m: float = 0.02
+    goal_pos_tol_m: float = 0.01
+    goal_rot_tol_rad: float = 0.05
+    plan_steps: int = 150  # < max_steps: room to settle at the goal
+    settle_steps: int = 2
+
+    def __post_init__(self) -> None:
+        if self.perception_every < 1:
+            raise ValueError(f"perception_every must be >= 1 (control steps), got {self.perception_every}")
+        if self.max_steps < 1:
+            raise ValueError(f"max_steps must be >= 1, got {self.max_steps}")
+
+
+@dataclass
+class EpisodeResult:
+    """What one episode did. Per-step lists include the state after reset (index 0)."""
+
+    tcp_poses: List[Pose]
+    carried_poses: List[Pose]
+    distance_to_preference: List[float]
+    distance_error: List[float]
+    angle_error: List[float]
+    goal_reached: bool
+    timed_out: bool
+    steps: int
+    sim_time_s: float
+    wall_time_s: float
+    plans: int
+    ik_unreached_steps: int
+    timings_ms: Dict[str, List[float]] = field(default_factory=dict)
+    perturbation: Optional[Perturbation] = None
+    graph_source: str = "ground_truth"
+    scene_seed: Optional[int] = None
+    initial_graph: Optional[SceneGraph] = None  # the scene graph the first plan was made from
+
+    @property
+    def position_loss_m(self) -> float:
+        return float(min(self.distance_error))
+
+    @property
+    def rotation_loss_rad(self) -> float:
+        return float(min(self.angle_error))
+
+    @property
+    def min_distance_m(self) -> float:
+        return float(min(self.distance_to_preference))
+
+    @property
+    def realtime_factor(self) -> float:
+        return self.sim_time_s / max(self.wall_time_s, 1e-9)
+
+    def metrics(self) -> dict:
+        return {"position_loss_m": self.position_loss_m, "rotation_loss_rad": self.rotation_loss_rad,
+                "min_distance_m": self.min_distance_m, "goal_reached": bool(self.goal_reached),
+                "steps": self.steps, "timed_out": self.timed_out}
+
+
+STEP_M = 0.01  # the OPA agent's step per control step: 0.2 m/s at ManiSkill's 20 Hz control
+
+
+def load_agent(checkpoint: str = "opa_3d", step_m: float = STEP_M):
+    """The pretrained OPA policy from `checkpoints.load` wrapped in an `OPAAgent` (step size set once here)."""
+    import checkpoints
+    from policies.agent import OPAAgent
+
+    return OPAAgent(checkpoints.load(checkpoint), step_m=step_m)
+
+
+def gripper_action(env) -> float:
+    """Normalised ``pd_joint_pos`` gripper action that keeps the fingers at the task's grip width."""
+    u = env.unwrapped
+    ctrl = u.agent.controller.controllers["gripper"]
+    lo, hi = float(np.ravel(ctrl.config.lower)[0]), float(np.ravel(ctrl.config.upper)[0])
+    width = float(getattr(u, "GRIP_WIDTH", 0.0)) / 2.0
+    return float(np.clip(2.0 * (width - lo) / (hi - lo) - 1.0, -1.0, 1.0))
+
+
+def robot_qpos(env) -> np.ndarray:
+    return env.unwrapped.agent.robot.get_qpos()[0].cpu().numpy()
+
+
+def _scalar(v) -> float:
+    return float(v.reshape(-1)[0]) if hasattr(v, "reshape") else float(v)
+
+
+def camera_observation(env) -> dict:
+    """Render the task cameras now: ``{"sensor_data": {cam: {rgb, depth}}, "sensor_param": {...}}``.
+
+    The loop steps the env in ``obs_mode="state"`` and renders the three RGB-D cameras only when
+    perception runs: in ``rgbd`` mode ManiSkill renders them on every step (~0.25 s here), which
+    would make a perception rate below 1 pointless. ``_get_obs_sensor_data`` is ManiSkill's own
+    sensor read-out (it hides what must be hidden and updates the render first).
+    """
+    u = env.unwrapped
+    return {"sensor_data": u._get_obs_sensor_data(), "sensor_param": u.get_sensor_params()}
+
+
+class GraphSource:
+    """Scene graphs for the loop: perception (with a tracker kept across steps) or ground truth."""
+
+    def __init__(self, env, perception: bool) -> None:
+        self.env = env
+        self.perception = perception
+        self.tracker = None
+        if perception:
+            from perception.tracker import Tracker
+
+            self.tracker = Tracker()
+
+    def __call__(self, step: int) -> SceneGraph:
+        from perception.pipeline import ground_truth_scene_graph, scene_graph_from_observation
+
+        if not self.perception:
+            return ground_truth_scene_graph(self.env, step)
+        obs = camera_observation(self.env)
+        return scene_graph_from_observation(obs, self.env.unwrapped.catalogue, self.tracker, step=step)
+
+
+def _max_move(a: SceneGraph, b: SceneGraph, ignore: str) -> float:
+    """Largest displacement of any object between two graphs (the carried object excluded: it moves with the TCP)."""
+    pa, pb = a.poses(), b.poses()
+    pa.pop(ignore, None)
+    pb.pop(ignore, None)
+    common = set(pa) & set(pb)
+    if set(pa) != set(pb):
+        return np.inf
+    return max((pa[n].distance_to(pb[n]) for n in common), default=0.0)
+
+
+class Planner:
+    """OPA open-loop rollout + goal-enforcing trajectory optimisation, kept inside the workspace.
+
+    The OPA agent acts on the carried object's pose (what the preference is about); the plan is
+    optimised in that frame and converted to TCP poses with the task's constant carried offset.
+    """
+
+    MAX_KNOTS = 30
+    MIN_TCP_HEIGHT_M = 0.10  # above the robot's base (the table top): a carried object hangs ~0.1 m below the TCP
+    ROT_STEP_RAD = 0.08  # largest orientation change per control step (1.6 rad/s at 20 Hz)
+
+    def __init__(self, agent, ik, carried_name: str, carried_offset: Pose, plan_steps: int) -> None:
+        self.agent = agent
+        self.ik = ik
+        self.carried_name = carried_name
+        self.offset = carried_offset
+        self.offset_inv = carried_offset.inv()
+        self.plan_steps = int(plan_steps)
+
+    def policy_graph(self, graph: SceneGraph) -> SceneGraph:
+        """The graph the policy sees: every object but the carried one (that is the agent itself)."""
+        return SceneGraph(tuple(n for n in graph.nodes if n.name != self.carried_name), graph.source, graph.step, graph.missing)
+
+    def nominal(self, graph: SceneGraph, start: Pose, goal: Pose) -> List[Pose]:
+        """The policy's open-loop rollout of carried-object poses from `start`, until it reaches `goal`."""
+        g = self.policy_graph(graph)
+        self.agent.reset(start, goal)
+        poses = [start]
+        for _ in range(self.plan_steps):
+            poses.append(self.agent.step(poses[-1], g, goal))
+            if np.linalg.norm(poses[-1].p - goal.p) < 1e-6:
+                break
+        return poses
+
+    def plan(self, graph: SceneGraph, start_tcp: Pose, goal_tcp: Pose) -> List[Pose]:
+        """TCP waypoints, one per control step, from `start_tcp` exactly to `goal_tcp`."""
+        from policies.trajopt import StepLimits, Trajectory, project_to_goal
+
+        start, goal = start_tcp * self.offset, goal_tcp * self.offset
+        nominal = [self._clamp(p) for p in self.nominal(graph, start, goal)]
+        step_m = float(self.agent.step_m)
+        # Enough steps that the goal can be met at the policy's own speed, whatever the rollout did.
+        need = max(int(np.ceil(start.distance_to(goal) / step_m)), int(np.ceil(start.angle_to(goal) / self.ROT_STEP_RAD))) + 1
+        if len(nominal) < need:
+            nominal = nominal + [nominal[-1]] * (need - len(nominal))
+        # Optimise on at most MAX_KNOTS knots (SLSQP is cubic in their number), then resample to
+        # one waypoint per control step.
+        stride = max(1, int(np.ceil((len(nominal) - 1) / (self.MAX_KNOTS - 1))))
+        idx = list(range(0, len(nominal), stride))
+        if idx[-1] != len(nominal) - 1:
+            idx.append(len(nominal) - 1)
+        knots = [nominal[i] for i in idx]
+        n = len(knots) - 1
+        if n <= 1:
+            opt = [start, goal]
+        else:
+            dp = np.linalg.norm(np.diff([p.p for p in knots], axis=0), axis=1)
+            limits = StepLimits(max(1.25 * stride * step_m, 1.1 * float(dp.max()), 1.5 * start.distance_to(goal) / n),
+                                float(min(max(stride * self.ROT_STEP_RAD, 1.5 * start.angle_to(goal) / n), 3.0)))
+            opt = list(project_to_goal(Trajectory.from_poses(knots), start, goal, limits).trajectory.poses())
+        carried = _resample(opt, [b - a for a, b in zip(idx[:-1], idx[1:])])
+        return [c * self.offset_inv for c in carried]
+
+    def _clamp(self, carried: Pose) -> Pose:
+        """Pull a carried-object waypoint back so its TCP is inside the reach sphere and high enough above the table."""
+        from policies.ik import PANDA_SHOULDER_HEIGHT_M, PANDA_TCP_REACH_M
+
+        tcp = carried * self.offset_inv
+        base = self.ik.base_pose
+        shoulder = base.transform_points(np.array([[0.0, 0.0, PANDA_SHOULDER_HEIGHT_M]]))[0]
+        v = tcp.p - shoulder
+        r = np.linalg.norm(v)
+        p = tcp.p if r <= 0.9 * PANDA_TCP_REACH_M else shoulder + v / r * 0.9 * PANDA_TCP_REACH_M
+        p = np.array([p[0], p[1], max(p[2], base.p[2] + self.MIN_TCP_HEIGHT_M)])
+        return Pose(p, tcp.q) * self.offset
+
+
+def _resample(knots: List[Pose], counts: List[int]) -> List[Pose]:
+    """Insert `counts[i] - 1` evenly spaced poses (linear position, slerp) between knots i and i+1."""
+    from scipy.spatial.transform import Rotation, Slerp
+
+    out = [knots[0]]
+    for a, b, c in zip(knots[:-1], knots[1:], counts):
+        if c <= 1:
+            out.append(b)
+            continue
+        slerp = Slerp([0.0, 1.0], Rotation.concatenate([a.rotation, b.rotation]))
+        for s in np.arange(1, c + 1) / c:
+            out.append(Pose.from_rotation(slerp(s), a.p + s * (b.p - a.p)))
+    return out
+
+
+def run_episode(env, agent, ik, config: RunnerConfig = RunnerConfig(), *, reset_kwargs: Optional[dict] = None,
+                human=None, perturb_at: Optional[int] = None, on_step: Optional[Callable] = None,
+                stop_after_perturbation: bool = False) -> EpisodeResult:
+    """Run one episode; see the module docstring.
+
+    human / perturb_at: a `opa_tasks.human.SimulatedHuman` that takes over at control step
+    `perturb_at`; with `stop_after_perturbation` the episode ends when the human lets go (that is
+    how the dataset is recorded). on_step(obs, action, info): called after every env.step.
+    """
+    u = env.unwrapped
+    t_wall = time.perf_counter()
+    obs, _ = env.reset(**(reset_kwargs or {}))
+    graphs = GraphSource(env, config.perception)
+    planner = Planner(agent, ik, u.carried_name, u.carried_offset, config.plan_steps)
+    grip = gripper_action(env)
+    timings: Dict[str, List[float]] = {"perception": [], "plan": [], "ik": [], "env_step": [], "control_step": []}
+
+    def timed(key, fn, *a, **k):
+        t0 = time.perf_counter()
+        out = fn(*a, **k)
+        timings[key].append((time.perf_counter() - t0) * 1e3)
+        return out
+
+    graph = first_graph = timed("perception", graphs, 0)
+    goal = u.goal_tcp_pose
+    plan = timed("plan", planner.plan, graph, u.tcp_pose(), goal)
+    plan_graph, cursor, n_plans = graph, 1, 1
+    tcp, carried = [u.tcp_pose()], [u.carried_pose()]
+    ev = u.evaluate()
+    d_pref, d_err, ang = [_scalar(ev["distance_to_preference"])], [_scalar(ev["distance_error"])], [_scalar(ev["angle_error"])]
+    unreached, pert, step, at_goal_for, q_cmd, finished = 0, None, 0, 0, None, False
+
+    def record_state(e):
+        tcp.append(u.tcp_pose())
+        carried.append(u.carried_pose())
+        d_pref.append(_scalar(e["distance_to_preference"]))
+        d_err.append(_scalar(e["distance_error"]))
+        ang.append(_scalar(e["angle_error"]))
+
+    def after_step(o, a, info):
+        record_state(info)  # the step's info is the task's evaluate() of the new state
+        if on_step is not None:
+            on_step(o, a, info)
+
+    while step < config.max_steps:
+        if human is not None and pert is None and perturb_at is not None and step == perturb_at:
+            pert = human.perturb(env, ik, step, on_step=after_step)
+            step = pert.end_step
+            if stop_after_perturbation:
+                finished = True
+                break
+            graph = timed("perception", graphs, step)
+            plan = timed("plan", planner.plan, graph, u.tcp_pose(), goal)
+            plan_graph, cursor, n_plans, q_cmd = graph, 1, n_plans + 1, None
+            continue
+        if step > 0 and step % config.perception_every == 0:
+            graph = timed("perception", graphs, step)
+            if _max_move(graph, plan_graph, u.carried_name) > config.replan_move_m:
+                plan = timed("plan", planner.plan, graph, u.tcp_pose(), goal)
+                plan_graph, cursor, n_plans = graph, 1, n_plans + 1
+        t0 = time.perf_counter()
+        waypoint = plan[min(cursor, len(plan) - 1)]
+        # Warm start from the last commanded joints: they solve the previous waypoint, one step away.
+        res = timed("ik", ik.solve, waypoint, q_cmd if q_cmd is not None else robot_qpos(env))
+        q_cmd = res.q
+        unreached += 0 if res.reached else 1
+        action = ik.joint_action(res.q, grip)
+        timings["control_step"].append((time.perf_counter() - t0) * 1e3)
+        obs, _, _, _, info = timed("env_step", env.step, action)
+        cursor += 1
+        step += 1
+        after_step(obs, action, info)
+        here = tcp[-1]
+        if cursor >= len(plan) and here.distance_to(goal) < config.goal_pos_tol_m and here.angle_to(goal) < config.goal_rot_tol_rad:
+            at_goal_for += 1
+            if at_goal_for >= config.settle_steps:
+                finished = True
+                break
+    goal_reached = bool(np.asarray(u.evaluate()["goal_reached"]).reshape(-1)[0])
+    wall = time.perf_counter() - t_wall
+    return EpisodeResult(
+        tcp_poses=tcp, carried_poses=carried, distance_to_preference=d_pref, distance_error=d_err, angle_error=ang,
+        goal_reached=goal_reached, timed_out=not finished, steps=step,
+        sim_time_s=step / float(u.control_freq), wall_time_s=wall, plans=n_plans, ik_unreached_steps=unreached,
+        timings_ms=timings, perturbation=pert, graph_source=graph.source, scene_seed=u.scene_seed,
+        initial_graph=first_graph)

@@ -1,0 +1,335 @@
+"""Shared machinery of the OPA task suite: catalogue-driven scene, carried object, options, metrics.
+
+A task file subclasses `OPATaskEnv` and provides its catalogue, default preference, the fixed
+training layout, a seeded layout sampler, a preference sampler, scenery and camera poses. Everything
+the perception, policy and closed-loop code reads (`catalogue`, `preference`, `ground_truth_poses()`,
+`tcp_pose()`, `carried_offset`, `start_tcp_pose`, `goal_tcp_pose`, `scene_seed`) lives here, so all
+tasks expose the same interface (docs/tasks.md).
+
+The carried object is a kinematic body whose pose is set to ``tcp_pose * carried_offset`` after
+every physics sub-step. A rigid attachment was chosen over a simulated grasp because the
+OPA experiments are about *where* the object is carried, not about grasping: it never slips or
+drops, its offset in the TCP frame is exact and constant (perturbations and policies rely on it),
+and it costs nothing per step. It still collides with the fingers and with the scene.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, ClassVar, Dict, Mapping, Optional, Sequence, Tuple
+
+import numpy as np
+import sapien
+import torch
+
+from mani_skill.agents.robots import Panda
+from mani_skill.envs.sapien_env import BaseEnv
+from mani_skill.sensors.camera import CameraConfig
+from mani_skill.utils import sapien_utils
+from mani_skill.utils.structs.types import SimConfig
+
+from opa_tasks.building import build_object
+from opa_tasks.catalogue import TaskCatalogue
+from opa_tasks.poses import Pose
+from opa_tasks.preference import Preference
+
+ROBOT_BASE = Pose(np.array([-0.615, 0.0, 0.0]), np.array([1.0, 0.0, 0.0, 0.0]))
+# TCP pointing straight down, fingers closing along world y (the Panda's usual top grasp)
+TCP_DOWN_Q = np.array([0.0, 1.0, 0.0, 0.0])
+SCENES = ("train", "new")
+_MANISKILL_KEYS = ("reconfigure", "env_idx", "reset_to_env_states")
+_OPA_KEYS = ("scene", "scene_seed", "preference", "randomize_preference")
+SEED_MAX = 2**31 - 1
+CAMERA_NAMES = ("cam_left", "cam_right", "cam_overhead")
+
+
+@dataclass(frozen=True)
+class SceneLayout:
+    """Where everything is at reset: world poses of every non-carried catalogue object, the carry's start and goal."""
+
+    object_poses: Dict[str, Pose]
+    start_tcp: Pose
+    goal_tcp: Pose
+
+
+def yaw_pose(x: float, y: float, z: float, yaw: float = 0.0) -> Pose:
+    """Pose at (x, y, z) rotated by `yaw` (rad) about world z."""
+    return Pose(np.array([x, y, z]), np.array([np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)]))
+
+
+def at(x: float, y: float, z: float) -> Pose:
+    """A pure translation."""
+    return Pose(np.array([x, y, z], dtype=float), np.array([1.0, 0.0, 0.0, 0.0]))
+
+
+def tcp_down(x: float, y: float, z: float, yaw: float = 0.0) -> Pose:
+    """TCP pose at (x, y, z) pointing straight down, turned by `yaw` about world z."""
+    return yaw_pose(x, y, z, yaw) * Pose(np.zeros(3), TCP_DOWN_Q)
+
+
+def look_at(eye: Sequence[float], target: Sequence[float]):
+    return sapien_utils.look_at(eye=list(eye), target=list(target))
+
+
+class OPATaskEnv(BaseEnv):
+    """Base class; see a task file (e.g. can_inspection.py) for a concrete task."""
+
+    SUPPORTED_ROBOTS = ["panda"]
+    # only sparse success exists; no dense reward is defined for the OPA tasks
+    SUPPORTED_REWARD_MODES = ("sparse", "none")
+    agent: Panda
+
+    CATALOGUE: ClassVar[TaskCatalogue]
+    DEFAULT_PREFERENCE: ClassVar[Preference]
+    GRIP_WIDTH: ClassVar[float]  # finger opening (m, both fingers) that holds the carried object
+    GOAL_RADIUS: ClassVar[float] = 0.05  # carried object within this of its goal position -> goal reached
+    DISTANCE_TOLERANCE: ClassVar[float] = 0.05  # |distance - preference.distance| for "preference met"
+    ANGLE_TOLERANCE: ClassVar[float] = 0.35  # rad (20 deg)
+    CAMERA_RESOLUTION: ClassVar[Tuple[int, int]] = (640, 480)
+    CAMERA_FOV: ClassVar[float] = 0.8  # vertical field of view (rad)
+
+    # --- what a task file provides ---------------------------------------------------------------
+    def _train_layout(self) -> SceneLayout:
+        raise NotImplementedError
+
+    def _sample_layout(self, rng: np.random.Generator) -> SceneLayout:
+        raise NotImplementedError
+
+    def _sample_preference(self, rng: np.random.Generator) -> Preference:
+        raise NotImplementedError
+
+    def _build_scenery(self) -> None:
+        """Static decoration that is not a catalogue object (floor, tables, walls)."""
+
+    def _camera_poses(self) -> Dict[str, Tuple[Sequence[float], Sequence[float]]]:
+        """{camera name: (eye, target)} in the world frame."""
+        raise NotImplementedError
+
+    def _render_camera_pose(self) -> Tuple[Sequence[float], Sequence[float]]:
+        raise NotImplementedError
+
+    # --- construction ---------------------------------------------------------------------------
+    def __init__(self, *args, robot_uids="panda", **kwargs):
+        self.catalogue = self.CATALOGUE
+        self.carried_name = self.catalogue.carried.name
+        self.preference = self.DEFAULT_PREFERENCE
+        self.scene_seed: Optional[int] = None
+        self._layout = self._train_layout()
+        self._check_layout(self._layout)
+        self._opts: Dict[str, Any] = {}
+        kwargs.setdefault("control_mode", "pd_joint_pos")
+        super().__init__(*args, robot_uids=robot_uids, **kwargs)
+        if self.num_envs != 1 or self.gpu_sim_enabled:
+            raise ValueError(f"{self.CATALOGUE.task_id}: num_envs must be 1 on the CPU simulation, got num_envs={self.num_envs}")
+
+    @property
+    def _default_sim_config(self):
+        return SimConfig(sim_freq=100, control_freq=20)
+
+    @property
+    def _default_sensor_configs(self):
+        w, h = self.CAMERA_RESOLUTION
+        return [
+            CameraConfig(name, pose=look_at(eye, target), width=w, height=h, fov=self.CAMERA_FOV, near=0.01, far=10.0)
+            for name, (eye, target) in self._camera_poses().items()
+        ]
+
+    @property
+    def _default_human_render_camera_configs(self):
+        eye, target = self._render_camera_pose()
+        return CameraConfig("render_camera", pose=look_at(eye, target), width=640, height=480, fov=1.0, near=0.01, far=20.0)
+
+    def _load_agent(self, options: dict):
+        super()._load_agent(options, ROBOT_BASE.to_sapien())
+
+    def _load_lighting(self, options: dict):
+        self.scene.set_ambient_light([0.45, 0.45, 0.45])
+        self.scene.add_directional_light([0.3, 0.5, -1.0], [0.9, 0.9, 0.9])
+        self.scene.add_directional_light([-0.4, -0.3, -1.0], [0.4, 0.4, 0.4])
+
+    def _load_scene(self, options: dict):
+        self._build_scenery()
+        self.objects = {}
+        for spec in self.catalogue.objects:
+            if spec.role == "carried":
+                body, pose = "kinematic", Pose(np.array([0.0, 0.0, 1.0]), np.array([1.0, 0, 0, 0]))
+            else:
+                body, pose = ("static" if spec.static else "dynamic"), self._layout.object_poses[spec.name]
+            self.objects[spec.name] = build_object(self.scene, spec, pose, body)
+        self._tcp_index = [l.name for l in self.agent.robot.get_links()].index(self.agent.ee_link_name)
+
+    # --- reset options --------------------------------------------------------------------------
+    def reset(self, seed=None, options=None):
+        options = {} if options is None else dict(options)
+        if not isinstance(options, dict):
+            raise ValueError(f"reset options must be a dict, got {type(options).__name__}")
+        unknown = sorted(set(options) - set(_MANISKILL_KEYS) - set(_OPA_KEYS))
+        if unknown:
+            raise ValueError(f"unknown reset option(s) {unknown}; allowed keys: {sorted(_MANISKILL_KEYS + _OPA_KEYS)}")
+        self._opts = self._parse_options(options)
+        return super().reset(seed=seed, options=options)
+
+    def _parse_options(self, options: Mapping[str, Any]) -> Dict[str, Any]:
+        scene = options.get("scene", "train")
+        if scene not in SCENES:
+            raise ValueError(f"reset option 'scene' must be one of {list(SCENES)}, got {scene!r}")
+        scene_seed = options.get("scene_seed")
+        if scene_seed is not None:
+            if scene != "new":
+                raise ValueError("reset option 'scene_seed' is only allowed with 'scene': 'new' (the training scene is fixed)")
+            if isinstance(scene_seed, bool) or not isinstance(scene_seed, (int, np.integer)) or not 0 <= int(scene_seed) <= SEED_MAX:
+                raise ValueError(f"reset option 'scene_seed' must be an int in [0, {SEED_MAX}], got {scene_seed!r}")
+            scene_seed = int(scene_seed)
+        randomize = options.get("randomize_preference", False)
+        if not isinstance(randomize, (bool, np.bool_)):
+            raise ValueError(f"reset option 'randomize_preference' must be true or false, got {randomize!r}")
+        pref = options.get("preference")
+        if pref is not None and randomize:
+            raise ValueError("reset options 'preference' and 'randomize_preference' exclude each other; give one")
+        if pref is not None:
+            if isinstance(pref, Mapping):
+                pref = Preference.from_dict(pref, base=self.DEFAULT_PREFERENCE)
+            elif not isinstance(pref, Preference):
+                raise ValueError(f"reset option 'preference' must be a dict or an opa_tasks.preference.Preference, got {type(pref).__name__}")
+            self.check_preference(pref)
+        return {"scene": scene, "scene_seed": scene_seed, "preference": pref, "randomize_preference": bool(randomize)}
+
+    def check_preference(self, pref: Preference) -> None:
+        names = [n for n in self.catalogue.names() if n != self.carried_name]
+        if pref.target not in names:
+            raise ValueError(f"preference 'target' {pref.target!r} is not an object of {self.catalogue.task_id}; allowed: {names}")
+        if pref.distance > 2.0:
+            raise ValueError(f"preference 'distance' must be in [0, 2.0] m, got {pref.distance}")
+
+    def _check_layout(self, layout: SceneLayout) -> None:
+        expected = {o.name for o in self.catalogue.objects if o.role != "carried"}
+        if set(layout.object_poses) != expected:
+            raise ValueError(f"{self.catalogue.task_id}: layout must place exactly {sorted(expected)}, got {sorted(layout.object_poses)}")
+
+    # --- episode initialisation ---------------------------------------------------------------
+    def _initialize_episode(self, env_idx: torch.Tensor, options: dict):
+        opts = self._opts or self._parse_options({})
+        rng = np.random.default_rng(int(self._episode_seed[0]))  # ManiSkill's per-episode seed
+        if opts["scene"] == "new":
+            self.scene_seed = opts["scene_seed"] if opts["scene_seed"] is not None else int(rng.integers(0, SEED_MAX))
+            layout = self._sample_layout(np.random.default_rng(self.scene_seed))
+        else:
+            self.scene_seed = None
+            layout = self._train_layout()
+        self._check_layout(layout)
+        if opts["preference"] is not None:
+            self.preference = opts["preference"]
+        elif opts["randomize_preference"]:
+            self.preference = self._sample_preference(rng)
+            self.check_preference(self.preference)
+        else:
+            self.preference = self.DEFAULT_PREFERENCE
+        self._layout = layout
+        for name, pose in layout.object_poses.items():
+            self.objects[name].set_pose(pose.to_sapien())
+            if not self.catalogue.get(name).static:
+                self.objects[name].set_linear_velocity(torch.zeros(1, 3))
+                self.objects[name].set_angular_velocity(torch.zeros(1, 3))
+        qpos = self._ik(layout.start_tcp)
+        self.agent.reset(torch.as_tensor(qpos[None], dtype=torch.float32))
+        self.agent.robot.set_pose(ROBOT_BASE.to_sapien())
+        self._attach_carried()
+        self._pref_met_ever = torch.zeros(1, dtype=torch.bool)
+
+    def _ik(self, tcp_world: Pose) -> np.ndarray:
+        """Joint positions (9,) that put the TCP at `tcp_world`, fingers at GRIP_WIDTH."""
+        robot = self.agent.robot._objs[0]
+        if not hasattr(self, "_pinocchio"):
+            self._pinocchio = robot.create_pinocchio_model()
+        rest = np.array(self.agent.keyframes["rest"].qpos, dtype=float)
+        rest[7:] = self.GRIP_WIDTH / 2
+        target = (ROBOT_BASE.inv() * tcp_world).to_sapien()
+        mask = np.array([1] * 7 + [0, 0], dtype=np.int32)
+        q, ok, err = self._pinocchio.compute_inverse_kinematics(self._tcp_index, target, initial_qpos=rest, active_qmask=mask, max_iterations=500)
+        if not ok:
+            raise ValueError(f"{self.catalogue.task_id}: start_tcp_pose {tcp_world.to_list()} is out of the Panda's reach (IK error {err})")
+        q = np.asarray(q, dtype=float)
+        q[7:] = self.GRIP_WIDTH / 2
+        return q
+
+    def _attach_carried(self) -> None:
+        self.objects[self.carried_name].set_pose((self.tcp_pose() * self.carried_offset).to_sapien())
+
+    def _after_simulation_step(self):
+        self._attach_carried()
+
+    # --- the interface other packages use -------------------------------------------------------
+    @property
+    def carried_offset(self) -> Pose:
+        """Pose of the carried object in the TCP frame (constant)."""
+        return self.CARRIED_OFFSET
+
+    @property
+    def preference_target(self) -> str:
+        return self.preference.target
+
+    @property
+    def start_tcp_pose(self) -> Pose:
+        return self._layout.start_tcp
+
+    @property
+    def goal_tcp_pose(self) -> Pose:
+        return self._layout.goal_tcp
+
+    @property
+    def goal_carried_pose(self) -> Pose:
+        return self._layout.goal_tcp * self.carried_offset
+
+    def tcp_pose(self) -> Pose:
+        return Pose.from_sapien(self.agent.tcp.pose)
+
+    def carried_pose(self) -> Pose:
+        return Pose.from_sapien(self.objects[self.carried_name].pose)
+
+    def ground_truth_poses(self) -> Dict[str, Pose]:
+        """World pose of every catalogue object, in catalogue order."""
+        return {name: Pose.from_sapien(self.objects[name].pose) for name in self.catalogue.names()}
+
+    def camera_names(self) -> Tuple[str, ...]:
+        return tuple(self._sensors.keys())
+
+    # --- metrics ------------------------------------------------------------------------------
+    def evaluate(self) -> dict:
+        carried = self.carried_pose()
+        target = Pose.from_sapien(self.objects[self.preference.target].pose)
+        desired = self.preference.desired_orientation(target)
+        distance = carried.distance_to(target)
+        angle = carried.angle_to(desired)
+        dist_err = abs(distance - self.preference.distance)
+        met = dist_err < self.DISTANCE_TOLERANCE and (angle < self.ANGLE_TOLERANCE or not self.preference.care_orientation)
+        goal_dist = carried.distance_to(self.goal_carried_pose)
+        if not hasattr(self, "_pref_met_ever"):
+            self._pref_met_ever = torch.zeros(1, dtype=torch.bool)
+        self._pref_met_ever = self._pref_met_ever | bool(met)
+        goal = goal_dist < self.GOAL_RADIUS
+        f = lambda v: torch.tensor([float(v)], dtype=torch.float32)  # noqa: E731
+        b = lambda v: torch.tensor([bool(v)])  # noqa: E731
+        return {
+            "distance_to_preference": f(distance),
+            "distance_error": f(dist_err),
+            "angle_error": f(angle),
+            "preference_met": b(met),
+            "preference_met_ever": self._pref_met_ever.clone(),
+            "distance_to_goal": f(goal_dist),
+            "goal_reached": b(goal),
+            "success": b(goal) & self._pref_met_ever,
+        }
+
+    def _get_obs_extra(self, info: dict):
+        obs = dict(
+            tcp_pose=self.agent.tcp.pose.raw_pose,
+            carried_pose=self.objects[self.carried_name].pose.raw_pose,
+            goal_pos=torch.tensor(self.goal_carried_pose.p[None], dtype=torch.float32),
+        )
+        if self.obs_mode_struct.use_state:
+            for name in self.catalogue.names():
+                if name != self.carried_name:
+                    obs[f"{name}_pose"] = self.objects[name].pose.raw_pose
+        return obs
+
+    def compute_sparse_reward(self, obs: Any, action: torch.Tensor, info: dict):
+        return info["success"].float()

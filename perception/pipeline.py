@@ -1,0 +1,300 @@
+"""Observation -> SceneGraph: markers -> PnP -> world frame -> depth ICP -> tracking.
+
+``scene_graph_from_observation`` is the one call the runner makes each step;
+``ground_truth_scene_graph`` builds the same structure from simulator state (source="ground_truth").
+"""
+from __future__ import annotations
+
+import time
+import warnings
+from collections import defaultdict
+from dataclasses import dataclass, field
+from typing import Dict, List, Optional, Tuple
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from opa_tasks.poses import Pose, wxyz_to_xyzw, xyzw_to_wxyz
+from perception.camera import CameraView, camera_views
+from perception.depth import backproject, check_depth, depth_at
+from perception.marker_detection import MarkerDetection, detect_markers
+from perception.marker_pose import object_corner_points, project, solve_points_pnp, solve_tag_pnp
+from perception.refinement import IcpConfig, IcpResult, ModelCloud, refine_icp
+from perception.scene_graph import ObjectNode, SceneGraph
+from perception.tracker import Measurement, Tracker
+
+STAGES = ("detect", "pnp", "backproject", "icp")
+
+
+class PerceptionWarning(UserWarning):
+    """Something in the input was wrong but the graph could still be built from what is known."""
+
+
+@dataclass(frozen=True)
+class PerceptionConfig:
+    backend: str = "aruco"
+    use_icp: bool = True
+    icp: IcpConfig = IcpConfig()
+    model_spacing_m: float = 0.004  # model points ~ this far apart (ICP correspondences need density)
+    model_points_max: int = 30000
+    roi_max_pixels: int = 2500  # back-project big ROIs with a stride (ICP keeps ~150 points anyway)
+    max_reprojection_px: float = 3.0  # a tag fitting worse than this is a false or broken detection
+    roi_margin_px: int = 6
+    cameras: Optional[Tuple[str, ...]] = None  # None: every camera of the observation
+
+
+@dataclass
+class ObjectEstimate:
+    """Everything known about one object's measurement this step (for evaluation and debugging)."""
+
+    name: str
+    pose: Pose
+    marker_pose: Pose
+    cameras: Tuple[str, ...]
+    tag_ids: Tuple[int, ...]
+    reprojection_px: float
+    icp: Optional[IcpResult] = None
+
+
+@dataclass
+class PerceptionResult:
+    graph: SceneGraph
+    estimates: Dict[str, ObjectEstimate]
+    detections: Dict[str, List[MarkerDetection]]
+    timings_ms: Dict[str, float]
+    warnings: Tuple[str, ...] = ()
+
+
+def _average_poses(poses: List[Pose], weights: List[float]) -> Pose:
+    """Weighted mean position and (eigenvector) mean quaternion."""
+    w = np.asarray(weights, dtype=float)
+    w = w / w.sum()
+    p = np.sum([wi * P.p for wi, P in zip(w, poses)], axis=0)
+    if len(poses) == 1:
+        return Pose(p, poses[0].q)
+    Q = np.stack([P.q for P in poses])
+    M = (Q * w[:, None]).T @ Q
+    q = np.linalg.eigh(M)[1][:, -1]
+    return Pose(p, q)
+
+
+class Perceiver:
+    """Holds the per-catalogue caches (model clouds); ``perceive`` is one step of the pipeline."""
+
+    def __init__(self, catalogue, config: PerceptionConfig = PerceptionConfig()):
+        self.catalogue = catalogue
+        self.config = config
+        self._models: Dict[str, ModelCloud] = {}
+        self._tag_inv: Dict[int, np.ndarray] = {}
+
+    def model(self, name: str) -> ModelCloud:
+        if name not in self._models:
+            area = sum(p.area() for p in self.catalogue.get(name).all_parts())
+            n = int(np.clip(area / self.config.model_spacing_m**2, 1000, self.config.model_points_max))
+            self._models[name] = ModelCloud(self.catalogue.model_points(name, n, seed=0))
+        return self._models[name]
+
+    # --- per camera -------------------------------------------------------------------------
+    def _depth_checked(self, view: CameraView, depth_mm, size: float, cands: List[np.ndarray]) -> Optional[np.ndarray]:
+        """Pick IPPE's planar solution (4x4 T_cam_tag) that agrees with the depth image, and fix its distance.
+
+        A 3-4 cm tag spans ~25 px: PnP then flips its tilt easily (the wrong solution often fits
+        the corners *better*) and is ~1-2 cm off along the ray. The depth under the tag tells
+        both: the right solution predicts a constant depth offset over the tag (small spread), and
+        the median ratio measured/predicted depth rescales the translation along the ray.
+        Returns None when the depth under the tag is unusable (holes, occlusion).
+        """
+        g = np.linspace(-0.35, 0.35, 5) * size
+        grid = np.array([[x, y, 0.0] for x in g for y in g])
+        best, best_spread = None, np.inf
+        for T in cands:
+            pc = grid @ T[:3, :3].T + T[:3, 3]
+            if (pc[:, 2] <= 0).any():
+                continue
+            z = depth_at(depth_mm, (pc @ view.K.T)[:, :2] / pc[:, 2:3])
+            ok = np.isfinite(z)
+            if ok.sum() < 8:
+                continue
+            diff = z[ok] - pc[ok, 2]
+            spread = float(np.median(np.abs(diff - np.median(diff))))
+            if spread < best_spread:
+                best, best_spread = T.copy(), spread
+                best[:3, 3] *= float(np.median(z[ok] / pc[ok, 2]))
+        return best
+
+    def _tag_in_object(self, marker) -> np.ndarray:
+        """inv(T_obj_tag) as a matrix, cached per tag."""
+        if marker.tag_id not in self._tag_inv:
+            self._tag_inv[marker.tag_id] = np.linalg.inv(marker.pose_in_object.matrix())
+        return self._tag_inv[marker.tag_id]
+
+    def _object_in_camera(self, view, depth_mm, spec, dets: List[MarkerDetection], warn) -> Optional[Tuple[np.ndarray, float, float]]:
+        """T_cam_obj (4x4), reprojection error (px) and a weight (tag area in px) from one camera's tags."""
+        cfg = self.config
+        singles = []
+        for d in dets:
+            marker = next(m for m in spec.markers if m.tag_id == d.tag_id)
+            r = solve_tag_pnp(d.corners, marker.size_m, view.K)
+            T_cam_tag = r.T
+            if depth_mm is not None:
+                cands = [r.T] if r.T_alt is None else [r.T, r.T_alt]
+                checked = self._depth_checked(view, depth_mm, marker.size_m, cands)
+                T_cam_tag = r.T if checked is None else checked
+            singles.append((r.reprojection_px, T_cam_tag @ self._tag_in_object(marker), marker))
+        singles.sort(key=lambda s: s[0])
+        err, T_cam_obj, _ = singles[0]
+        used = [m for _, _, m in singles]
+        if len(dets) > 1:  # all corners of all tags in one PnP, from the best single-tag pose
+            by_id = {d.tag_id: d for d in dets}
+            obj = object_corner_points([m.pose_in_object for m in used], [m.size_m for m in used])
+            img = np.vstack([by_id[m.tag_id].corners for m in used])
+            joint = solve_points_pnp(obj, img, view.K, T_cam_obj)
+            if joint.reprojection_px <= max(err, 0.0) * 2.0 + 0.5:
+                T_cam_obj, err = joint.T, joint.reprojection_px
+        if err > cfg.max_reprojection_px:
+            warn(f"camera {view.name!r}: object {spec.name!r} tags {[d.tag_id for d in dets]} reproject with "
+                 f"{err:.1f} px > {cfg.max_reprojection_px} px; ignored")
+            return None
+        area = float(sum(abs(np.cross(d.corners[2] - d.corners[0], d.corners[3] - d.corners[1])) / 2 for d in dets))
+        return T_cam_obj, err, area
+
+    def _roi(self, view: CameraView, pose: Pose, model: ModelCloud) -> Optional[Tuple[int, int, int, int]]:
+        lo, hi = model.lo, model.hi
+        box = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+        uv, z = project(pose.transform_points(box), view.T_cam_world, view.K)
+        if (z <= 0.01).any():
+            return None
+        m = self.config.roi_margin_px
+        u0, v0 = np.floor(uv.min(axis=0)).astype(int) - m
+        u1, v1 = np.ceil(uv.max(axis=0)).astype(int) + m + 1
+        return int(u0), int(v0), int(u1), int(v1)
+
+    # --- one step ---------------------------------------------------------------------------
+    def perceive(self, observation: dict, tracker: Optional[Tracker] = None, step: Optional[int] = None) -> PerceptionResult:
+        cfg, cat = self.config, self.catalogue
+        t = dict.fromkeys(STAGES, 0.0)
+        msgs: List[str] = []
+
+        def warn(msg: str) -> None:
+            msgs.append(msg)
+            warnings.warn(msg, PerceptionWarning, stacklevel=3)
+
+        views = camera_views(observation, list(cfg.cameras) if cfg.cameras else None)
+        depths = {}
+        for v in views:
+            if v.depth_mm is None:
+                warn(f"camera {v.name!r}: no depth image; poses from markers only")
+                depths[v.name] = None
+                continue
+            chk = check_depth(v.depth_mm, v.name)
+            for m in chk.warnings:
+                warn(m)
+            depths[v.name] = chk.depth_mm
+
+        detections: Dict[str, List[MarkerDetection]] = {}
+        per_obj: Dict[str, List[Tuple[CameraView, Pose, float, float, Tuple[int, ...]]]] = defaultdict(list)
+        for v in views:
+            t0 = time.perf_counter()
+            dets = detect_markers(v.rgb, backend=cfg.backend, camera=v.name)
+            t1 = time.perf_counter()
+            t["detect"] += t1 - t0
+            detections[v.name] = dets
+            grouped: Dict[str, list] = defaultdict(list)
+            for d in dets:
+                hit = cat.by_tag(d.tag_id)
+                if hit is None:
+                    warn(f"camera {v.name!r}: marker id {d.tag_id} is not in catalogue {cat.task_id} "
+                         f"(known ids {sorted(cat.tag_ids())}); ignored")
+                    continue
+                grouped[hit[0].name].append(d)
+            for name, ds in grouped.items():
+                est = self._object_in_camera(v, depths[v.name], cat.get(name), ds, warn)
+                if est is not None:
+                    T_cam_obj, err, area = est
+                    per_obj[name].append((v, Pose.from_matrix(v.T_world_cam @ T_cam_obj), err, area, tuple(d.tag_id for d in ds)))
+            t["pnp"] += time.perf_counter() - t1
+
+        estimates: Dict[str, ObjectEstimate] = {}
+        for name in cat.names():
+            obs = per_obj.get(name)
+            if not obs:
+                continue
+            t0 = time.perf_counter()
+            marker_pose = _average_poses([o[1] for o in obs], [o[3] / (0.1 + o[2]) for o in obs])
+            t["pnp"] += time.perf_counter() - t0
+            est = ObjectEstimate(
+                name, marker_pose, marker_pose, tuple(o[0].name for o in obs),
+                tuple(sorted({i for o in obs for i in o[4]})), float(np.mean([o[2] for o in obs])),
+            )
+            if cfg.use_icp:
+                t0 = time.perf_counter()
+                model = self.model(name)
+                clouds = []
+                for v in views:  # every camera with depth that sees the object's box helps
+                    if depths[v.name] is None:
+                        continue
+                    roi = self._roi(v, marker_pose, model)
+                    if roi is not None:
+                        npx = max(1, (roi[2] - roi[0]) * (roi[3] - roi[1]))
+                        stride = max(1, int(np.sqrt(npx / cfg.roi_max_pixels)))
+                        clouds.append(backproject(depths[v.name], v.K, v.T_world_cam, roi, stride=stride))
+                pts = np.vstack(clouds) if clouds else np.zeros((0, 3))
+                t1 = time.perf_counter()
+                t["backproject"] += t1 - t0
+                est.icp = refine_icp(pts, model, marker_pose, cfg.icp, cat.get(name).symmetry)
+                est.pose = est.icp.pose
+                t["icp"] += time.perf_counter() - t1
+            estimates[name] = est
+
+        own_tracker = tracker if tracker is not None else Tracker()
+        own_tracker.update({n: Measurement(e.pose, 1.0, e.cameras) for n, e in estimates.items()}, step)
+        graph = graph_from_tracker(cat, own_tracker, estimates, tuple(msgs))
+        timings = {k: 1000.0 * v for k, v in t.items()}
+        timings["total"] = sum(timings.values())
+        return PerceptionResult(graph, estimates, detections, timings, tuple(msgs))
+
+
+def graph_from_tracker(catalogue, tracker: Tracker, estimates: Dict[str, ObjectEstimate], msgs=()) -> SceneGraph:
+    nodes = []
+    for i, spec in enumerate(catalogue.objects):
+        if spec.name not in tracker.tracks:
+            continue
+        tr = tracker.tracks[spec.name]
+        fresh = tracker.is_fresh(spec.name)
+        nodes.append(ObjectNode(
+            object_id=i, name=spec.name, pose=tr.pose, radius=float(spec.radius),
+            confidence=float(tracker.confidence(spec.name)), cameras=tr.cameras if fresh else (),
+            fresh=fresh, age=tracker.age(spec.name),
+        ))
+    names = catalogue.names()
+    return SceneGraph(
+        nodes=tuple(nodes), source="perception", step=max(tracker.step, 0),
+        missing=tracker.missing(names), stale=tuple(n for n in names if tracker.is_stale(n)), warnings=tuple(msgs),
+    )
+
+
+def scene_graph_from_observation(observation: dict, catalogue, tracker: Optional[Tracker] = None,
+                                 config: Optional[PerceptionConfig] = None, step: Optional[int] = None) -> SceneGraph:
+    """The public call: a ManiSkill observation (sensor_data + sensor_param) -> SceneGraph.
+
+    Pass the same ``tracker`` every step to keep occluded objects (with decaying confidence); it
+    also caches the model clouds. Without a tracker the graph holds this frame's measurements only.
+    """
+    perceiver = tracker.perceiver if tracker is not None and tracker.perceiver is not None else None
+    if perceiver is None or perceiver.catalogue is not catalogue or (config is not None and perceiver.config != config):
+        perceiver = Perceiver(catalogue, config or PerceptionConfig())
+        if tracker is not None:
+            tracker.perceiver = perceiver
+    return perceiver.perceive(observation, tracker, step).graph
+
+
+def ground_truth_scene_graph(env, step: int = 0) -> SceneGraph:
+    """The same graph from simulator state (``env.unwrapped.ground_truth_poses()``)."""
+    u = env.unwrapped
+    cat, poses = u.catalogue, u.ground_truth_poses()
+    nodes = tuple(
+        ObjectNode(object_id=i, name=o.name, pose=poses[o.name], radius=float(o.radius), confidence=1.0, cameras=(), fresh=True)
+        for i, o in enumerate(cat.objects) if o.name in poses
+    )
+    missing = tuple(n for n in cat.names() if n not in poses)
+    return SceneGraph(nodes=nodes, source="ground_truth", step=step, missing=missing)

@@ -1,0 +1,195 @@
+"""The interface every adaptation method implements, and what it is given.
+
+A method is built once per trial, adapts in the training scene from the human's perturbations
+within a `Budget`, then plans a TCP trajectory for any scene (the training scene and new ones):
+
+    method = make_method("online_star", seed=0, preference=pref)
+    report = method.adapt(train_scene, perturbations, Budget(1.0))
+    traj = method.plan(new_scene)            # policies.trajopt.Trajectory of TCP poses
+
+The budget bounds adaptation (learning); the final `plan` is not counted, for every method alike.
+"""
+from __future__ import annotations
+
+import time
+from abc import ABC, abstractmethod
+from dataclasses import dataclass, field
+from typing import ClassVar, Dict, Optional, Sequence, Tuple
+
+import numpy as np
+
+from opa_tasks.feedback import Perturbation
+from opa_tasks.poses import Pose
+from opa_tasks.preference import Preference
+from perception.scene_graph import SceneGraph
+from policies.trajopt import StepLimits, Trajectory
+
+CLOCKS = ("work", "wall")
+
+
+@dataclass(frozen=True)
+class PlanningScene:
+    """What a method may look at in one scene.
+
+    graph: object poses as the robot knows them (ground truth or perception), world frame.
+    start / goal: TCP poses the trajectory must start at and end at.
+    carried: catalogue name of the object in the gripper; carried_offset: its pose in the TCP frame.
+    steps: number of waypoints of a planned trajectory; limits: per-step limits (None: derived
+        from the start-goal motion by `StepLimits.for_motion`).
+    name: "original" or "new-<seed>", for messages.
+    """
+
+    graph: SceneGraph
+    start: Pose
+    goal: Pose
+    carried: str
+    carried_offset: Pose
+    steps: int = 30
+    limits: Optional[StepLimits] = None
+    name: str = "original"
+
+    def step_limits(self) -> StepLimits:
+        return self.limits or StepLimits.for_motion(self.start, self.goal, self.steps)
+
+    def objects(self) -> Dict[str, Pose]:
+        """Poses of every object except the carried one, in the graph's (catalogue) order."""
+        return {n.name: n.pose for n in self.graph if n.name != self.carried}
+
+
+class Budget:
+    """Adaptation budget in seconds.
+
+    clock="wall": stop when `seconds` of wall-clock time have passed (what a user experiences).
+    clock="work": stop when the work done, counted in units each method declares with a fixed cost
+        in seconds measured on the reference machine (`WORK_COST_S` of the method, see
+        docs/baselines.md), reaches `seconds`. Deterministic, so a seed gives identical numbers on a
+        loaded or a different machine; the default of the harness.
+    """
+
+    def __init__(self, seconds: float, clock: str = "work") -> None:
+        if not (isinstance(seconds, (int, float)) and np.isfinite(seconds) and seconds > 0):
+            raise ValueError(f"budget must be a number of seconds > 0, got {seconds!r}")
+        if clock not in CLOCKS:
+            raise ValueError(f"budget clock {clock!r} is not one of {list(CLOCKS)}")
+        self.seconds = float(seconds)
+        self.clock = clock
+        self._t0 = time.perf_counter()
+        self.work_s = 0.0
+        self.units: Dict[str, int] = {}
+
+    def restart(self) -> "Budget":
+        self._t0 = time.perf_counter()
+        self.work_s = 0.0
+        self.units = {}
+        return self
+
+    def spend(self, unit: str, count: int, cost_s: float) -> None:
+        """Record `count` units of work that each cost `cost_s` seconds on the reference machine."""
+        self.units[unit] = self.units.get(unit, 0) + int(count)
+        self.work_s += count * cost_s
+
+    def elapsed(self) -> float:
+        return time.perf_counter() - self._t0
+
+    def used(self) -> float:
+        return self.work_s if self.clock == "work" else self.elapsed()
+
+    def left(self) -> float:
+        return self.seconds - self.used()
+
+    def exhausted(self, reserve_s: float = 0.0) -> bool:
+        return self.left() <= reserve_s
+
+
+@dataclass(frozen=True)
+class AdaptReport:
+    """What adaptation did: its own objective before/after (lower is better), work and time."""
+
+    objective_name: str
+    objective_before: float
+    objective_after: float
+    iterations: int
+    wall_s: float
+    work_s: float
+    units: Dict[str, int] = field(default_factory=dict)
+
+    def to_dict(self) -> dict:
+        return {"objective": self.objective_name, "before": self.objective_before, "after": self.objective_after,
+                "iterations": self.iterations, "wall_s": self.wall_s, "work_s": self.work_s, "units": dict(self.units)}
+
+
+class AdaptationMethod(ABC):
+    """One adaptation method. Subclasses set `name`, `n_perturbations` and `WORK_COST_S`.
+
+    seed: all randomness of the method (initialisation, sampling) comes from it.
+    preference: the true preference; only methods that are *given* the right features use it
+        (Online* uses all of it, Online only its target name); the others must ignore it.
+    """
+
+    name: ClassVar[str] = ""
+    n_perturbations: ClassVar[int] = 1
+    WORK_COST_S: ClassVar[Dict[str, float]] = {}
+
+    def __init__(self, seed: int = 0, preference: Optional[Preference] = None) -> None:
+        self.seed = int(seed)
+        self.preference = preference
+
+    @abstractmethod
+    def adapt(self, scene: PlanningScene, perturbations: Sequence[Perturbation], budget: Budget) -> AdaptReport:
+        """Learn from `perturbations` (recorded in `scene`) within `budget`."""
+
+    @abstractmethod
+    def plan(self, scene: PlanningScene) -> Trajectory:
+        """TCP trajectory for `scene` (start -> goal) under what was learned."""
+
+    def _check_perturbations(self, perturbations: Sequence[Perturbation]) -> Tuple[Perturbation, ...]:
+        ps = tuple(perturbations)
+        if not ps:
+            raise ValueError(f"method {self.name!r} needs at least one perturbation, got none")
+        return ps[: self.n_perturbations]
+
+
+# ------------------------------------------------------------------------------------------------
+# trajectories built from perturbations
+
+
+def _interp_poses(a: Pose, b: Pose, s: float) -> Pose:
+    from scipy.spatial.transform import Rotation
+
+    rel = (a.rotation.inv() * b.rotation).as_rotvec()
+    return Pose.from_rotation(a.rotation * Rotation.from_rotvec(s * rel), (1 - s) * a.p + s * b.p)
+
+
+def resample(poses: Sequence[Pose], steps: int, angle_length_m: float = 0.1) -> Trajectory:
+    """`steps` waypoints evenly spaced along the path (arc length: metres + angle * angle_length_m)."""
+    poses = list(poses)
+    if len(poses) < 2:
+        raise ValueError(f"resample needs at least 2 poses, got {len(poses)}")
+    seg = np.array([a.distance_to(b) + angle_length_m * a.angle_to(b) for a, b in zip(poses[:-1], poses[1:])])
+    cum = np.concatenate([[0.0], np.cumsum(seg)])
+    if cum[-1] <= 1e-12:
+        return Trajectory.from_poses([poses[0]] * steps)
+    out = []
+    for s in np.linspace(0.0, cum[-1], steps):
+        i = int(np.clip(np.searchsorted(cum, s, side="right") - 1, 0, len(seg) - 1))
+        f = 0.0 if seg[i] <= 1e-12 else (s - cum[i]) / seg[i]
+        out.append(_interp_poses(poses[i], poses[i + 1], float(np.clip(f, 0.0, 1.0))))
+    return Trajectory.from_poses(out)
+
+
+def corrected_trajectory(scene: PlanningScene, perturbation: Perturbation, steps: Optional[int] = None) -> Trajectory:
+    """The human's corrected TCP trajectory: start -> the correction's path -> goal, resampled.
+
+    The robot moves straight to where the human took over, follows the human's path, and goes
+    straight on to the goal from where the human let go (as in Bajcsy et al.: the robot's
+    trajectory deformed by the correction).
+    """
+    path = [scene.start] + list(perturbation.poses) + [scene.goal]
+    return resample(path, steps or scene.steps)
+
+
+def retarget(traj: Trajectory, start: Pose, goal: Pose) -> Trajectory:
+    """`traj` bent onto a scene's start and goal (`policies.trajopt.bend_to_ends`)."""
+    from policies.trajopt import bend_to_ends
+
+    return bend_to_ends(traj, start, goal)

@@ -1,0 +1,141 @@
+"""Online* and Online: learning a linear reward from physical corrections (Bajcsy et al. 2017).
+
+Reward r(xi) = -theta . Phi(xi) over hand-designed cost features Phi of the carried object's
+trajectory. Each update moves the weights by the difference between the features of the robot's
+current plan and of the human's corrected trajectory, theta += alpha_k (Phi(xi_R) - Phi(xi_H)),
+then the robot replans with the new reward. Bajcsy et al. make one such update per correction;
+given more time we repeat update-and-replan (feature matching) until the budget is spent, so the
+plan's features approach the human's. Own objective: ||Phi(xi_R) - Phi(xi_H)||.
+
+* Online*: exactly the true features (distance error to the preference object, orientation error
+  to its desired relative orientation).
+* Online: distance to the preference object and 5 distractors, and orientation error to each of
+  those objects under 30 random SO(3) offsets (6 + 180 features).
+"""
+from __future__ import annotations
+
+from dataclasses import replace
+from typing import ClassVar, Dict, List, Optional, Sequence
+
+import numpy as np
+import torch
+
+from opa_tasks.feedback import Perturbation
+from policies.baselines.base import (AdaptationMethod, AdaptReport, Budget, PlanningScene, corrected_trajectory,
+                                     resample, retarget)
+from policies.baselines.features import FeatureSet, candidate_features, true_features
+from policies.trajopt import TrajOptResult, Trajectory, carried_poses_torch, optimise_reward, straight_line
+
+
+class LinearRewardPlanner:
+    """Plans by maximising a reward of the carried object's trajectory with the project's optimiser.
+
+    Learned rewards are not concave, so a plan is solved from several starts: the given `init`
+    (else the straight line) and, if `remember` was called, each remembered path (the human's
+    corrected trajectories from the training scene) bent onto the scene's start and goal; the best
+    objective wins. Every baseline plans this way.
+    """
+
+    def __init__(self, smoothness: float, max_iter: int, max_seeds: int = 1) -> None:
+        self.smoothness = smoothness
+        self.max_iter = max_iter
+        self.max_seeds = max_seeds
+        self.seed_paths: List[Trajectory] = []
+
+    def remember(self, paths: Sequence[Trajectory]) -> None:
+        self.seed_paths = list(paths)[: self.max_seeds]
+
+    def plan(self, scene: PlanningScene, extra_reward, init: Optional[Trajectory] = None,
+             multi_start: bool = True) -> TrajOptResult:
+        """`extra_reward(carried_p, carried_R) -> scalar`; returns the best of the optimiser's results,
+        with `evaluations` summed over all starts (`multi_start=False`: only `init`, for warm-started
+        replanning inside an adaptation loop)."""
+        off = scene.carried_offset
+
+        def reward(p: torch.Tensor, R: torch.Tensor) -> torch.Tensor:
+            cp, cR = carried_poses_torch(p, R, off)
+            return extra_reward(cp, cR)
+
+        inits = [init if init is not None else straight_line(scene.start, scene.goal, scene.steps)]
+        inits += [] if not multi_start else [retarget(resample(t.poses(), scene.steps), scene.start, scene.goal) for t in self.seed_paths]
+        results = [optimise_reward(reward, scene.start, scene.goal, scene.steps, scene.step_limits(), init=i,
+                                   smoothness=self.smoothness, max_iter=self.max_iter) for i in inits]
+        ok = [r for r in results if r.feasible] or results
+        best = min(ok, key=lambda r: r.objective)
+        return replace(best, evaluations=sum(r.evaluations for r in results))
+
+
+class _LinearOnline(AdaptationMethod):
+    n_perturbations: ClassVar[int] = 1
+    # seconds per cost evaluation of the optimiser on the reference machine (docs/baselines.md)
+    WORK_COST_S: ClassVar[Dict[str, float]] = {"plan_eval": 4e-3}
+
+    def __init__(self, seed: int = 0, preference=None, *, learning_rate: float = 60.0, smoothness: float = 0.2,
+                 max_iter: int = 60) -> None:
+        super().__init__(seed, preference)
+        if preference is None:
+            raise ValueError(f"method {self.name!r} is given hand-designed features of the preference: pass preference=")
+        self.learning_rate = learning_rate
+        self.theta: Optional[np.ndarray] = None
+        self.planner = LinearRewardPlanner(smoothness, max_iter)
+
+    def features(self, scene: PlanningScene) -> FeatureSet:
+        raise NotImplementedError
+
+    def _reward(self, fs: FeatureSet, theta: np.ndarray):
+        th = torch.as_tensor(theta, dtype=torch.float64)
+        return lambda cp, cR: -(th * fs(cp, cR)).sum()
+
+    def adapt(self, scene: PlanningScene, perturbations: Sequence[Perturbation], budget: Budget) -> AdaptReport:
+        (pert,) = self._check_perturbations(perturbations)[:1]
+        budget.restart()
+        fs = self.features(scene)
+        off = scene.carried_offset
+        xi_h = corrected_trajectory(scene, pert)
+        self.planner.remember([xi_h])
+        phi_h = fs.of(xi_h.transformed(off))
+        xi_r = straight_line(scene.start, scene.goal, scene.steps)  # the unadapted plan (theta = 0)
+        phi_r = fs.of(xi_r.transformed(off))
+        theta = np.zeros(len(fs))
+        before = float(np.linalg.norm(phi_r - phi_h))
+        best = (np.inf, theta.copy())
+        k = 0
+        while k == 0 or not budget.exhausted():  # at least one update: Bajcsy et al.'s one-shot rule
+            k += 1
+            theta = theta + self.learning_rate / np.sqrt(k) * (phi_r - phi_h)
+            res = self.planner.plan(scene, self._reward(fs, theta), init=xi_r, multi_start=False)
+            budget.spend("plan_eval", max(res.evaluations, 1), self.WORK_COST_S["plan_eval"])
+            xi_r = res.trajectory
+            phi_r = fs.of(xi_r.transformed(off))
+            mismatch = float(np.linalg.norm(phi_r - phi_h))
+            if mismatch < best[0]:
+                best = (mismatch, theta.copy())
+        # keep the weights whose plan matched the human best (a late step may overshoot)
+        self.theta = best[1]
+        return AdaptReport("feature_mismatch", before, best[0], k, budget.elapsed(), budget.work_s, dict(budget.units))
+
+    def plan(self, scene: PlanningScene) -> Trajectory:
+        if self.theta is None:
+            return straight_line(scene.start, scene.goal, scene.steps)
+        fs = self.features(scene)
+        return self.planner.plan(scene, self._reward(fs, self.theta)).trajectory
+
+
+class OnlineStar(_LinearOnline):
+    """Online with exactly the right features (a lower bound on the achievable loss)."""
+
+    name = "online_star"
+
+    def features(self, scene: PlanningScene) -> FeatureSet:
+        p = self.preference
+        return true_features(scene.objects(), p.target, p.distance, p.relative_orientation_wxyz)
+
+
+class Online(_LinearOnline):
+    """Online with distance features to 6 objects and 180 random-offset orientation features."""
+
+    name = "online"
+
+    def features(self, scene: PlanningScene) -> FeatureSet:
+        # the offsets are one fixed draw per method instance, the same in every scene
+        return candidate_features(scene.objects(), self.preference.target, offsets_seed=self.seed)

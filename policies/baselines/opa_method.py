@@ -1,0 +1,104 @@
+"""OPA (the paper's method) behind the shared method interface.
+
+Adaptation is `policies.adapt.adapt` on the carried object's frame (only per-object features
+change); planning is the policy's open-loop rollout followed by the goal-reaching projection
+(`policies.trajopt.project_to_goal`). The harness passes the closed-loop runner's planner
+(`opa.runner.Planner`, which also keeps the rollout inside the arm's workspace) so the evaluated
+trajectory is exactly what the robot would execute; without one, a plain rollout + projection is used.
+"""
+from __future__ import annotations
+
+from typing import ClassVar, Dict, List, Optional, Sequence
+
+import numpy as np
+
+from opa_tasks.feedback import Perturbation
+from opa_tasks.poses import Pose
+from perception.scene_graph import SceneGraph
+from policies.baselines.base import AdaptationMethod, AdaptReport, Budget, PlanningScene
+from policies.trajopt import StepLimits, Trajectory, project_to_goal, straight_line
+
+
+class RolloutProjector:
+    """Rollout of the agent (carried-object poses) until the goal, then `project_to_goal` (TCP out)."""
+
+    MAX_KNOTS = 30
+
+    def __init__(self, agent, carried_name: str, carried_offset: Pose, max_steps: int = 200) -> None:
+        self.agent, self.carried_name, self.offset, self.max_steps = agent, carried_name, carried_offset, max_steps
+
+    def plan(self, graph: SceneGraph, start_tcp: Pose, goal_tcp: Pose) -> List[Pose]:
+        g = SceneGraph(tuple(n for n in graph.nodes if n.name != self.carried_name), graph.source, graph.step)
+        start, goal = start_tcp * self.offset, goal_tcp * self.offset
+        self.agent.reset(start, goal)
+        poses = [start]
+        for _ in range(self.max_steps):
+            poses.append(self.agent.step(poses[-1], g, goal))
+            if np.linalg.norm(poses[-1].p - goal.p) < 1e-6:
+                break
+        stride = max(1, int(np.ceil((len(poses) - 1) / (self.MAX_KNOTS - 1))))
+        knots = poses[::stride] if (len(poses) - 1) % stride == 0 else poses[::stride] + [poses[-1]]
+        if len(knots) < 3:
+            knots = list(straight_line(start, goal, 3).poses())
+        limits = StepLimits.for_motion(start, goal, len(knots))
+        dp = np.linalg.norm(np.diff([k.p for k in knots], axis=0), axis=1)
+        limits = StepLimits(max(limits.translation_m, 1.1 * float(dp.max())), limits.rotation_rad)
+        opt = project_to_goal(Trajectory.from_poses(knots), start, goal, limits).trajectory
+        inv = self.offset.inv()
+        return [c * inv for c in opt.poses()]
+
+
+class OPAMethod(AdaptationMethod):
+    """agent: an `OPAAgent` (its features are cleared at every `adapt`). planner: object with
+    ``plan(graph, start_tcp, goal_tcp) -> [TCP Pose]`` using that agent (default `RolloutProjector`).
+    adapt_config: `policies.adapt.AdaptConfig` (its max_iters / seed are set from the budget / seed)."""
+
+    name = "opa"
+    n_perturbations: ClassVar[int] = 1
+    # seconds per iteration of `adapt` (all restarts, one Adam step) on the reference machine
+    WORK_COST_S: ClassVar[Dict[str, float]] = {"adapt_iter": 8e-3}
+
+    def __init__(self, seed: int = 0, preference=None, *, agent=None, planner=None, adapt_config=None) -> None:
+        super().__init__(seed, preference)  # the preference is not used: OPA learns it from the correction
+        if agent is None:
+            raise ValueError("method 'opa' needs agent= (an OPAAgent, e.g. opa.runner.load_agent('opa_3d'))")
+        self.agent = agent
+        self.planner = planner
+        self.adapt_config = adapt_config
+        self._adapted = False
+
+    def _planner(self, scene: PlanningScene):
+        return self.planner or RolloutProjector(self.agent, scene.carried, scene.carried_offset)
+
+    def _policy_graph(self, scene: PlanningScene) -> SceneGraph:
+        g = scene.graph
+        return SceneGraph(tuple(n for n in g.nodes if n.name != scene.carried), g.source, g.step)
+
+    def adapt(self, scene: PlanningScene, perturbations: Sequence[Perturbation], budget: Budget) -> AdaptReport:
+        from dataclasses import replace
+
+        from policies.adapt import AdaptConfig, adapt
+
+        (pert,) = self._check_perturbations(perturbations)[:1]
+        budget.restart()
+        off = pert.carried_offset
+        carried = Perturbation(tuple(p * off for p in pert.poses), pert.start_step, pert.end_step, pert.preference,
+                               pert.scene_seed, dict(pert.noise), off, pert.task)
+        start, goal = scene.start * scene.carried_offset, scene.goal * scene.carried_offset
+        self.agent.reset(start, goal, forget_features=True)
+        cfg = self.adapt_config or AdaptConfig()
+        if budget.clock == "work":
+            iters = max(1, int(budget.seconds / self.WORK_COST_S["adapt_iter"]))
+            cfg, budget_s = replace(cfg, max_iters=iters, seed=self.seed), 1e9
+        else:
+            cfg, budget_s = replace(cfg, max_iters=10 ** 9, seed=self.seed), budget.seconds
+        res = adapt(self.agent, self._policy_graph(scene), carried, budget_s=budget_s, config=cfg)
+        budget.spend("adapt_iter", res.iterations, self.WORK_COST_S["adapt_iter"])
+        self._adapted = True
+        hist = res.loss_history or [float("nan")]
+        return AdaptReport("opa_adapt_loss", float(hist[0]), float(min(hist)), res.iterations, budget.elapsed(),
+                           budget.work_s, dict(budget.units))
+
+    def plan(self, scene: PlanningScene) -> Trajectory:
+        poses = self._planner(scene).plan(scene.graph, scene.start, scene.goal)
+        return Trajectory.from_poses(poses)

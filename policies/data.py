@@ -1,0 +1,181 @@
+"""Synthetic pre-training data: generation (multi-process, deterministic per seed), on-disk format, loading.
+
+On-disk format of a data set directory (one per dim x kind)::
+
+    DIR/meta.json   {"format": 1, "dim", "kind", "n", "seed", "step", "test_fraction",
+                     "agent_radius", "goal_radius", "units_per_metre", "n_train", "n_test", ...}
+    DIR/train.npz   one row per expert step (below); DIR/test.npz the same for held-out trajectories
+
+kind "pos" arrays (nodes = [object A, object B, goal]; node_type 0 repel, 1 attract, 2 goal):
+    agent (M, d), goal (M, d), nodes_p (M, 3, d), nodes_r (M, 3), node_type (M, 3) int64,
+    label (M, d) unit direction of the expert's next step, traj (M,) trajectory index. Each
+    trajectory holds its expert steps followed by as many corrective samples (states displaced off
+    the path, labelled back toward it; see `synthetic.corrective_samples`).
+kind "rot" arrays (nodes = [object, start, goal]; node_type 0 ignore / 1 care, 2 start, 3 goal):
+    agent, goal, nodes_p, nodes_r, node_type, traj as above; nodes_rot (M, 3) angles (2-D) or
+    (M, 3, 3, 3) rotation matrices (3-D); label (M, 2 | 6) desired orientation at the next step;
+    changing (M,) bool: the step is under a care object's influence (used to balance batches).
+
+Trajectory i of seed S is drawn from ``np.random.default_rng([S, i])``, so the data do not depend on
+the number of worker processes. Trajectories are split into train/test by a permutation of seed S.
+"""
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+from functools import partial
+from pathlib import Path
+from typing import Dict, List, Optional, Union
+
+import numpy as np
+
+from policies import synthetic as syn
+from policies.units import DEFAULT_AGENT_RADIUS, DEFAULT_GOAL_RADIUS, UNITS_PER_METRE
+
+DATA_FORMAT = 1
+KINDS = ("pos", "rot")
+DEFAULT_N = {"pos": 2000, "rot": 2000}
+DEFAULT_SEED = {"pos": 1, "rot": 2}
+TEST_FRACTION = 0.1
+
+
+def default_data_dir(dim: int, kind: str) -> Path:
+    return Path("data") / "synthetic" / f"{dim}d_{kind}"
+
+
+def _check(dim: int, kind: str) -> None:
+    if dim not in (2, 3):
+        raise ValueError(f"--dim must be 2 or 3, got {dim!r}")
+    if kind not in KINDS:
+        raise ValueError(f"--kind must be one of {KINDS}, got {kind!r}")
+
+
+def position_trajectory(dim: int, seed: int, index: int, step: float = syn.DEFAULT_STEP) -> Dict[str, np.ndarray]:
+    """One elastic-band expert trajectory with one repel and one attract object."""
+    rng = np.random.default_rng([seed, index])
+    start, goal = syn.sample_start_goal(rng, dim)
+    (pa, ra), (pb, rb) = syn.sample_two_objects(rng, start, goal)
+    kinds = ["repel", "attract"] if rng.random() < 0.5 else ["attract", "repel"]
+    objs = [syn.BandObject(pa, ra, kinds[0]), syn.BandObject(pb, rb, kinds[1])]
+    path = syn.elastic_band(start, goal, objs, step=step)
+    states, nxt = path[:-1], path[1:]
+    d = nxt - states
+    label = d / np.linalg.norm(d, axis=1, keepdims=True)
+    # Corrective copies (DART-style): states knocked off the path, labelled back toward it, so
+    # rollouts that drift off the expert's path (e.g. into a repel object's reach) know the way out.
+    noisy, noisy_label = syn.corrective_samples(rng, path, objs)
+    states = np.concatenate([states, noisy])
+    label = np.concatenate([label, noisy_label])
+    T = len(states)
+    types = np.array([0 if k == "repel" else 1 for k in kinds] + [2])
+    return {
+        "agent": states, "goal": np.tile(goal, (T, 1)),
+        "nodes_p": np.tile(np.stack([pa, pb, goal])[None], (T, 1, 1)),
+        "nodes_r": np.tile(np.array([ra, rb, DEFAULT_GOAL_RADIUS])[None], (T, 1)),
+        "node_type": np.tile(types[None], (T, 1)), "label": label,
+    }
+
+
+def rotation_trajectory(dim: int, seed: int, index: int, step: float = syn.DEFAULT_STEP) -> Dict[str, np.ndarray]:
+    """One rotation expert trajectory: one care or ignore object, start/goal orientation matching."""
+    rng = np.random.default_rng([seed, index])
+    start, goal = syn.sample_start_goal(rng, dim)
+    po, ro = syn.sample_object_near_path(rng, start, goal)
+    # The path near the object is attract-, repel- or un-shaped, so the network sees all the
+    # distances at which the eval and the tasks pass objects.
+    path_kind = ["attract", "repel", "none"][int(rng.integers(3))]
+    path = syn.elastic_band(start, goal, [syn.BandObject(po, ro, path_kind)], step=step)
+    care = bool(rng.random() < 0.5)
+    rs = syn.random_orientation(rng, dim)
+    rg = syn.perturb_orientation(rng, rs, dim)
+    robj = syn.random_orientation(rng, dim)
+    target = syn.encode_orientation(syn.apply_offset(robj, syn.true_care_offset(dim), dim), dim) if care else None
+    labels, w = syn.rotation_expert(path[1:], start, goal, syn.encode_orientation(rs, dim),
+                                    syn.encode_orientation(rg, dim), po, ro, target)
+    states = path[:-1]
+    T = len(states)
+    if dim == 2:
+        rots = np.tile(np.array([robj, rs, rg])[None], (T, 1))
+    else:
+        rots = np.tile(np.stack([robj.as_matrix(), rs.as_matrix(), rg.as_matrix()])[None], (T, 1, 1, 1))
+    return {
+        "agent": states, "goal": np.tile(goal, (T, 1)),
+        "nodes_p": np.tile(np.stack([po, start, goal])[None], (T, 1, 1)),
+        "nodes_r": np.tile(np.array([ro, DEFAULT_GOAL_RADIUS, DEFAULT_GOAL_RADIUS])[None], (T, 1)),
+        "node_type": np.tile(np.array([1 if care else 0, 2, 3])[None], (T, 1)),
+        "nodes_rot": rots, "label": labels, "changing": w > 0.01,
+    }
+
+
+def _one(index: int, dim: int, kind: str, seed: int, step: float) -> Dict[str, np.ndarray]:
+    fn = position_trajectory if kind == "pos" else rotation_trajectory
+    return fn(dim, seed, index, step)
+
+
+def _stack(trajs: List[Dict[str, np.ndarray]], ids: np.ndarray) -> Dict[str, np.ndarray]:
+    out = {k: np.concatenate([trajs[i][k] for i in ids]) for k in trajs[0]}
+    out["traj"] = np.concatenate([np.full(len(trajs[i]["agent"]), i, dtype=np.int32) for i in ids])
+    for k, v in out.items():
+        if v.dtype == np.float64:
+            out[k] = v.astype(np.float32)
+    out["node_type"] = out["node_type"].astype(np.int64)
+    return out
+
+
+def generate(dim: int, kind: str, n: int, seed: int, out: Union[str, Path], workers: int = 2,
+             step: float = syn.DEFAULT_STEP, progress: bool = True) -> Dict:
+    """Generate `n` expert trajectories into directory `out`; returns the meta dict."""
+    _check(dim, kind)
+    if n < 2:
+        raise ValueError(f"--n must be >= 2 (at least one train and one test trajectory), got {n}")
+    from tqdm import tqdm
+
+    job = partial(_one, dim=dim, kind=kind, seed=seed, step=step)
+    bar = tqdm(total=n, desc=f"data {dim}d {kind}", disable=not progress, unit="traj")
+    trajs: List[Dict[str, np.ndarray]] = []
+    if workers > 1:
+        with mp.get_context("fork").Pool(workers) as pool:
+            for t in pool.imap(job, range(n), chunksize=16):
+                trajs.append(t)
+                bar.update()
+    else:
+        for i in range(n):
+            trajs.append(job(i))
+            bar.update()
+    bar.close()
+    perm = np.random.default_rng(seed).permutation(n)
+    n_test = max(1, int(round(TEST_FRACTION * n)))
+    test_ids, train_ids = np.sort(perm[:n_test]), np.sort(perm[n_test:])
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    train, test = _stack(trajs, train_ids), _stack(trajs, test_ids)
+    np.savez_compressed(out / "train.npz", **train)
+    np.savez_compressed(out / "test.npz", **test)
+    meta = {"format": DATA_FORMAT, "dim": dim, "kind": kind, "n": n, "seed": seed, "step": step,
+            "test_fraction": TEST_FRACTION, "agent_radius": DEFAULT_AGENT_RADIUS, "goal_radius": DEFAULT_GOAL_RADIUS,
+            "units_per_metre": UNITS_PER_METRE, "n_train": int(len(train["agent"])), "n_test": int(len(test["agent"])),
+            "n_train_traj": int(len(train_ids)), "n_test_traj": int(len(test_ids))}
+    if kind == "rot":
+        off = syn.true_care_offset(dim)
+        meta["true_care_offset"] = float(off) if dim == 2 else off.as_rotvec().tolist()
+        meta["true_care_offset_repr"] = "angle_rad" if dim == 2 else "rotvec"
+        meta["changing_fraction_train"] = float(train["changing"].mean())
+    (out / "meta.json").write_text(json.dumps(meta, indent=2))
+    return meta
+
+
+def load(directory: Union[str, Path], split: str) -> Dict[str, np.ndarray]:
+    """Arrays of `split` ('train' or 'test') of a data set directory, with its meta under 'meta'."""
+    directory = Path(directory)
+    if split not in ("train", "test"):
+        raise ValueError(f"split must be 'train' or 'test', got {split!r}")
+    meta_path = directory / "meta.json"
+    if not meta_path.exists():
+        raise FileNotFoundError(f"{meta_path} not found: generate the data first with `opa data generate`")
+    meta = json.loads(meta_path.read_text())
+    if meta.get("format") != DATA_FORMAT:
+        raise ValueError(f"{meta_path}: field 'format' is {meta.get('format')!r}, this code reads format {DATA_FORMAT}")
+    with np.load(directory / f"{split}.npz") as z:
+        arrays = {k: z[k] for k in z.files}
+    arrays["meta"] = meta
+    return arrays

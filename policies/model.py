@@ -1,0 +1,251 @@
+"""The OPA graph policy (paper sections III-IV): position and rotation relation networks + aggregator.
+
+Everything here is in normalised units (see `policies.units`). Shapes: B batch (samples, or random
+restarts during adaptation), N nodes, d = 2 or 3.
+
+Position network (nodes: objects + goal). Edge input per node i:
+    unit direction agent->node (d), size-relative distance |x_i - x_r| / (s_i + s_r) (1),
+    goal-relative direction <dir_i, unit(goal - x_r)> (1), position preference c_P,i (Fp).
+Rotation network (nodes: objects + start + goal). Edge input per node i:
+    node orientation after its rotational offset (2-D: [cos, sin] of theta_i + dtheta_i;
+    3-D: first two columns of R_i R(q_i), the offset right-multiplied), size-relative distance,
+    rotation preference c_R,i (Fr). Start and goal are imaginary objects with identity offset.
+Each relation network: MLP f1 -> edge feature, MLP f2 -> attention logit, softmax over nodes;
+the aggregator sums the weighted edges and normalises (2-D rotation: one unit vector; 3-D: each
+axis normalised, y Gram-Schmidt'ed against x). The rotation edge MLP is residual around the
+modified orientation, so the learned offset, not the MLP, carries the relative rotation.
+
+Learned per-type tables are used in training (position: repel / attract / goal; rotation:
+ignore / care / start / goal, plus one learned care offset). At test time every object gets its
+own adaptable (c_P, c_R, offset), initialised by `ignore_features()`:
+    c_P = (1 - lambda_p) c_repel + lambda_p c_attract. The paper (sec. V-B) takes lambda_p = 0.5; the
+    midpoint of a trained network is not neutral, though (it attracts or repels), so training ends by
+    calibrating lambda_p (stored in the checkpoint) to the value whose rollouts pass an object like
+    rollouts without it (`policies.calibrate`),
+    c_R = (1 - LAMBDA_R) c_ignore + LAMBDA_R c_care with LAMBDA_R = 0 (the learned ignore value),
+    offset = identity.
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, fields
+from typing import Any, Dict, Mapping, Optional, Tuple
+
+import numpy as np
+import torch
+from torch import nn
+
+from policies.geometry import angle_to_vec, gram_schmidt_6d, matrix_to_6d, quat_wxyz_to_matrix, safe_normalize
+from policies.units import DEFAULT_AGENT_RADIUS, DEFAULT_GOAL_RADIUS
+
+POS_TYPES: Tuple[str, ...] = ("repel", "attract", "goal")
+ROT_TYPES: Tuple[str, ...] = ("ignore", "care", "start", "goal")
+REPEL, ATTRACT, POS_GOAL = 0, 1, 2
+IGNORE, CARE, ROT_START, ROT_GOAL = 0, 1, 2, 3
+LAMBDA_P = 0.5
+LAMBDA_R = 0.0
+_MASKED_LOGIT = -1e9  # not -inf: a softmax over a fully masked row must stay finite
+
+
+@dataclass(frozen=True)
+class PolicyConfig:
+    """Architecture of a policy; stored in every checkpoint and checked on load."""
+
+    dim: int = 3
+    pos_feat_dim: int = 1
+    rot_feat_dim: int = 1
+    hidden: int = 64
+    layers: int = 2  # hidden layers per MLP
+    agent_radius: float = DEFAULT_AGENT_RADIUS
+    goal_radius: float = DEFAULT_GOAL_RADIUS
+    srd_clip: float = 10.0  # size-relative distance is clipped here: far is far
+
+    def __post_init__(self) -> None:
+        if self.dim not in (2, 3):
+            raise ValueError(f"policy config 'dim' must be 2 or 3, got {self.dim!r}")
+        for name in ("pos_feat_dim", "rot_feat_dim", "hidden", "layers"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+                raise ValueError(f"policy config '{name}' must be an integer >= 1, got {v!r}")
+        for name in ("agent_radius", "goal_radius", "srd_clip"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and np.isfinite(v) and v > 0):
+                raise ValueError(f"policy config '{name}' must be a finite number > 0, got {v!r}")
+
+    @property
+    def rot_dim(self) -> int:
+        """Size of the orientation encoding: 2 ([cos, sin]) or 6 (two matrix columns)."""
+        return 2 if self.dim == 2 else 6
+
+    @property
+    def offset_dim(self) -> int:
+        """Size of a rotational offset parameter: 1 (angle, rad) or 4 (quaternion wxyz)."""
+        return 1 if self.dim == 2 else 4
+
+    def to_dict(self) -> Dict[str, Any]:
+        return asdict(self)
+
+    @staticmethod
+    def from_dict(d: Mapping[str, Any]) -> "PolicyConfig":
+        allowed = {f.name for f in fields(PolicyConfig)}
+        unknown = sorted(set(d) - allowed)
+        if unknown:
+            raise ValueError(f"unknown policy config key(s) {unknown}; allowed: {sorted(allowed)}")
+        return PolicyConfig(**dict(d))
+
+
+@dataclass
+class ObjectFeatures:
+    """One object's adaptable features (numpy, normalised units): c_p (Fp,), c_r (Fr,), offset
+    (2-D: (1,) angle in rad; 3-D: (4,) unit quaternion wxyz, right-multiplied onto the object's rotation)."""
+
+    c_p: np.ndarray
+    c_r: np.ndarray
+    offset: np.ndarray
+
+    def copy(self) -> "ObjectFeatures":
+        return ObjectFeatures(self.c_p.copy(), self.c_r.copy(), self.offset.copy())
+
+    def to_dict(self) -> Dict[str, list]:
+        return {"c_p": self.c_p.tolist(), "c_r": self.c_r.tolist(), "offset": self.offset.tolist()}
+
+
+def _mlp(n_in: int, n_out: int, hidden: int, layers: int) -> nn.Sequential:
+    mods = []
+    d = n_in
+    for _ in range(layers):
+        mods += [nn.Linear(d, hidden), nn.SiLU()]  # smooth, so adaptation gradients are smooth in c
+        d = hidden
+    mods.append(nn.Linear(d, n_out))
+    return nn.Sequential(*mods)
+
+
+class RelationNetwork(nn.Module):
+    """f1 (edge feature) and f2 (attention logit) over the same edge input; softmax over nodes."""
+
+    def __init__(self, n_in: int, n_out: int, hidden: int, layers: int) -> None:
+        super().__init__()
+        self.edge = _mlp(n_in, n_out, hidden, layers)
+        self.attn = _mlp(n_in, 1, hidden, layers)
+        # Logits start at exactly 0 (uniform attention) and are scaled by `attn_scale`, which
+        # training holds at 0 for a warm-up: otherwise the softmax shuts a node off before its edge
+        # has learned anything useful, and no gradient ever reaches that edge again.
+        nn.init.zeros_(self.attn[-1].weight)
+        nn.init.zeros_(self.attn[-1].bias)
+        self.attn_scale = 1.0
+
+    def forward(self, x: torch.Tensor, mask: Optional[torch.Tensor]) -> Tuple[torch.Tensor, torch.Tensor]:
+        e = self.edge(x)
+        logit = self.attn(x).squeeze(-1) * self.attn_scale if self.attn_scale != 1.0 else self.attn(x).squeeze(-1)
+        if mask is not None:
+            logit = logit.masked_fill(~mask, _MASKED_LOGIT)
+        return e, torch.softmax(logit, dim=-1)
+
+
+class OPAPolicy(nn.Module):
+    """The graph policy. See the module docstring for the edge inputs and aggregation."""
+
+    def __init__(self, config: PolicyConfig, seed: int = 0) -> None:
+        super().__init__()
+        self.config = config
+        c = config
+        gen = torch.Generator().manual_seed(seed)
+        with torch.random.fork_rng(devices=[]):  # seeded MLP initialisation without touching the caller's RNG
+            torch.manual_seed(seed)
+            self.pos_net = RelationNetwork(c.dim + 2 + c.pos_feat_dim, c.dim, c.hidden, c.layers)
+            self.rot_net = RelationNetwork(c.rot_dim + 1 + c.rot_feat_dim, c.rot_dim, c.hidden, c.layers)
+        self.pos_table = nn.Parameter(0.1 * torch.randn(len(POS_TYPES), c.pos_feat_dim, generator=gen))
+        self.rot_table = nn.Parameter(0.1 * torch.randn(len(ROT_TYPES), c.rot_feat_dim, generator=gen))
+        # Starts at identity: the offset is then pulled straight toward the true one (no 180-deg saddle).
+        self.care_offset = nn.Parameter(torch.tensor([0.0] if c.dim == 2 else [1.0, 0.0, 0.0, 0.0]))
+        # Where "ignore" sits between repel (0) and attract (1); calibrated after training (see
+        # `policies.calibrate`), 0.5 (the paper's midpoint) until then.
+        self.register_buffer("lambda_p", torch.tensor(LAMBDA_P))
+        self.register_buffer("identity_offset", torch.tensor([0.0] if c.dim == 2 else [1.0, 0.0, 0.0, 0.0]))
+
+    # --- geometry -------------------------------------------------------------------------------
+    def _size_relative_distance(self, agent: torch.Tensor, nodes_p: torch.Tensor, nodes_r: torch.Tensor):
+        rel = nodes_p - agent.unsqueeze(-2)
+        dist = torch.sqrt((rel * rel).sum(-1) + 1e-12)
+        srd = (dist / (nodes_r + self.config.agent_radius)).clamp(max=self.config.srd_clip)
+        return rel, dist, srd
+
+    def modified_orientation(self, nodes_rot: torch.Tensor, offsets: torch.Tensor) -> torch.Tensor:
+        """Node orientation with its offset applied, encoded (B, N, rot_dim).
+        2-D: nodes_rot (B, N) angles, offsets (B, N, 1). 3-D: nodes_rot (B, N, 3, 3), offsets (B, N, 4)."""
+        if self.config.dim == 2:
+            return angle_to_vec(nodes_rot + offsets[..., 0])
+        return matrix_to_6d(nodes_rot @ quat_wxyz_to_matrix(offsets))
+
+    # --- the two networks -----------------------------------------------------------------------
+    def position_action(self, agent, nodes_p, nodes_r, c_p, goal, mask=None):
+        """Unit translation direction (B, d) and attention (B, N).
+
+        agent (B, d); nodes_p (B, N, d); nodes_r (B, N) radii; c_p (B, N, Fp); goal (B, d); mask (B, N) bool."""
+        rel, dist, srd = self._size_relative_distance(agent, nodes_p, nodes_r)
+        direction = rel / (dist.unsqueeze(-1) + 1e-9)
+        to_goal = safe_normalize(goal - agent).unsqueeze(-2)
+        goal_rel = (direction * to_goal).sum(-1)
+        x = torch.cat([direction, srd.unsqueeze(-1), goal_rel.unsqueeze(-1), c_p], dim=-1)
+        e, a = self.pos_net(x, mask)
+        v = (a.unsqueeze(-1) * e).sum(-2)
+        return safe_normalize(v), a
+
+    def rotation_action(self, agent, nodes_p, nodes_r, nodes_rot, offsets, c_r, mask=None):
+        """Desired orientation at the next step, encoded (B, rot_dim), and attention (B, N)."""
+        _, _, srd = self._size_relative_distance(agent, nodes_p, nodes_r)
+        mod = self.modified_orientation(nodes_rot, offsets)
+        x = torch.cat([mod, srd.unsqueeze(-1), c_r], dim=-1)
+        e, a = self.rot_net(x, mask)
+        e = mod + e  # residual: the edge is the (offset) node orientation plus a learned correction
+        w = (a.unsqueeze(-1) * e).sum(-2)
+        return (safe_normalize(w) if self.config.dim == 2 else gram_schmidt_6d(w)), a
+
+    # --- per-type features (training) -----------------------------------------------------------
+    def typed_pos_features(self, types: torch.Tensor) -> torch.Tensor:
+        return self.pos_table[types]
+
+    def typed_rot_features(self, types: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
+        """(c_R, offsets) for rotation node types: only 'care' nodes get the learned offset."""
+        care = (types == CARE).unsqueeze(-1)
+        off = torch.where(care, self.care_offset.expand(types.shape + (-1,)), self.identity_offset.expand(types.shape + (-1,)))
+        return self.rot_table[types], off
+
+    # --- test-time features ---------------------------------------------------------------------
+    def ignore_features(self) -> ObjectFeatures:
+        """Initial features of a new object ("ignore"; see the module docstring)."""
+        with torch.no_grad():
+            t = self.pos_table.detach()
+            lam = float(self.lambda_p)
+            c_p = (1 - lam) * t[REPEL] + lam * t[ATTRACT]
+            r = self.rot_table.detach()
+            c_r = (1 - LAMBDA_R) * r[IGNORE] + LAMBDA_R * r[CARE]
+        return ObjectFeatures(c_p.numpy().astype(np.float64), c_r.numpy().astype(np.float64),
+                              self.identity_offset.numpy().astype(np.float64))
+
+    def typed_features(self, pos_type: str, rot_type: str) -> ObjectFeatures:
+        """The learned training-table features of a type pair, e.g. ("attract", "care")."""
+        if pos_type not in POS_TYPES[:2] or rot_type not in ROT_TYPES[:2]:
+            raise ValueError(f"typed_features: pos_type must be one of {POS_TYPES[:2]} and rot_type one of "
+                             f"{ROT_TYPES[:2]}, got {pos_type!r}, {rot_type!r}")
+        with torch.no_grad():
+            c_p = self.pos_table[POS_TYPES.index(pos_type)].numpy().astype(np.float64)
+            c_r = self.rot_table[ROT_TYPES.index(rot_type)].numpy().astype(np.float64)
+            off = (self.care_offset if rot_type == "care" else self.identity_offset).detach().numpy().astype(np.float64)
+        if self.config.dim == 3:
+            off = off / np.linalg.norm(off)
+        return ObjectFeatures(c_p.copy(), c_r.copy(), off.copy())
+
+    def feature_bounds(self) -> Dict[str, Tuple[np.ndarray, np.ndarray]]:
+        """Learned range of the adaptable features: c_P between repel and attract, c_R between ignore and care."""
+        with torch.no_grad():
+            p = self.pos_table[[REPEL, ATTRACT]].numpy().astype(np.float64)
+            r = self.rot_table[[IGNORE, CARE]].numpy().astype(np.float64)
+        return {"c_p": (p.min(0), p.max(0)), "c_r": (r.min(0), r.max(0))}
+
+    def learned_care_offset(self) -> np.ndarray:
+        """The training-table care offset: angle (rad) in 2-D, unit quaternion wxyz in 3-D."""
+        off = self.care_offset.detach().numpy().astype(np.float64)
+        if self.config.dim == 3:
+            off = off / np.linalg.norm(off)
+            off = off if off[0] >= 0 else -off
+        return off

@@ -1,0 +1,217 @@
+"""Two-phase training (paper sec. V-A): position network on elastic-band data, then rotation network.
+
+Adam; position loss 1 - <v, v*>, rotation loss 2 - <x,x*> - <y,y*> (2-D: 1 - <w,w*>). Rotation
+batches are balanced: half of every batch is drawn from steps under a care object's influence
+(`changing`), half from the others, so the rare care steps are not drowned. Train/test loss is
+logged per epoch; the checkpoint (with optimizer state) is written after every epoch, so
+`resume` continues exactly where a run stopped. Shuffles are seeded per (seed, phase, epoch).
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+from typing import Any, Callable, Dict, List, Mapping, Optional, Union
+
+import numpy as np
+import torch
+
+from policies.checkpoint_io import read_checkpoint, save_policy
+from policies.data import DEFAULT_SEED, default_data_dir, load
+from policies.geometry import rotation_loss, translation_loss
+from policies.model import OPAPolicy, PolicyConfig
+
+PHASES = ("pos", "rot")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Everything that determines a trained checkpoint (with the data it names)."""
+
+    dim: int = 3
+    pos_data: str = ""  # "" -> data/synthetic/{dim}d_pos
+    rot_data: str = ""
+    pos_epochs: int = 12
+    rot_epochs: int = 12
+    batch_size: int = 128
+    lr: float = 2e-3
+    seed: int = 0
+    hidden: int = 64
+    layers: int = 2
+    pos_feat_dim: int = 1
+    rot_feat_dim: int = 1
+    changing_fraction: float = 0.5
+    attn_warmup_epochs: int = 1  # epochs with uniform attention at the start of each phase (see RelationNetwork)
+
+    def __post_init__(self) -> None:
+        if self.dim not in (2, 3):
+            raise ValueError(f"train config 'dim' must be 2 or 3, got {self.dim!r}")
+        for name in ("pos_epochs", "rot_epochs"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"train config '{name}' must be >= 0, got {getattr(self, name)!r}")
+        if self.batch_size < 2:
+            raise ValueError(f"train config 'batch_size' must be >= 2, got {self.batch_size!r}")
+        if not 0.0 <= self.changing_fraction <= 1.0:
+            raise ValueError(f"train config 'changing_fraction' must be in [0, 1], got {self.changing_fraction!r}")
+
+    def data_dir(self, kind: str) -> Path:
+        given = self.pos_data if kind == "pos" else self.rot_data
+        return Path(given) if given else default_data_dir(self.dim, kind)
+
+    def policy_config(self) -> PolicyConfig:
+        return PolicyConfig(dim=self.dim, pos_feat_dim=self.pos_feat_dim, rot_feat_dim=self.rot_feat_dim,
+                            hidden=self.hidden, layers=self.layers)
+
+    def to_dict(self) -> Dict[str, Any]:
+        return asdict(self)
+
+    @staticmethod
+    def from_dict(d: Mapping[str, Any]) -> "TrainConfig":
+        allowed = {f.name for f in fields(TrainConfig)}
+        return TrainConfig(**{k: v for k, v in d.items() if k in allowed})
+
+
+def _tensors(arrays: Dict[str, np.ndarray]) -> Dict[str, torch.Tensor]:
+    return {k: torch.from_numpy(v) for k, v in arrays.items() if isinstance(v, np.ndarray)}
+
+
+def position_loss(policy: OPAPolicy, b: Dict[str, torch.Tensor]) -> torch.Tensor:
+    c_p = policy.typed_pos_features(b["node_type"])
+    v, _ = policy.position_action(b["agent"], b["nodes_p"], b["nodes_r"], c_p, b["goal"])
+    return translation_loss(v, b["label"]).mean()
+
+
+def orientation_loss(policy: OPAPolicy, b: Dict[str, torch.Tensor]) -> torch.Tensor:
+    c_r, off = policy.typed_rot_features(b["node_type"])
+    w, _ = policy.rotation_action(b["agent"], b["nodes_p"], b["nodes_r"], b["nodes_rot"], off, c_r)
+    return rotation_loss(w, b["label"]).mean()
+
+
+def _batches(data: Dict[str, torch.Tensor], kind: str, cfg: TrainConfig, gen: torch.Generator):
+    n = len(data["agent"])
+    if kind == "rot" and cfg.changing_fraction > 0:
+        ch = torch.nonzero(data["changing"]).squeeze(1)
+        st = torch.nonzero(~data["changing"]).squeeze(1)
+        n_ch = int(round(cfg.batch_size * cfg.changing_fraction))
+        if len(ch) and len(st):
+            for _ in range(n // cfg.batch_size):
+                idx = torch.cat([ch[torch.randint(len(ch), (n_ch,), generator=gen)],
+                                 st[torch.randint(len(st), (cfg.batch_size - n_ch,), generator=gen)]])
+                yield {k: v[idx] for k, v in data.items()}
+            return
+    perm = torch.randperm(n, generator=gen)
+    for i in range(0, n - cfg.batch_size + 1, cfg.batch_size):
+        idx = perm[i:i + cfg.batch_size]
+        yield {k: v[idx] for k, v in data.items()}
+
+
+@torch.no_grad()
+def evaluate(policy: OPAPolicy, data: Dict[str, torch.Tensor], kind: str, chunk: int = 8192) -> float:
+    fn = position_loss if kind == "pos" else orientation_loss
+    n = len(data["agent"])
+    total = 0.0
+    for i in range(0, n, chunk):
+        b = {k: v[i:i + chunk] for k, v in data.items()}
+        total += float(fn(policy, b)) * len(b["agent"])
+    return total / max(n, 1)
+
+
+def _phase_params(policy: OPAPolicy, kind: str) -> List[torch.nn.Parameter]:
+    if kind == "pos":
+        return list(policy.pos_net.parameters()) + [policy.pos_table]
+    return list(policy.rot_net.parameters()) + [policy.rot_table, policy.care_offset]
+
+
+def train(cfg: TrainConfig, out: Union[str, Path], resume: Optional[Union[str, Path]] = None,
+          progress: bool = True, log: Callable[[str], None] = print) -> Dict[str, Any]:
+    """Train (or resume) and write the checkpoint `out` after every epoch; returns the metrics."""
+    from tqdm import tqdm
+
+    torch.set_num_threads(1)  # the machine's cores are shared: one thread, and it is not slower for MLPs this small
+    out = Path(out)
+    policy = OPAPolicy(cfg.policy_config(), seed=cfg.seed)
+    state = {"phase": 0, "epoch": 0, "history": {"pos": [], "rot": []}, "elapsed_s": 0.0, "opt": None}
+    if resume is not None:
+        blob = read_checkpoint(resume)
+        old = TrainConfig.from_dict(blob["config"].get("train", {}))
+        if old.policy_config() != cfg.policy_config():
+            raise ValueError(f"--resume {resume}: its architecture {old.policy_config()} differs from {cfg.policy_config()}")
+        policy.load_state_dict(blob["state_dict"])
+        ts = blob.get("train_state") or {}
+        state.update({k: ts[k] for k in ("phase", "epoch", "history", "elapsed_s", "opt") if k in ts})
+    data = {}
+    data_meta = {}
+    for kind in PHASES:
+        d = cfg.data_dir(kind)
+        tr, te = load(d, "train"), load(d, "test")
+        if tr["meta"]["dim"] != cfg.dim or tr["meta"]["kind"] != kind:
+            raise ValueError(f"{d}/meta.json: data set is dim={tr['meta']['dim']} kind={tr['meta']['kind']!r}, "
+                             f"expected dim={cfg.dim} kind={kind!r}")
+        data_meta[kind] = tr.pop("meta")
+        te.pop("meta")
+        data[kind] = (_tensors(tr), _tensors(te))
+    t0 = time.perf_counter() - float(state["elapsed_s"])
+    epochs = {"pos": cfg.pos_epochs, "rot": cfg.rot_epochs}
+    metrics: Dict[str, Any] = {}
+    for phase_i in range(int(state["phase"]), len(PHASES)):
+        kind = PHASES[phase_i]
+        opt = torch.optim.Adam(_phase_params(policy, kind), lr=cfg.lr)
+        sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(1, epochs[kind]))
+        start_epoch = int(state["epoch"]) if phase_i == int(state["phase"]) else 0
+        if state["opt"] is not None and phase_i == int(state["phase"]):
+            opt.load_state_dict(state["opt"]["opt"])
+            sched.load_state_dict(state["opt"]["sched"])
+        train_d, test_d = data[kind]
+        bar = tqdm(range(start_epoch, epochs[kind]), desc=f"train {cfg.dim}d {kind}", disable=not progress,
+                   initial=start_epoch, total=epochs[kind])
+        for epoch in bar:
+            gen = torch.Generator().manual_seed(cfg.seed * 100_003 + phase_i * 1009 + epoch)
+            policy.train()
+            net = policy.pos_net if kind == "pos" else policy.rot_net
+            net.attn_scale = 0.0 if epoch < cfg.attn_warmup_epochs else 1.0
+            losses = []
+            for b in _batches(train_d, kind, cfg, gen):
+                loss = (position_loss if kind == "pos" else orientation_loss)(policy, b)
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                opt.step()
+                losses.append(float(loss.detach()))
+            sched.step()
+            net.attn_scale = 1.0
+            policy.eval()
+            rec = {"epoch": epoch + 1, "train_loss": float(np.mean(losses)), "test_loss": evaluate(policy, test_d, kind)}
+            state["history"][kind].append(rec)
+            bar.set_postfix(train=f"{rec['train_loss']:.4f}", test=f"{rec['test_loss']:.4f}")
+            if not progress:
+                log(f"{cfg.dim}d {kind} epoch {epoch + 1}/{epochs[kind]}: train {rec['train_loss']:.4f} test {rec['test_loss']:.4f}")
+            last = epoch + 1 == epochs[kind]
+            ts = {"phase": phase_i + 1 if last else phase_i, "epoch": 0 if last else epoch + 1,
+                  "history": state["history"], "elapsed_s": time.perf_counter() - t0,
+                  "opt": None if last else {"opt": opt.state_dict(), "sched": sched.state_dict()}}
+            metrics = _metrics(policy, state["history"], time.perf_counter() - t0)
+            save_policy(policy, out, _config(cfg, data_meta), metrics, train_state=ts)
+        bar.close()
+        state["opt"] = None
+    metrics = _metrics(policy, state["history"], time.perf_counter() - t0)
+    save_policy(policy, out, _config(cfg, data_meta), metrics, train_state={
+        "phase": len(PHASES), "epoch": 0, "history": state["history"], "elapsed_s": metrics["train_wall_time_s"], "opt": None})
+    return metrics
+
+
+def _config(cfg: TrainConfig, data_meta: Dict[str, Dict]) -> Dict[str, Any]:
+    arch = cfg.policy_config().to_dict()
+    return {**{k: arch[k] for k in ("dim", "pos_feat_dim", "rot_feat_dim", "hidden", "layers")},
+            "train": cfg.to_dict(),
+            "data": {k: {f: m[f] for f in ("n", "seed", "step", "n_train", "n_test") if f in m} for k, m in data_meta.items()},
+            "data_seed": {k: m["seed"] for k, m in data_meta.items()}}
+
+
+def _metrics(policy: OPAPolicy, history: Dict[str, List[Dict]], wall: float) -> Dict[str, Any]:
+    m: Dict[str, Any] = {"train_wall_time_s": round(wall, 2), "history": history}
+    for kind in PHASES:
+        if history[kind]:
+            m[f"{kind}_train_loss"] = history[kind][-1]["train_loss"]
+            m[f"{kind}_test_loss"] = history[kind][-1]["test_loss"]
+    off = policy.learned_care_offset()
+    m["learned_care_offset"] = off.tolist()
+    return m
