@@ -32,10 +32,16 @@ def _human_size(n: int) -> str:
     return str(n)
 
 
-def _metrics_text(metrics: Dict[str, Any], limit: int = 4) -> str:
+def _metric_rank(key: str) -> int:
+    # Held-out numbers first (what a user picks a checkpoint by), then the training cost.
+    if any(t in key for t in ("success", "test", "val")):
+        return 0
+    return 1 if "wall" in key else 2
+
+
+def _metrics_text(metrics: Dict[str, Any], limit: int = 3) -> str:
     flat = []
-    # Held-out numbers first: they are what a user picks a checkpoint by.
-    ranked = sorted(metrics.items(), key=lambda kv: not any(t in kv[0] for t in ("success", "test", "val")))
+    ranked = sorted(metrics.items(), key=lambda kv: _metric_rank(kv[0]))
     for k, v in ranked:
         if isinstance(v, float):
             flat.append(f"{k}={v:.3g}")
@@ -143,7 +149,7 @@ def _run_path(args: argparse.Namespace) -> int:
 
 def _add_register(p: argparse.ArgumentParser) -> None:
     p.add_argument("file", type=Path, help="checkpoint file (put it in checkpoints/ to ship it)")
-    p.add_argument("--name", required=True)
+    p.add_argument("--name", default=None, help="default: the `name` in --meta, else the file's stem")
     p.add_argument("--meta", type=Path, required=True, help="*.train.json with metrics, config, data_seed")
     p.add_argument("--url", action="append", default=None,
                    help="download URL (repeatable; default ${OPA_CHECKPOINT_BASE_URL}/FILE)")
@@ -152,11 +158,12 @@ def _add_register(p: argparse.ArgumentParser) -> None:
 
 
 def _run_register(args: argparse.Namespace) -> int:
-    from checkpoints.register import DEFAULT_LICENCE, register
+    from checkpoints.register import DEFAULT_LICENCE, default_name, register
     from checkpoints.registry import DEFAULT_MANIFEST
 
     manifest = args.manifest or DEFAULT_MANIFEST
-    e = register(args.file, args.name, args.meta, manifest, urls=args.url, licence=args.licence or DEFAULT_LICENCE)
+    name = args.name or default_name(args.meta, args.file)
+    e = register(args.file, name, args.meta, manifest, urls=args.url, licence=args.licence or DEFAULT_LICENCE)
     if args.file.resolve().parent != Path(manifest).resolve().parent:
         print(f"note: {args.file} is not next to {manifest}, so it will not count as shipped", file=sys.stderr)
     print(f"registered {e.name}: {e.file} {e.size} bytes sha256 {e.sha256} in {manifest}")

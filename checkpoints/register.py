@@ -1,8 +1,9 @@
 """Add or update a manifest entry from a checkpoint file and its ``*.train.json``.
 
-The ``*.train.json`` (written by training) must hold ``metrics`` (object), ``config`` (the
-training configuration, object or file name) and ``data_seed`` (top level, as ``seed``, or inside
-``config``). Every other top-level key (wall time, steps, ...) is kept under ``trained_on``.
+The ``*.train.json`` (``policies.train.write_train_record``) must hold ``config`` (the training
+configuration), ``data_seed`` (top level, as ``seed``, or inside ``config``) and results: a
+``metrics`` object and/or ``final_losses``, ``train_wall_time_s``, ... (``RESULT_KEYS``). Results
+go to the entry's ``metrics``; every other key is kept under ``trained_on``.
 """
 from __future__ import annotations
 
@@ -18,15 +19,22 @@ from checkpoints.manifest import CheckpointEntry, ManifestError, read_manifest, 
 DEFAULT_LICENCE = "MIT"  # the project's licence; the weights are trained by this project
 
 
-def _summary_metrics(metrics: dict) -> dict:
-    """What the manifest keeps: scalars and short flat lists. Per-epoch histories stay in the
-    ``*.train.json`` (named in ``trained_on.train_meta``) and in the checkpoint itself."""
+# Top-level keys of a ``*.train.json`` that report results rather than how the file was made
+# (``policies.train.write_train_record`` writes these; a plain ``metrics`` object works too).
+RESULT_KEYS = ("metrics", "final_losses", "train_wall_time_s", "learned_care_offset", "ignore_calibration")
+
+
+def _summary_metrics(results: dict) -> dict:
+    """What the manifest keeps: scalars and short number lists, one level of objects flattened to
+    ``outer.inner``. Per-epoch histories stay in the ``*.train.json`` and the checkpoint."""
     keep = {}
-    for k, v in metrics.items():
+    for k, v in results.items():
         if isinstance(v, (int, float, str, bool)) or v is None:
             keep[k] = v
         elif isinstance(v, list) and len(v) <= 16 and all(isinstance(x, (int, float)) for x in v):
             keep[k] = v
+        elif isinstance(v, dict) and k not in ("history",):
+            keep.update({f"{k}.{ik}": iv for ik, iv in _summary_metrics(v).items() if "." not in ik})
     return keep
 
 
@@ -37,24 +45,44 @@ def trained_on_from_meta(meta_path: Path) -> tuple[dict, dict]:
     except json.JSONDecodeError as exc:
         raise ManifestError(f"{meta_path}: not valid JSON ({exc})") from None
     if not isinstance(meta, dict):
-        raise ManifestError(f"{meta_path}: must be a JSON object with keys metrics, config, data_seed")
-    meta = dict(meta)
+        raise ManifestError(f"{meta_path}: must be a JSON object with keys config, data_seed and metrics")
+    meta = {k: v for k, v in meta.items() if k not in ("name", "file")}  # the manifest has its own
     config = meta.get("config")
     # The data seed may sit at the top level (data_seed / seed) or inside the training config.
     if "data_seed" not in meta and "seed" in meta:
         meta["data_seed"] = meta.pop("seed")
     if "data_seed" not in meta and isinstance(config, dict) and "data_seed" in config:
         meta["data_seed"] = config["data_seed"]
-    missing = [k for k in ("metrics", "config", "data_seed") if k not in meta]
+    missing = [k for k in ("config", "data_seed") if k not in meta]
+    if not any(k in meta for k in RESULT_KEYS):
+        missing.append("metrics")
     if missing:
-        raise ManifestError(f"{meta_path}: missing key(s) {', '.join(missing)} (required: metrics, config, "
-                            f"data_seed at the top level or in config; present: {', '.join(sorted(meta)) or 'none'})")
-    metrics = meta.pop("metrics")
-    if not isinstance(metrics, dict):
-        raise ManifestError(f"{meta_path}: key 'metrics' must be an object, got {type(metrics).__name__}")
+        raise ManifestError(f"{meta_path}: missing key(s) {', '.join(missing)} (required: config, data_seed at "
+                            f"the top level or in config, and metrics or one of {', '.join(RESULT_KEYS[1:])}; "
+                            f"present: {', '.join(sorted(meta)) or 'none'})")
+    if "metrics" in meta and not isinstance(meta["metrics"], dict):
+        raise ManifestError(f"{meta_path}: key 'metrics' must be an object, got {type(meta['metrics']).__name__}")
+    results = dict(meta.pop("metrics", {}))
+    for k in RESULT_KEYS[1:]:
+        if k not in meta:
+            continue
+        v = meta.pop(k)
+        if k == "final_losses" and isinstance(v, dict):  # the losses are the headline numbers: no prefix
+            results.update(v)
+        else:
+            results[k] = v
     trained_on = {"config": meta.pop("config"), "data_seed": meta.pop("data_seed"), **meta,
                   "train_meta": Path(meta_path).name}
-    return trained_on, _summary_metrics(metrics)
+    return trained_on, _summary_metrics(results)
+
+
+def default_name(meta_path: Path, file: Path) -> str:
+    """The ``name`` the ``*.train.json`` gives, else the file's stem."""
+    try:
+        name = json.loads(Path(meta_path).read_text()).get("name")
+    except (OSError, ValueError, AttributeError):
+        name = None
+    return name if isinstance(name, str) and name else Path(file).stem
 
 
 def register(file: Path, name: str, meta_path: Path, manifest_path: Path,

@@ -16,11 +16,17 @@ from typing import List, Sequence
 
 import numpy as np
 
+from opa_tasks.poses import Pose
+
 BENCH_SCENE_SEEDS = (201, 202, 203)
 
 
-def control_step_times(env, agent, ik, planner, graph, steps: int = 60) -> List[float]:
-    """Times (ms) of `agent.step` + `ik.solve` along the policy's own rollout in the current scene."""
+def control_step_times(env, agent, ik, planner, graph, steps: int = 60, ik_iters: int = 20) -> List[float]:
+    """Times (ms) of one closed-loop control step along the policy's own rollout in the current scene:
+    `agent.step` (next carried-object pose), the runner's per-step rotation limit, the TCP pose, and
+    `ik.solve` (warm-started from the previous solution, at most `ik_iters` iterations as in the loop)."""
+    from scipy.spatial.transform import Rotation, Slerp
+
     from opa.runner import robot_qpos
 
     u = env.unwrapped
@@ -33,7 +39,11 @@ def control_step_times(env, agent, ik, planner, graph, steps: int = 60) -> List[
     for _ in range(steps):
         t0 = time.perf_counter()
         nxt = agent.step(pose, g, goal)
-        res = ik.solve(nxt * offset_inv, q)
+        turn = pose.angle_to(nxt)
+        if turn > planner.ROT_STEP_RAD:  # the plan never turns faster than this either
+            s = planner.ROT_STEP_RAD / turn
+            nxt = Pose.from_rotation(Slerp([0.0, 1.0], Rotation.concatenate([pose.rotation, nxt.rotation]))(s), nxt.p)
+        res = ik.solve(nxt * offset_inv, q, ik_iters)
         out.append((time.perf_counter() - t0) * 1e3)
         pose, q = nxt, res.q
     return out
@@ -44,7 +54,6 @@ def run_bench(task: str, agent, seeds: Sequence[int] = BENCH_SCENE_SEEDS, percep
 
     from opa.dataset_record import make_env
     from opa.runner import Planner, RunnerConfig, run_episode
-    from opa_tasks.poses import Pose
     from perception.pipeline import ground_truth_scene_graph
     from policies.ik import PandaIK
 

@@ -93,13 +93,15 @@ def format_table(table: dict, target: str) -> str:
 
 
 class _Frames:
-    """Collects render-camera frames with a caption burnt in."""
+    """Collects render-camera frames (every `every`-th call) with a caption burnt in."""
 
-    def __init__(self, env, enabled: bool) -> None:
+    def __init__(self, env, enabled: bool, every: int = 2) -> None:
         self.env, self.enabled, self.frames, self.caption = env, enabled, [], ""
+        self.every, self.calls = every, 0
 
     def grab(self, *_args) -> None:
-        if not self.enabled:
+        self.calls += 1
+        if not self.enabled or (self.calls - 1) % self.every:
             return
         import cv2
 
@@ -229,7 +231,7 @@ def run_demo(cfg: DemoConfig, agent=None) -> DemoResult:
         import imageio.v2 as imageio
 
         files["video"] = str(out / "demo.mp4")
-        imageio.mimwrite(files["video"], frames.frames, fps=int(u.control_freq), macro_block_size=1)
+        imageio.mimwrite(files["video"], frames.frames, fps=int(u.control_freq) // frames.every, macro_block_size=1)
     files["paths"] = str(out / "paths.png")
     plot_paths(files["paths"], train_scene, before_train, after_train, pert)
     wall = time.perf_counter() - t0

@@ -5,7 +5,7 @@ One episode (`run_episode`):
 1. reset; build the scene graph from the observation (perception) or from simulator state
    (`RunnerConfig.perception=False`, a ground-truth graph flagged ``source="ground_truth"``);
 2. plan: the OPA agent rolls its policy out open loop from the current TCP pose (step size in metres
-   set once on the agent), the rollout is clamped into the arm's workspace, and
+   set once on the agent), the rollout is projected onto what the arm can reach (IK), and
    `policies.trajopt.project_to_goal` returns the trajectory closest to it that ends exactly at the
    task's goal with per-step translation/rotation limits (the paper's goal guarantee);
 3. every control step: the next waypoint -> mink IK -> ``pd_joint_pos`` action -> env.step;
@@ -46,6 +46,7 @@ class RunnerConfig:
     goal_rot_tol_rad: float = 0.05
     plan_steps: int = 150  # < max_steps: room to settle at the goal
     settle_steps: int = 2
+    ik_iters: int = 20  # per control step: the waypoint is one step away, so 1-2 iterations is the norm
 
     def __post_init__(self) -> None:
         if self.perception_every < 1:
@@ -171,14 +172,13 @@ def _max_move(a: SceneGraph, b: SceneGraph, ignore: str) -> float:
 
 
 class Planner:
-    """OPA open-loop rollout + goal-enforcing trajectory optimisation, kept inside the workspace.
+    """OPA open-loop rollout + goal-enforcing trajectory optimisation, kept within the arm's reach.
 
     The OPA agent acts on the carried object's pose (what the preference is about); the plan is
     optimised in that frame and converted to TCP poses with the task's constant carried offset.
     """
 
-    MAX_KNOTS = 30
-    MIN_TCP_HEIGHT_M = 0.10  # above the robot's base (the table top): a carried object hangs ~0.1 m below the TCP
+    MAX_KNOTS = 20
     ROT_STEP_RAD = 0.08  # largest orientation change per control step (1.6 rad/s at 20 Hz)
 
     def __init__(self, agent, ik, carried_name: str, carried_offset: Pose, plan_steps: int) -> None:
@@ -204,12 +204,15 @@ class Planner:
                 break
         return poses
 
-    def plan(self, graph: SceneGraph, start_tcp: Pose, goal_tcp: Pose) -> List[Pose]:
-        """TCP waypoints, one per control step, from `start_tcp` exactly to `goal_tcp`."""
+    def plan(self, graph: SceneGraph, start_tcp: Pose, goal_tcp: Pose, q_start=None) -> List[Pose]:
+        """TCP waypoints, one per control step, from `start_tcp` exactly to `goal_tcp`.
+
+        q_start: the arm's joints now (7 or 9 values); the rollout is projected onto what the arm
+        can reach from there (default: the IK solution of `start_tcp` from the rest pose)."""
         from policies.trajopt import StepLimits, Trajectory, project_to_goal
 
         start, goal = start_tcp * self.offset, goal_tcp * self.offset
-        nominal = [self._clamp(p) for p in self.nominal(graph, start, goal)]
+        nominal = self.nominal(graph, start, goal)
         step_m = float(self.agent.step_m)
         # Enough steps that the goal can be met at the policy's own speed, whatever the rollout did.
         need = max(int(np.ceil(start.distance_to(goal) / step_m)), int(np.ceil(start.angle_to(goal) / self.ROT_STEP_RAD))) + 1
@@ -221,7 +224,7 @@ class Planner:
         idx = list(range(0, len(nominal), stride))
         if idx[-1] != len(nominal) - 1:
             idx.append(len(nominal) - 1)
-        knots = [nominal[i] for i in idx]
+        knots = self._reachable([nominal[i] for i in idx], q_start)
         n = len(knots) - 1
         if n <= 1:
             opt = [start, goal]
@@ -233,18 +236,17 @@ class Planner:
         carried = _resample(opt, [b - a for a, b in zip(idx[:-1], idx[1:])])
         return [c * self.offset_inv for c in carried]
 
-    def _clamp(self, carried: Pose) -> Pose:
-        """Pull a carried-object waypoint back so its TCP is inside the reach sphere and high enough above the table."""
-        from policies.ik import PANDA_SHOULDER_HEIGHT_M, PANDA_TCP_REACH_M
-
-        tcp = carried * self.offset_inv
-        base = self.ik.base_pose
-        shoulder = base.transform_points(np.array([[0.0, 0.0, PANDA_SHOULDER_HEIGHT_M]]))[0]
-        v = tcp.p - shoulder
-        r = np.linalg.norm(v)
-        p = tcp.p if r <= 0.9 * PANDA_TCP_REACH_M else shoulder + v / r * 0.9 * PANDA_TCP_REACH_M
-        p = np.array([p[0], p[1], max(p[2], base.p[2] + self.MIN_TCP_HEIGHT_M)])
-        return Pose(p, tcp.q) * self.offset
+    def _reachable(self, knots: List[Pose], q_start) -> List[Pose]:
+        """Replace every knot the arm cannot reach by the nearest pose it can (IK best effort from the
+        previous knot's joints, then forward kinematics): the policy's rollout may leave the
+        workspace, the plan must not. Start and goal stay as they are."""
+        q = self.ik.solve(knots[0] * self.offset_inv, q_start if q_start is not None else self.ik.rest_qpos).q
+        out = [knots[0]]
+        for k in knots[1:-1]:
+            res = self.ik.solve(k * self.offset_inv, q, 60)
+            q = res.q
+            out.append(k if res.reached else self.ik.fk(q) * self.offset)
+        return out + [knots[-1]]
 
 
 def _resample(knots: List[Pose], counts: List[int]) -> List[Pose]:
@@ -287,7 +289,7 @@ def run_episode(env, agent, ik, config: RunnerConfig = RunnerConfig(), *, reset_
 
     graph = first_graph = timed("perception", graphs, 0)
     goal = u.goal_tcp_pose
-    plan = timed("plan", planner.plan, graph, u.tcp_pose(), goal)
+    plan = timed("plan", planner.plan, graph, u.tcp_pose(), goal, robot_qpos(env))
     plan_graph, cursor, n_plans = graph, 1, 1
     tcp, carried = [u.tcp_pose()], [u.carried_pose()]
     ev = u.evaluate()
@@ -314,18 +316,18 @@ def run_episode(env, agent, ik, config: RunnerConfig = RunnerConfig(), *, reset_
                 finished = True
                 break
             graph = timed("perception", graphs, step)
-            plan = timed("plan", planner.plan, graph, u.tcp_pose(), goal)
+            plan = timed("plan", planner.plan, graph, u.tcp_pose(), goal, robot_qpos(env))
             plan_graph, cursor, n_plans, q_cmd = graph, 1, n_plans + 1, None
             continue
         if step > 0 and step % config.perception_every == 0:
             graph = timed("perception", graphs, step)
             if _max_move(graph, plan_graph, u.carried_name) > config.replan_move_m:
-                plan = timed("plan", planner.plan, graph, u.tcp_pose(), goal)
+                plan = timed("plan", planner.plan, graph, u.tcp_pose(), goal, robot_qpos(env))
                 plan_graph, cursor, n_plans = graph, 1, n_plans + 1
         t0 = time.perf_counter()
         waypoint = plan[min(cursor, len(plan) - 1)]
         # Warm start from the last commanded joints: they solve the previous waypoint, one step away.
-        res = timed("ik", ik.solve, waypoint, q_cmd if q_cmd is not None else robot_qpos(env))
+        res = timed("ik", ik.solve, waypoint, q_cmd if q_cmd is not None else robot_qpos(env), config.ik_iters)
         q_cmd = res.q
         unreached += 0 if res.reached else 1
         action = ik.joint_action(res.q, grip)

@@ -66,6 +66,16 @@ def tcp_down(x: float, y: float, z: float, yaw: float = 0.0) -> Pose:
     return yaw_pose(x, y, z, yaw) * Pose(np.zeros(3), TCP_DOWN_Q)
 
 
+def footprint(spec) -> float:
+    """Radius (m) of the circle around an object's main body seen from above (any yaw)."""
+    return 0.5 * float(np.hypot(spec.size[0], spec.size[1]))
+
+
+def is_clear(xy: np.ndarray, radius: float, taken, margin: float = 0.02) -> bool:
+    """True if a footprint at `xy` overlaps none of `taken` ([(xy, radius), ...])."""
+    return all(np.linalg.norm(np.asarray(xy) - np.asarray(o)) > radius + r + margin for o, r in taken)
+
+
 def look_at(eye: Sequence[float], target: Sequence[float]):
     return sapien_utils.look_at(eye=list(eye), target=list(target))
 
@@ -242,14 +252,24 @@ class OPATaskEnv(BaseEnv):
             self._pinocchio = robot.create_pinocchio_model()
         rest = np.array(self.agent.keyframes["rest"].qpos, dtype=float)
         rest[7:] = self.GRIP_WIDTH / 2
-        target = (ROBOT_BASE.inv() * tcp_world).to_sapien()
+        local = ROBOT_BASE.inv() * tcp_world
+        target = local.to_sapien()
         mask = np.array([1] * 7 + [0, 0], dtype=np.int32)
-        q, ok, err = self._pinocchio.compute_inverse_kinematics(self._tcp_index, target, initial_qpos=rest, active_qmask=mask, max_iterations=500)
-        if not ok:
-            raise ValueError(f"{self.catalogue.task_id}: start_tcp_pose {tcp_world.to_list()} is out of the Panda's reach (IK error {err})")
-        q = np.asarray(q, dtype=float)
-        q[7:] = self.GRIP_WIDTH / 2
-        return q
+        # start from the rest pose turned towards the target; a few fixed perturbations if that
+        # runs into a joint limit (deterministic: the same pose always gives the same qpos)
+        guess = rest.copy()
+        guess[0] = np.arctan2(local.p[1], local.p[0])
+        limits = self.agent.robot.get_qlimits()[0, :7].numpy()
+        rng = np.random.default_rng(0)
+        err = None
+        for attempt in range(8):
+            init = guess if attempt == 0 else np.concatenate([np.clip(guess[:7] + rng.normal(0, 0.4, 7), limits[:, 0], limits[:, 1]), guess[7:]])
+            q, ok, err = self._pinocchio.compute_inverse_kinematics(self._tcp_index, target, initial_qpos=init, active_qmask=mask, max_iterations=1000)
+            if ok:
+                q = np.asarray(q, dtype=float)
+                q[7:] = self.GRIP_WIDTH / 2
+                return q
+        raise ValueError(f"{self.catalogue.task_id}: TCP pose {tcp_world.to_list()} is out of the Panda's reach (IK error {np.linalg.norm(err):.4f})")
 
     def _attach_carried(self) -> None:
         self.objects[self.carried_name].set_pose((self.tcp_pose() * self.carried_offset).to_sapien())

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from opa_tasks.base import TCP_DOWN_Q, OPATaskEnv, SceneLayout, at, tcp_down, yaw_pose
+from opa_tasks.base import TCP_DOWN_Q, OPATaskEnv, SceneLayout, at, footprint, is_clear, tcp_down, yaw_pose
 from opa_tasks.building import build_scenery, floor_parts, table_parts, wall_parts
 from opa_tasks.catalogue import (
     ObjectSpec,
@@ -80,7 +80,7 @@ def make_catalogue() -> TaskCatalogue:
     )
     distractors = (
         _box_distractor("toolbox", (0.26, 0.14, 0.12), (0.8, 0.15, 0.15, 1), 20),
-        _box_distractor("parts_bin", (0.18, 0.18, 0.10), (0.15, 0.3, 0.8, 1), 23),
+        _box_distractor("parts_bin", (0.15, 0.15, 0.10), (0.15, 0.3, 0.8, 1), 23),
         _cyl_distractor("bottle", 0.085, 0.22, (0.2, 0.65, 0.3, 1), 26),
         _cyl_distractor("tape_roll", 0.12, 0.06, (0.95, 0.85, 0.2, 1), 27),
         _box_distractor("gauge_block", (0.085, 0.085, 0.085), (0.55, 0.3, 0.7, 1), 28),
@@ -96,12 +96,13 @@ LABEL_YAW = -np.pi / 2  # nominal carry: the can's label (+x) faces -y, away fro
 
 # nominal (training-scene) resting positions of the distractors: (x, y, yaw)
 DISTRACTOR_XY = {
-    "toolbox": (-0.30, -0.50, 0.2),
-    "parts_bin": (0.10, -0.52, 0.0),
-    "bottle": (0.12, 0.50, 0.0),
-    "tape_roll": (-0.32, 0.48, 0.0),
-    "gauge_block": (0.12, 0.22, 0.4),
+    "toolbox": (-0.37, -0.55, 0.2),
+    "parts_bin": (0.12, -0.62, 0.0),
+    "bottle": (0.12, 0.56, 0.0),
+    "tape_roll": (-0.34, 0.52, 0.0),
+    "gauge_block": (0.14, 0.06, 0.4),
 }
+BENCH_X = (-0.8, 0.28)  # workbench extent in x (its y extent is +-0.8)
 
 
 @register_task(TASK_ID)
@@ -116,11 +117,11 @@ class CanInspectionEnv(OPATaskEnv):
     label facing them (relative orientation = 180 deg about the inspector's z).
 
     **Randomizations:** (``options={"scene": "new", "scene_seed": s}``; ``"train"`` is fixed)
-    - start TCP x in [-0.10, 0.10], y in [-0.40, -0.25], z in [0.16, 0.30], label yaw -pi/2 +- 0.5
-    - goal TCP x in [-0.10, 0.10], y in [0.25, 0.40], z in [0.16, 0.30], same yaw range;
+    - start TCP x in [-0.12, 0.04], y in [-0.38, -0.25], z in [0.16, 0.28], label yaw -pi/2 +- 0.5
+    - goal TCP x in [-0.12, 0.04], y in [0.25, 0.38], z in [0.16, 0.28], same yaw range;
       the pick-up / drop-off zones lie under the start / goal
     - inspector x in [0.38, 0.46], y in [-0.20, 0.20], facing yaw pi +- 0.4
-    - each distractor within +-0.05 m of its nominal spot, yaw uniform in [-pi, pi]
+    - each distractor within +-0.04 m of its nominal spot (no overlaps), yaw uniform in [-pi, pi]
     - ``randomize_preference``: distance in [0.28, 0.45] m, label yaw pi +- 0.6 in the inspector frame
 
     **Success Conditions:**
@@ -137,8 +138,8 @@ class CanInspectionEnv(OPATaskEnv):
     def _build_scenery(self):
         build_scenery(self.scene, "floor", floor_parts(-TABLE_HEIGHT))
         build_scenery(self.scene, "walls", wall_parts(-TABLE_HEIGHT), collision=False)
-        build_scenery(self.scene, "workbench", table_parts((1.05, 1.4), TABLE_HEIGHT, color=(0.62, 0.6, 0.56, 1)),
-                      Pose([-0.275, 0.0, 0.0], [1, 0, 0, 0]))
+        build_scenery(self.scene, "workbench", table_parts((BENCH_X[1] - BENCH_X[0], 1.6), TABLE_HEIGHT, color=(0.62, 0.6, 0.56, 1)),
+                      Pose([sum(BENCH_X) / 2, 0.0, 0.0], [1, 0, 0, 0]))
 
     def _make_layout(self, start, goal, inspector, distractors) -> SceneLayout:
         poses = {
@@ -159,10 +160,22 @@ class CanInspectionEnv(OPATaskEnv):
 
     def _sample_layout(self, rng) -> SceneLayout:
         u = rng.uniform
-        start = tcp_down(u(-0.1, 0.1), u(-0.4, -0.25), u(0.16, 0.30), LABEL_YAW + u(-0.5, 0.5))
-        goal = tcp_down(u(-0.1, 0.1), u(0.25, 0.4), u(0.16, 0.30), LABEL_YAW + u(-0.5, 0.5))
+        start = tcp_down(u(-0.12, 0.04), u(-0.38, -0.25), u(0.16, 0.28), LABEL_YAW + u(-0.5, 0.5))
+        goal = tcp_down(u(-0.12, 0.04), u(0.25, 0.38), u(0.16, 0.28), LABEL_YAW + u(-0.5, 0.5))
         inspector = yaw_pose(u(0.38, 0.46), u(-0.2, 0.2), TORSO_Z, np.pi + u(-0.4, 0.4))
-        distractors = {n: (x + u(-0.05, 0.05), y + u(-0.05, 0.05), u(-np.pi, np.pi)) for n, (x, y, _) in DISTRACTOR_XY.items()}
+        # distractors: rejection-sample around their spots so none overlaps a zone, the can or another
+        taken = [(start.p[:2], footprint(CATALOGUE.get("pickup_zone"))), (goal.p[:2], footprint(CATALOGUE.get("dropoff_zone")))]
+        distractors = {}
+        for name, (x0, y0, _) in DISTRACTOR_XY.items():
+            r = footprint(CATALOGUE.get(name))
+            for _ in range(50):
+                xy = np.array([x0 + u(-0.04, 0.04), y0 + u(-0.04, 0.04)])
+                if is_clear(xy, r, taken):
+                    break
+            else:
+                xy = np.array([x0, y0])  # the nominal spot is clear of every zone position
+            taken.append((xy, r))
+            distractors[name] = (float(xy[0]), float(xy[1]), u(-np.pi, np.pi))
         return self._make_layout(start, goal, inspector, distractors)
 
     def _sample_preference(self, rng) -> Preference:
@@ -177,4 +190,4 @@ class CanInspectionEnv(OPATaskEnv):
         }
 
     def _render_camera_pose(self):
-        return (1.0, -1.35, 0.95), (-0.05, 0.0, 0.1)
+        return (0.45, -1.5, 0.9), (-0.05, 0.05, 0.12)

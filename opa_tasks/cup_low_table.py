@@ -39,7 +39,8 @@ def make_catalogue() -> TaskCatalogue:
         markers=ring_markers(80, 0.045, CUP_D / 2, -0.012),
         parts=(
             ShapePart("cylinder", (CUP_D * 0.88, CUP_D * 0.88, 0.004), at(0, 0, CUP_H / 2 - 0.012), water),  # water surface
-            ShapePart("box", (0.014, 0.02, 0.05), at(0.0, -CUP_D / 2 - 0.012, -0.01), white),  # handle
+            # handle between two markers (at -45 deg) so it hides neither
+            ShapePart("box", (0.02, 0.014, 0.05), yaw_pose(0.7071 * (CUP_D / 2 + 0.01), -0.7071 * (CUP_D / 2 + 0.01), -0.01, -np.pi / 4), white),
         ),
     )
     colors = ((0.55, 0.38, 0.25, 1), (0.45, 0.3, 0.2, 1), (0.55, 0.38, 0.25, 1))
@@ -109,4 +110,4 @@ class CupLowTableEnv(OPATaskEnv):
         }
 
     def _render_camera_pose(self):
-        return (1.1, -1.2, 0.7), (-0.1, 0.0, -0.2)
+        return (0.85, -1.05, 0.45), (-0.15, 0.0, -0.2)

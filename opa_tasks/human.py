@@ -103,8 +103,9 @@ class SimulatedHuman:
     def preferred_tcp_pose(self, env, ik: Optional[_IKLike] = None, q_now=None) -> Pose:
         """The TCP pose that puts the carried object at the preference (noise-free).
 
-        With an `ik`, a preferred point the arm cannot reach is swapped for the nearest reachable
-        point on the same sphere around the target (a human would not push the arm past its reach).
+        With an `ik`, a preferred point the arm cannot reach is swapped for a reachable point on
+        the same sphere around the target, swinging towards the robot's shoulder (a human would not
+        push the arm past its reach).
         """
         u = env.unwrapped
         pref: Preference = u.preference
@@ -114,17 +115,23 @@ class SimulatedHuman:
         tcp = carried * offset.inv()
         if ik is None or q_now is None or ik.solve(tcp, q_now).reached:
             return tcp
-        # Rotate the approach direction towards the robot's TCP in small steps until reachable.
-        here = u.tcp_pose().p - target.p
-        start_dir = (carried.p - target.p) / max(np.linalg.norm(carried.p - target.p), 1e-9)
-        toward = here / max(np.linalg.norm(here), 1e-9)
+        # Swing the approach direction towards the robot's shoulder until the arm can get there.
+        shoulder = (Pose.from_sapien(u.agent.robot.pose) * Pose(np.array([0.0, 0.0, 0.333]), np.array([1.0, 0, 0, 0]))).p
+        start_dir = carried.p - target.p
+        start_dir /= max(np.linalg.norm(start_dir), 1e-9)
+        toward = shoulder - target.p
+        toward /= max(np.linalg.norm(toward), 1e-9)
+        best, best_err = tcp, np.inf
         for a in np.linspace(0.1, 1.0, 10):
             d = (1 - a) * start_dir + a * toward
             d /= max(np.linalg.norm(d), 1e-9)
             cand = Pose(target.p + pref.distance * d, carried.q) * offset.inv()
-            if ik.solve(cand, q_now).reached:
+            res = ik.solve(cand, q_now)
+            if res.reached:
                 return cand
-        return tcp
+            if res.pos_err_m < best_err:
+                best, best_err = cand, res.pos_err_m
+        return best
 
     def plan_path(self, start: Pose, goal: Pose, control_freq: float) -> List[Pose]:
         """Noisy human-like TCP waypoints from `start` to (near) `goal`, one per control step."""

@@ -120,7 +120,7 @@ class ScanItemEnv(OPATaskEnv):
     **Randomizations:** (``options={"scene": "new", "scene_seed": s}``; ``"train"`` is fixed)
     - printer x in [-0.08, 0.08], y in [-0.44, -0.34], yaw +-0.3; start TCP above its bed, z in [0.20, 0.26], yaw +-0.4
     - scanner (with its gantry) x in [-0.06, 0.06], y in [-0.08, 0.08], yaw +-0.3
-    - bin x in [-0.08, 0.08], y in [0.36, 0.44], yaw +-0.3; goal TCP above it, z in [0.22, 0.28], yaw +-0.4
+    - bin x in [-0.10, 0.04], y in [0.34, 0.42], yaw +-0.3; goal TCP above it, z in [0.22, 0.28], yaw +-0.4
     - ``randomize_preference``: distance in [0.2, 0.32] m, upright with a yaw in [-pi/2, pi/2] about the scanner's z
 
     **Success Conditions:**
@@ -158,7 +158,7 @@ class ScanItemEnv(OPATaskEnv):
         return self._make_layout(
             yaw_pose(u(-0.08, 0.08), u(-0.44, -0.34), PRINTER_BASE[2] / 2, u(-0.3, 0.3)),
             yaw_pose(u(-0.06, 0.06), u(-0.08, 0.08), SCANNER_Z, u(-0.3, 0.3)),
-            yaw_pose(u(-0.08, 0.08), u(0.36, 0.44), 0.006, u(-0.3, 0.3)),
+            yaw_pose(u(-0.10, 0.04), u(0.34, 0.42), 0.006, u(-0.3, 0.3)),
             u(0.20, 0.26), u(-0.4, 0.4), u(0.22, 0.28), u(-0.4, 0.4),
         )
 

@@ -40,6 +40,7 @@ class PerceptionConfig:
     roi_max_pixels: int = 2500  # back-project big ROIs with a stride (ICP keeps ~150 points anyway)
     max_reprojection_px: float = 3.0  # a tag fitting worse than this is a false or broken detection
     roi_margin_px: int = 6
+    plane_rms_m: float = 0.0015  # depth under a tag flatter than this gives the tag's normal
     cameras: Optional[Tuple[str, ...]] = None  # None: every camera of the observation
 
 
@@ -63,6 +64,17 @@ class PerceptionResult:
     detections: Dict[str, List[MarkerDetection]]
     timings_ms: Dict[str, float]
     warnings: Tuple[str, ...] = ()
+
+
+def _quad_area(c: np.ndarray) -> float:
+    """Area (px^2) of a detected tag, by the shoelace formula."""
+    x, y = c[:, 0], c[:, 1]
+    return 0.5 * abs(float(x @ np.roll(y, -1) - y @ np.roll(x, -1)))
+
+
+def _average_matrices(Ts: List[np.ndarray], weights: List[float]) -> np.ndarray:
+    P = _average_poses([Pose.from_matrix(T) for T in Ts], weights)
+    return P.matrix()
 
 
 def _average_poses(poses: List[Pose], weights: List[float]) -> Pose:
@@ -96,22 +108,24 @@ class Perceiver:
 
     # --- per camera -------------------------------------------------------------------------
     def _depth_checked(self, view: CameraView, depth_mm, size: float, cands: List[np.ndarray]) -> Optional[np.ndarray]:
-        """Pick IPPE's planar solution (4x4 T_cam_tag) that agrees with the depth image, and fix its distance.
+        """Pick IPPE's planar solution (4x4 T_cam_tag) that agrees with the depth image, then fix it with depth.
 
-        A 3-4 cm tag spans ~25 px: PnP then flips its tilt easily (the wrong solution often fits
-        the corners *better*) and is ~1-2 cm off along the ray. The depth under the tag tells
-        both: the right solution predicts a constant depth offset over the tag (small spread), and
-        the median ratio measured/predicted depth rescales the translation along the ray.
-        Returns None when the depth under the tag is unusable (holes, occlusion).
+        A 3-10 cm tag spans 20-80 px: PnP then flips or mis-tilts it easily (the wrong solution
+        often fits the corners *better*; a tag seen head-on is off by 10 deg and more), and is ~1-2 cm
+        off along the ray. The depth under the tag tells both: the right solution predicts a constant
+        depth offset (small spread); the median measured/predicted depth rescales the translation;
+        a plane fitted to the back-projected tag interior gives its normal, to which the tag's z is
+        turned. Returns None when the depth under the tag is unusable (holes, occlusion).
         """
         g = np.linspace(-0.35, 0.35, 5) * size
         grid = np.array([[x, y, 0.0] for x in g for y in g])
-        best, best_spread = None, np.inf
+        best, best_spread, best_pts = None, np.inf, None
         for T in cands:
             pc = grid @ T[:3, :3].T + T[:3, 3]
             if (pc[:, 2] <= 0).any():
                 continue
-            z = depth_at(depth_mm, (pc @ view.K.T)[:, :2] / pc[:, 2:3])
+            uv = (pc @ view.K.T)[:, :2] / pc[:, 2:3]
+            z = depth_at(depth_mm, uv)
             ok = np.isfinite(z)
             if ok.sum() < 8:
                 continue
@@ -120,7 +134,36 @@ class Perceiver:
             if spread < best_spread:
                 best, best_spread = T.copy(), spread
                 best[:3, 3] *= float(np.median(z[ok] / pc[ok, 2]))
+                rays = np.linalg.solve(view.K, np.vstack([uv[ok].T, np.ones(ok.sum())])).T
+                best_pts = rays * z[ok, None]
+        if best is None:
+            return None
+        centre = best_pts.mean(axis=0)
+        _, sv, vt = np.linalg.svd(best_pts - centre, full_matrices=False)
+        normal = vt[2] if vt[2] @ centre < 0 else -vt[2]  # the tag faces the camera
+        if sv[2] / np.sqrt(len(best_pts)) < self.config.plane_rms_m:  # a clean plane: trust its normal
+            a = best[:3, 2]
+            axis = np.cross(a, normal)
+            sn, c = np.linalg.norm(axis), float(np.clip(a @ normal, -1.0, 1.0))
+            if sn > 1e-9:
+                best[:3, :3] = Rotation.from_rotvec(axis / sn * np.arctan2(sn, c)).as_matrix() @ best[:3, :3]
         return best
+
+    def _depth_rescaled(self, view: CameraView, depth_mm, T_cam_obj: np.ndarray, markers) -> np.ndarray:
+        """Scale T_cam_obj's translation by the median measured/predicted depth over its tags' interiors."""
+        g = np.linspace(-0.35, 0.35, 5)
+        unit = np.array([[x, y, 0.0] for x in g for y in g])
+        pts = np.vstack([m.pose_in_object.transform_points(unit * m.size_m) for m in markers])
+        pc = pts @ T_cam_obj[:3, :3].T + T_cam_obj[:3, 3]
+        if (pc[:, 2] <= 0).any():
+            return T_cam_obj
+        z = depth_at(depth_mm, (pc @ view.K.T)[:, :2] / pc[:, 2:3])
+        ok = np.isfinite(z)
+        if ok.sum() < 8:
+            return T_cam_obj
+        out = T_cam_obj.copy()
+        out[:3, 3] *= float(np.median(z[ok] / pc[ok, 2]))
+        return out
 
     def _tag_in_object(self, marker) -> np.ndarray:
         """inv(T_obj_tag) as a matrix, cached per tag."""
@@ -144,18 +187,23 @@ class Perceiver:
         singles.sort(key=lambda s: s[0])
         err, T_cam_obj, _ = singles[0]
         used = [m for _, _, m in singles]
-        if len(dets) > 1:  # all corners of all tags in one PnP, from the best single-tag pose
+        if len(dets) > 1 and depth_mm is not None:  # depth-corrected tags: average them
+            T_cam_obj = _average_matrices([t for _, t, _ in singles], [_quad_area(d.corners) for d in dets])
+        elif len(dets) > 1:  # no depth: all corners of all tags in one PnP, from the best single-tag pose
             by_id = {d.tag_id: d for d in dets}
             obj = object_corner_points([m.pose_in_object for m in used], [m.size_m for m in used])
             img = np.vstack([by_id[m.tag_id].corners for m in used])
             joint = solve_points_pnp(obj, img, view.K, T_cam_obj)
             if joint.reprojection_px <= max(err, 0.0) * 2.0 + 0.5:
+                # PnP's own distance is poor for small tags: rescale it by the depth under the tags again
                 T_cam_obj, err = joint.T, joint.reprojection_px
+                if depth_mm is not None:
+                    T_cam_obj = self._depth_rescaled(view, depth_mm, T_cam_obj, used)
         if err > cfg.max_reprojection_px:
             warn(f"camera {view.name!r}: object {spec.name!r} tags {[d.tag_id for d in dets]} reproject with "
                  f"{err:.1f} px > {cfg.max_reprojection_px} px; ignored")
             return None
-        area = float(sum(abs(np.cross(d.corners[2] - d.corners[0], d.corners[3] - d.corners[1])) / 2 for d in dets))
+        area = float(sum(_quad_area(d.corners) for d in dets))
         return T_cam_obj, err, area
 
     def _roi(self, view: CameraView, pose: Pose, model: ModelCloud) -> Optional[Tuple[int, int, int, int]]:

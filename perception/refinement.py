@@ -21,19 +21,20 @@ from opa_tasks.poses import Pose
 
 
 THIN_M = 0.01  # an object thinner than this along one axis is a plate
+SUPPORT_SLICE_M = 0.003
 
 
 @dataclass(frozen=True)
 class IcpConfig:
-    crop_margin_m: float = 0.008  # keep observed points within the model's box grown by this
+    crop_margin_m: float = 0.012  # keep observed points this close to the model at the marker pose
     max_corr_m: float = 0.006  # correspondence distance of the (single-scale) ICP
-    iterations: int = 8
+    iterations: int = 10
     min_points: int = 40
     min_fitness: float = 0.6
     max_rmse_m: float = 0.003  # point-to-plane
     max_shift_m: float = 0.02  # a refinement moving further than this from the markers failed
     max_turn_deg: float = 10.0
-    max_points: int = 150  # subsample the observed cloud for speed (deterministic stride)
+    max_points: int = 300  # subsample the observed cloud for speed (deterministic stride)
     min_rel_eig: float = 0.02  # directions weaker than this (relative) are left at the marker's value
 
 
@@ -85,9 +86,20 @@ class ModelCloud:
         r = np.einsum("ij,ij->i", pts_obj[ok] - self.points[idx[ok]], self.normals[idx[ok]])
         return float(ok.mean()), float(np.sqrt(np.mean(r**2)))
 
-    def crop(self, points_obj: np.ndarray, margin: float) -> np.ndarray:
+    def crop(self, points_obj: np.ndarray, margin: float, max_points: int) -> np.ndarray:
+        """Points within ``margin`` of the model surface (box test first, then the KD-tree).
+
+        A box alone is too loose for a table (board + legs): the floor under it would be kept.
+        """
         keep = np.all((points_obj >= self.lo - margin) & (points_obj <= self.hi + margin), axis=1)
-        return points_obj[keep]
+        # Objects rest on their bottom (z = lo[2]): points at that height are the table around them,
+        # and next to a side face they drag the object sideways. The bottom itself is never seen.
+        keep &= points_obj[:, 2] > self.lo[2] + SUPPORT_SLICE_M
+        pts = points_obj[keep]
+        if len(pts) > 4 * max_points:  # deterministic thinning before the tree query
+            pts = pts[:: len(pts) // (4 * max_points)]
+        d, _ = self.tree.query(pts, distance_upper_bound=margin)
+        return pts[np.isfinite(d)]
 
 
 def _solve_step(src: np.ndarray, model: "ModelCloud", max_corr: float, min_rel_eig: float):
@@ -127,7 +139,7 @@ def refine_icp(
     T_world_obj = init * D^-1. ``symmetry`` is accepted for the record; the degenerate-direction
     test already keeps the marker's turn about a cylinder's axis.
     """
-    pts_obj = model.crop(init.inv().transform_points(scene_world), cfg.crop_margin_m) if len(scene_world) else scene_world
+    pts_obj = model.crop(init.inv().transform_points(scene_world), cfg.crop_margin_m, cfg.max_points) if len(scene_world) else scene_world
     n = len(pts_obj)
     if n < cfg.min_points:
         return IcpResult(init, False, 0.0, float("inf"), n, f"only {n} depth points near the object")

@@ -1,21 +1,26 @@
 """One-shot adaptation from one physical correction (paper sec. V-B), with the reference code's defects fixed.
 
 Only the adaptable objects' (c_P, c_R, offset) change; the core weights and the start/goal
-features are frozen. The perturbation's start and end pose are linearly interpolated (slerp for the
-orientation) into T waypoints (T = its length / step, clipped to [2, max_rollout_steps]); the policy
-is rolled out open-loop from the start pose with a differentiable step of length |end - start| / T,
-so early mistakes are paid for later. Loss per restart:
+features are frozen (their requires_grad is off while adapting). The perturbation's start and end
+pose are linearly interpolated (slerp for the orientation) into T waypoints x*_1..x*_T
+(T = length / step, clipped to [2, max_rollout_steps]). Loss per random restart:
 
-    L = sum_t w_t |x_t - x*_t|^2 / step^2  /  sum_t w_t          (every object acts on x_t)
-      + sum_t w_t rot_loss(w(x_{t-1}), R*_t)  /  sum_t w_t         (x detached: rotation features only)
+  position: the policy is rolled out open-loop from the start pose with a differentiable step of
+      |end - start| / T, so early mistakes are paid for later, and *every* object of the graph acts on
+      every step (the reference code only looked at object 0):
+      L_P = sum_t (t/T) |x_t - x*_t|^2 / step^2 / sum_t (t/T)
+  rotation: at the correction's own states x*_{t-1} the desired orientation should be the human's at
+      waypoint t: L_R = sum_t (t/T)^12 rot_loss(w(x*_{t-1}), R*_t) / sum_t (t/T)^12 (steep weights:
+      what the human ends with is what they want; slerped middle orientations are only a guess).
 
-with w_t = t / T (the end of a correction says most about what the human wants). Restarts run as one
-batch: restart 0 starts from the current features, restart 1 from "ignore", the rest uniformly in the
-learned ranges (c_P within repel..attract, c_R within ignore..care, offset uniform on SO(3) / the
-circle). After every Adam step features are clipped to their learned ranges, quaternions renormalised,
-angles wrapped; a restart that produces a non-finite value is reset to its last finite state. It stops
-at the time budget, at `max_iters`, or when the best loss improved by less than `tol` (relative)
-over `patience` iterations (converged). The best-loss restart's features are returned.
+Restarts run as one batch: restart 0 starts from the current features, restart 1 from "ignore", the
+rest uniformly in the learned ranges (c_P within repel..attract; c_R within ignore..care, i.e. the
+ROTATION bounds; offsets uniform on SO(3) / the circle). After every Adam step features are clipped
+to their learned ranges, quaternions renormalised, angles wrapped; a restart that produces a
+non-finite value goes back to its best finite state. L_P depends only on c_P and L_R only on
+(c_R, offset), so each part keeps its own best restart. Stops at the time budget, at `max_iters`,
+or when the restarts' summed best loss improved by less than `tol` (relative) over `patience`
+iterations (converged).
 """
 from __future__ import annotations
 
@@ -41,14 +46,14 @@ from policies.units import to_units
 @dataclass(frozen=True)
 class AdaptConfig:
     restarts: int = 8
-    lr: float = 0.15  # Adam step, as a fraction of each feature's learned range (offsets: radians-ish)
+    lr: float = 0.25  # Adam step, as a fraction of each feature's learned range (offsets: quaternion units / rad)
     max_iters: int = 150
-    max_rollout_steps: int = 8
+    max_rollout_steps: int = 6
     step_m: float = 0.02  # nominal policy step, sets T; ignored when adapting an OPAAgent (its step_m is used)
-    tol: float = 2e-3
-    patience: int = 6
+    tol: float = 5e-3
+    patience: int = 5
     rot_weight: float = 1.0
-    rot_weight_power: float = 4.0  # waypoint t weighs (t/T)^power in the rotation loss: the end pose matters most
+    rot_weight_power: float = 12.0  # waypoint t weighs (t/T)^power in the rotation loss: the end pose matters most
     seed: int = 0
 
     def __post_init__(self) -> None:

@@ -22,6 +22,7 @@ the number of worker processes. Trajectories are split into train/test by a perm
 from __future__ import annotations
 
 import json
+import time
 import multiprocessing as mp
 from functools import partial
 from pathlib import Path
@@ -40,7 +41,7 @@ TEST_FRACTION = 0.1
 
 
 def default_data_dir(dim: int, kind: str) -> Path:
-    return Path("data") / "synthetic" / f"{dim}d_{kind}"
+    return Path("runs") / "synthetic" / f"{dim}d_{kind}"  # runs/ is git-ignored: data are regenerated, not committed
 
 
 def _check(dim: int, kind: str) -> None:
@@ -130,6 +131,7 @@ def generate(dim: int, kind: str, n: int, seed: int, out: Union[str, Path], work
         raise ValueError(f"--n must be >= 2 (at least one train and one test trajectory), got {n}")
     from tqdm import tqdm
 
+    t0 = time.perf_counter()
     job = partial(_one, dim=dim, kind=kind, seed=seed, step=step)
     bar = tqdm(total=n, desc=f"data {dim}d {kind}", disable=not progress, unit="traj")
     trajs: List[Dict[str, np.ndarray]] = []
@@ -154,7 +156,8 @@ def generate(dim: int, kind: str, n: int, seed: int, out: Union[str, Path], work
     meta = {"format": DATA_FORMAT, "dim": dim, "kind": kind, "n": n, "seed": seed, "step": step,
             "test_fraction": TEST_FRACTION, "agent_radius": DEFAULT_AGENT_RADIUS, "goal_radius": DEFAULT_GOAL_RADIUS,
             "units_per_metre": UNITS_PER_METRE, "n_train": int(len(train["agent"])), "n_test": int(len(test["agent"])),
-            "n_train_traj": int(len(train_ids)), "n_test_traj": int(len(test_ids))}
+            "n_train_traj": int(len(train_ids)), "n_test_traj": int(len(test_ids)),
+            "workers": workers, "wall_time_s": round(time.perf_counter() - t0, 2)}
     if kind == "rot":
         off = syn.true_care_offset(dim)
         meta["true_care_offset"] = float(off) if dim == 2 else off.as_rotvec().tolist()

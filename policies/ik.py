@@ -71,7 +71,8 @@ class PandaIK:
         self.stop_pos_tol_m, self.stop_rot_tol_rad = float(stop_pos_tol_m), float(stop_rot_tol_rad)
         self.frame_task = mink.FrameTask(TCP_BODY, "body", position_cost=1.0, orientation_cost=1.0, lm_damping=1e-6)
         self.posture_task = mink.PostureTask(self.model, cost=posture_cost)
-        self.posture_task.set_target(np.asarray(rest_qpos, dtype=float))
+        self.rest_qpos = np.asarray(rest_qpos, dtype=float)
+        self.posture_task.set_target(self.rest_qpos)
         self.tasks = [self.frame_task, self.posture_task]
         self.limits = [
             mink.ConfigurationLimit(self.model),
@@ -145,13 +146,14 @@ class PandaIK:
 
 
 # Farthest the TCP gets from the shoulder (joint 2 axis, 0.333 m above the base), sampled over the
-# joint limits: 0.947 m. Poses beyond it, or under the table top the robot stands on, are outside.
+# joint limits: 0.947 m. Poses beyond it are outside the workspace. (No floor: the Panda reaches
+# below its own base, e.g. to the low tables of OPA-CupLowTable.)
 PANDA_SHOULDER_HEIGHT_M = 0.333
 PANDA_TCP_REACH_M = 0.95
 
 
-def in_workspace(pose: Pose, base_pose: Optional[Pose] = None, floor_m: float = -0.02) -> bool:
-    """Whether `pose` (world) can be within the arm's reach: near enough the shoulder and above the floor."""
+def in_workspace(pose: Pose, base_pose: Optional[Pose] = None) -> bool:
+    """Whether `pose` (world) is within the arm's reach sphere around the shoulder."""
     base = base_pose if base_pose is not None else Pose.identity()
     shoulder = base.transform_points(np.array([[0.0, 0.0, PANDA_SHOULDER_HEIGHT_M]]))[0]
-    return bool(np.linalg.norm(pose.p - shoulder) <= PANDA_TCP_REACH_M and pose.p[2] >= base.p[2] + floor_m)
+    return bool(np.linalg.norm(pose.p - shoulder) <= PANDA_TCP_REACH_M)

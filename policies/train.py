@@ -3,7 +3,8 @@
 Adam; position loss 1 - <v, v*>, rotation loss 2 - <x,x*> - <y,y*> (2-D: 1 - <w,w*>). Rotation
 batches are balanced: half of every batch is drawn from steps under a care object's influence
 (`changing`), half from the others, so the rare care steps are not drowned. Train/test loss is
-logged per epoch; the checkpoint (with optimizer state) is written after every epoch, so
+logged per epoch; training ends by calibrating where "ignore" sits between repel and attract
+(`policies.calibrate`). The checkpoint (with optimizer state) is written after every epoch, so
 `resume` continues exactly where a run stopped. Shuffles are seeded per (seed, phase, epoch).
 """
 from __future__ import annotations
@@ -16,6 +17,7 @@ from typing import Any, Callable, Dict, List, Mapping, Optional, Union
 import numpy as np
 import torch
 
+from policies.calibrate import calibrate_ignore
 from policies.checkpoint_io import read_checkpoint, save_policy
 from policies.data import DEFAULT_SEED, default_data_dir, load
 from policies.geometry import rotation_loss, translation_loss
@@ -29,7 +31,7 @@ class TrainConfig:
     """Everything that determines a trained checkpoint (with the data it names)."""
 
     dim: int = 3
-    pos_data: str = ""  # "" -> data/synthetic/{dim}d_pos
+    pos_data: str = ""  # "" -> runs/synthetic/{dim}d_pos
     rot_data: str = ""
     pos_epochs: int = 12
     rot_epochs: int = 12
@@ -153,14 +155,21 @@ def train(cfg: TrainConfig, out: Union[str, Path], resume: Optional[Union[str, P
     t0 = time.perf_counter() - float(state["elapsed_s"])
     epochs = {"pos": cfg.pos_epochs, "rot": cfg.rot_epochs}
     metrics: Dict[str, Any] = {}
-    for phase_i in range(int(state["phase"]), len(PHASES)):
-        kind = PHASES[phase_i]
+    for phase_i, kind in enumerate(PHASES):
+        # Where to (re)start: the epochs already in the history count as done, so a resumed run with
+        # more epochs continues the phase it stopped in (or a finished one), with the saved
+        # optimizer state if that phase was interrupted mid-way.
+        start_epoch = len(state["history"][kind])
+        if start_epoch >= epochs[kind]:
+            continue
         opt = torch.optim.Adam(_phase_params(policy, kind), lr=cfg.lr)
         sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(1, epochs[kind]))
-        start_epoch = int(state["epoch"]) if phase_i == int(state["phase"]) else 0
-        if state["opt"] is not None and phase_i == int(state["phase"]):
+        if state["opt"] is not None and phase_i == int(state["phase"]) and start_epoch == int(state["epoch"]):
             opt.load_state_dict(state["opt"]["opt"])
             sched.load_state_dict(state["opt"]["sched"])
+        else:
+            for _ in range(start_epoch):
+                sched.step()
         train_d, test_d = data[kind]
         bar = tqdm(range(start_epoch, epochs[kind]), desc=f"train {cfg.dim}d {kind}", disable=not progress,
                    initial=start_epoch, total=epochs[kind])
@@ -192,7 +201,11 @@ def train(cfg: TrainConfig, out: Union[str, Path], resume: Optional[Union[str, P
             save_policy(policy, out, _config(cfg, data_meta), metrics, train_state=ts)
         bar.close()
         state["opt"] = None
+    calib = calibrate_ignore(policy, seed=cfg.seed)
     metrics = _metrics(policy, state["history"], time.perf_counter() - t0)
+    metrics["ignore_calibration"] = calib
+    log(f"{cfg.dim}d ignore calibration: lambda_p = {calib['lambda_p']:.3f} (mean |deviation| / reach "
+        f"{calib['deviation']:.3f}; {calib['deviation_at_midpoint']:.3f} at the paper's midpoint)")
     save_policy(policy, out, _config(cfg, data_meta), metrics, train_state={
         "phase": len(PHASES), "epoch": 0, "history": state["history"], "elapsed_s": metrics["train_wall_time_s"], "opt": None})
     return metrics
@@ -202,7 +215,7 @@ def _config(cfg: TrainConfig, data_meta: Dict[str, Dict]) -> Dict[str, Any]:
     arch = cfg.policy_config().to_dict()
     return {**{k: arch[k] for k in ("dim", "pos_feat_dim", "rot_feat_dim", "hidden", "layers")},
             "train": cfg.to_dict(),
-            "data": {k: {f: m[f] for f in ("n", "seed", "step", "n_train", "n_test") if f in m} for k, m in data_meta.items()},
+            "data": {k: {f: m[f] for f in ("n", "seed", "step", "n_train", "n_test", "wall_time_s") if f in m} for k, m in data_meta.items()},
             "data_seed": {k: m["seed"] for k, m in data_meta.items()}}
 
 
@@ -215,3 +228,25 @@ def _metrics(policy: OPAPolicy, history: Dict[str, List[Dict]], wall: float) -> 
     off = policy.learned_care_offset()
     m["learned_care_offset"] = off.tolist()
     return m
+
+
+def write_train_record(checkpoint: Union[str, Path]) -> Path:
+    """`<checkpoint>.train.json` next to the checkpoint: name, file, config, data seeds, final losses, wall times.
+
+    The checkpoints package adds sha256 / size / URLs into the manifest from it."""
+    import json
+
+    checkpoint = Path(checkpoint)
+    blob = read_checkpoint(checkpoint)
+    m = blob["metrics"]
+    rec = {"name": checkpoint.stem, "file": checkpoint.name, "config": blob["config"]["train"],
+           "policy_config": blob["policy_config"], "data": blob["config"]["data"], "data_seed": blob["config"]["data_seed"],
+           "final_losses": {k: m[k] for k in ("pos_train_loss", "pos_test_loss", "rot_train_loss", "rot_test_loss") if k in m},
+           "train_wall_time_s": m["train_wall_time_s"],
+           "data_wall_time_s": {k: v.get("wall_time_s") for k, v in blob["config"]["data"].items()},
+           "ignore_calibration": m.get("ignore_calibration"), "learned_care_offset": m.get("learned_care_offset"),
+           "reproduce": [f"opa data generate --dim {blob['policy_config']['dim']}",
+                         f"opa train --dim {blob['policy_config']['dim']}"]}
+    path = checkpoint.with_suffix(".train.json")
+    path.write_text(json.dumps(rec, indent=2) + "\n")
+    return path

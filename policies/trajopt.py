@@ -11,9 +11,10 @@ Two entry points share one solver:
   baseline (Online*, Online, FERL, Unified) plans with it.
 
 Decision variables are the interior waypoints t = 1..T-2 (start and goal are constants, so they are
-met exactly). Each waypoint is a position and a wxyz quaternion held at unit norm by an equality
-constraint; the per-step rotation limit is (q_t . q_t+1)^2 >= cos^2(theta_max/2) (sign-free, so
-q and -q are the same rotation), and every constraint Jacobian is analytic. Objective gradients come from torch autograd (float64).
+met exactly). Each waypoint is a position and an unnormalised wxyz quaternion (|q| >= 1, pulled
+towards 1 by a small penalty); the objective sees the normalised quaternion and the per-step
+rotation limit is scale- and sign-free, (q_t . q_t+1)^2 >= cos^2(theta_max/2) |q_t|^2 |q_t+1|^2,
+so every constraint Jacobian is analytic. Objective gradients come from torch autograd (float64).
 Quaternions stay wxyz, the project convention of `opa_tasks.poses`; they never leave this module
 (a `Trajectory` holds positions and rotation matrices, and converts to `Pose` via `Pose.from_rotation`).
 """
@@ -47,7 +48,7 @@ class StepLimits:
 
     @staticmethod
     def for_motion(start: Pose, goal: Pose, steps: int, slack: float = 2.5,
-                   min_translation_m: float = 0.01, min_rotation_rad: float = 0.15) -> "StepLimits":
+                   min_translation_m: float = 0.01, min_rotation_rad: float = 0.3) -> "StepLimits":
         """Limits `slack` times the straight-line step, so the optimiser has room to detour."""
         if steps < 2:
             raise ValueError(f"a trajectory needs at least 2 steps, got steps={steps}")
@@ -218,7 +219,8 @@ class _Problem:
         qi = xt[3 * n:].reshape(n, 4)
         q = torch.cat([torch.as_tensor(self.q0)[None], qi, torch.as_tensor(self.qT)[None]])
         R = _quat_to_matrix_torch(q)
-        c = self.cost(p, R)
+        # and a light pull back to unit norm from above
+        c = self.cost(p, R) + 1e-2 * ((qi * qi).sum(-1) - 1.0).pow(2).sum()
         (g,) = torch.autograd.grad(c, xt)
         self._cache_x = x.copy()
         self._cache = (float(c.detach()), g.numpy().copy())
@@ -241,7 +243,8 @@ class _Problem:
         return np.concatenate([c_pos, c_rot])
 
     def unit(self, x: np.ndarray) -> np.ndarray:
-        """|q_t|^2 - 1 = 0 for the free quaternions (keeps the rotation constraint non-degenerate)."""
+        """|q_t|^2 - 1 >= 0 for the free quaternions: keeps them off zero, where the scale-free
+        rotation constraint degenerates (an equality here makes SLSQP ~100x slower)."""
         n = self.n_interior()
         q = x[3 * n:].reshape(n, 4)
         return (q * q).sum(1) - 1.0
@@ -282,7 +285,7 @@ def _solve(problem: _Problem, p_init: np.ndarray, q_init: np.ndarray, max_iter: 
         x0 = problem.pack(p_init, q_init)
         res = minimize(problem.fun, x0, jac=problem.jac, method="SLSQP",
                        constraints=[{"type": "ineq", "fun": problem.cons, "jac": problem.cons_jac},
-                                    {"type": "eq", "fun": problem.unit, "jac": problem.unit_jac}],
+                                    {"type": "ineq", "fun": problem.unit, "jac": problem.unit_jac}],
                        options={"maxiter": max_iter, "ftol": tol})
         x, res_success, msg, nit = res.x, bool(res.success), str(res.message), int(res.nit)
     p, q = problem.unpack(x)

@@ -24,6 +24,7 @@ import pytest
 from checkpoints import CacheNotWritable, ChecksumError, DownloadError, ManifestError, Registry, RetryPolicy
 from checkpoints.manifest import REQUIRED_FIELDS, read_manifest
 from checkpoints.register import register
+from opa.cli import main
 
 REPO = Path(__file__).resolve().parents[1]
 PAYLOAD = random.Random(7).randbytes(200_000)
@@ -392,6 +393,17 @@ def test_register_writes_a_verifiable_entry(tmp_path):
     (e,) = read_manifest(manifest).entries
     assert e.trained_on["data_seed"] == {"pretrain": 1}
     assert e.metrics == {"test_loss": 0.2, "care_offset": [0.1, 0.2]}
+    # as policies.train.write_train_record writes it: results as top-level keys, no `metrics`
+    meta.write_text(json.dumps({"name": "w", "file": "w.pt", "config": {"lr": 0.002}, "data_seed": {"pos": 1},
+                                "final_losses": {"pos_test_loss": 0.05}, "train_wall_time_s": 79.0,
+                                "ignore_calibration": {"lambda_p": 0.35, "n_scenes": 48},
+                                "learned_care_offset": [0.5, 0.5], "reproduce": ["opa train --dim 3"]}))
+    assert main(["checkpoints", "register", str(repo / "w.pt"), "--meta", str(meta), "--manifest", str(manifest)]) == 0
+    (e,) = read_manifest(manifest).entries  # --name defaults to the record's name
+    assert e.metrics == {"pos_test_loss": 0.05, "train_wall_time_s": 79.0, "ignore_calibration.lambda_p": 0.35,
+                         "ignore_calibration.n_scenes": 48, "learned_care_offset": [0.5, 0.5]}
+    assert e.trained_on == {"config": {"lr": 0.002}, "data_seed": {"pos": 1}, "reproduce": ["opa train --dim 3"],
+                            "train_meta": "w.train.json"}
     meta.write_text(json.dumps({"config": {}, "seed": 3}))
     with pytest.raises(ManifestError, match=r"w.train.json: missing key\(s\) metrics"):
         register(repo / "w.pt", "w", meta, manifest)

@@ -73,20 +73,28 @@ class Budget:
             raise ValueError(f"budget clock {clock!r} is not one of {list(CLOCKS)}")
         self.seconds = float(seconds)
         self.clock = clock
-        self._t0 = time.perf_counter()
-        self.work_s = 0.0
-        self.units: Dict[str, int] = {}
+        self.restart()
 
     def restart(self) -> "Budget":
         self._t0 = time.perf_counter()
+        self._cpu_last = time.thread_time()
         self.work_s = 0.0
-        self.units = {}
+        self.units: Dict[str, int] = {}
+        self.cpu_s: Dict[str, float] = {}  # this thread's CPU time per unit kind (to check calibration)
         return self
 
     def spend(self, unit: str, count: int, cost_s: float) -> None:
-        """Record `count` units of work that each cost `cost_s` seconds on the reference machine."""
+        """Record `count` units of work that each cost `cost_s` seconds on the reference machine
+        (the CPU time since the previous `spend` is booked to this unit)."""
+        now = time.thread_time()
+        self.cpu_s[unit] = self.cpu_s.get(unit, 0.0) + now - self._cpu_last
+        self._cpu_last = now
         self.units[unit] = self.units.get(unit, 0) + int(count)
         self.work_s += count * cost_s
+
+    def measured_cost_s(self) -> Dict[str, float]:
+        """CPU seconds per unit measured in this budget (what WORK_COST_S should be on this machine)."""
+        return {k: self.cpu_s[k] / max(self.units[k], 1) for k in self.units}
 
     def elapsed(self) -> float:
         return time.perf_counter() - self._t0
@@ -112,10 +120,17 @@ class AdaptReport:
     wall_s: float
     work_s: float
     units: Dict[str, int] = field(default_factory=dict)
+    cpu_cost_s: Dict[str, float] = field(default_factory=dict)  # measured CPU seconds per unit
 
     def to_dict(self) -> dict:
         return {"objective": self.objective_name, "before": self.objective_before, "after": self.objective_after,
-                "iterations": self.iterations, "wall_s": self.wall_s, "work_s": self.work_s, "units": dict(self.units)}
+                "iterations": self.iterations, "wall_s": self.wall_s, "work_s": self.work_s, "units": dict(self.units),
+                "cpu_cost_s": dict(self.cpu_cost_s)}
+
+    @staticmethod
+    def of(objective: str, before: float, after: float, iterations: int, budget: "Budget") -> "AdaptReport":
+        return AdaptReport(objective, float(before), float(after), int(iterations), budget.elapsed(), budget.work_s,
+                           dict(budget.units), budget.measured_cost_s())
 
 
 class AdaptationMethod(ABC):

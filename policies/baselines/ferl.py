@@ -21,7 +21,7 @@ from opa_tasks.feedback import Perturbation
 from policies.baselines.base import AdaptationMethod, AdaptReport, Budget, PlanningScene, corrected_trajectory, resample
 from policies.baselines.features import FeatureSet, candidate_features, object_state, raw_state
 from policies.baselines.mlp import Standardiser, mlp
-from policies.baselines.online import LinearRewardPlanner
+from policies.baselines.online import LinearRewardPlanner, match_features
 from policies.trajopt import Trajectory, straight_line
 
 
@@ -32,7 +32,7 @@ def _t(x) -> torch.Tensor:
 class FERL(AdaptationMethod):
     name = "ferl"
     n_perturbations: ClassVar[int] = 10
-    WORK_COST_S: ClassVar[Dict[str, float]] = {"train_step": 1.5e-3, "plan_eval": 5e-3}
+    WORK_COST_S: ClassVar[Dict[str, float]] = {"train_step": 3e-3, "plan_eval": 6e-3}
     FEATURE_SHARE = 0.75
 
     def __init__(self, seed: int = 0, preference=None, *, hidden: int = 64, lr: float = 3e-3,
@@ -120,25 +120,9 @@ class FERL(AdaptationMethod):
         corrections = [corrected_trajectory(scene, p) for p in perts]
         self.planner.remember(corrections)
         phi_h = np.mean([self._phi_of(phi, c.transformed(off)) for c in corrections], axis=0)
-        xi_r = straight_line(scene.start, scene.goal, scene.steps)
-        phi_r = self._phi_of(phi, xi_r.transformed(off))
-        theta = np.zeros(len(phi_r))
-        best = (np.inf, theta.copy())
-        k = 0
-        while k == 0 or not budget.exhausted():
-            k += 1
-            theta = theta + self.weight_lr / np.sqrt(k) * (phi_r - phi_h)
-            th = _t(theta)
-            res = self.planner.plan(scene, lambda cp, cR: -(th * phi(cp, cR)).sum(), init=xi_r, multi_start=False)
-            budget.spend("plan_eval", max(res.evaluations, 1), self.WORK_COST_S["plan_eval"])
-            xi_r = res.trajectory
-            phi_r = self._phi_of(phi, xi_r.transformed(off))
-            mismatch = float(np.linalg.norm(phi_r - phi_h))
-            if mismatch < best[0]:
-                best = (mismatch, theta.copy())
-        self.theta = best[1]
-        units = dict(budget.units)
-        return AdaptReport("trace_ordering_loss", before, after, steps + k, budget.elapsed(), budget.work_s, units)
+        self.theta, _, _, k = match_features(self.planner, scene, phi, phi_h, budget, self.weight_lr,
+                                             self.WORK_COST_S["plan_eval"])
+        return AdaptReport.of("trace_ordering_loss", before, after, steps + k, budget)
 
     def plan(self, scene: PlanningScene) -> Trajectory:
         if self.theta is None:

@@ -2,10 +2,11 @@
 
 Reward r(xi) = -theta . Phi(xi) over hand-designed cost features Phi of the carried object's
 trajectory. Each update moves the weights by the difference between the features of the robot's
-current plan and of the human's corrected trajectory, theta += alpha_k (Phi(xi_R) - Phi(xi_H)),
+current plan and of the human's corrected trajectory, theta += alpha (Phi(xi_R) - Phi(xi_H)),
 then the robot replans with the new reward. Bajcsy et al. make one such update per correction;
-given more time we repeat update-and-replan (feature matching) until the budget is spent, so the
-plan's features approach the human's. Own objective: ||Phi(xi_R) - Phi(xi_H)||.
+given more time we repeat update-and-replan (feature matching, `match_features`, with the step
+halved whenever a step does not bring the plan's features closer to the human's) until the budget
+is spent. Own objective: ||Phi(xi_R) - Phi(xi_H)||.
 
 * Online*: exactly the true features (distance error to the preference object, orientation error
   to its desired relative orientation).
@@ -65,10 +66,45 @@ class LinearRewardPlanner:
         return replace(best, evaluations=sum(r.evaluations for r in results))
 
 
+def match_features(planner: LinearRewardPlanner, scene: PlanningScene, phi, phi_h: np.ndarray, budget: Budget,
+                   learning_rate: float, eval_cost_s: float):
+    """Bajcsy et al.'s update repeated within the budget, with step-size backtracking.
+
+    phi(carried_p, carried_R) -> cost features (torch); phi_h: the human's features. From the best
+    weights so far, theta' = theta + step (Phi(xi_R) - Phi(xi_H)); replan (warm start); keep theta'
+    if the plan's features are closer to the human's, else halve the step. Returns (theta,
+    mismatch before, best mismatch, updates made)."""
+    off = scene.carried_offset
+
+    def feats(traj: Trajectory) -> np.ndarray:
+        with torch.no_grad():
+            t = traj.transformed(off)
+            return phi(torch.as_tensor(t.positions), torch.as_tensor(t.rotations)).numpy()
+
+    xi = straight_line(scene.start, scene.goal, scene.steps)  # the unadapted plan (theta = 0)
+    phi_r = feats(xi)
+    theta = np.zeros(len(phi_r))
+    before = best = float(np.linalg.norm(phi_r - phi_h))
+    step, k = learning_rate, 0
+    while k == 0 or not budget.exhausted():  # at least one update: the one-shot rule of Bajcsy et al.
+        k += 1
+        cand = theta + step * (phi_r - phi_h)
+        th = torch.as_tensor(cand, dtype=torch.float64)
+        res = planner.plan(scene, lambda cp, cR: -(th * phi(cp, cR)).sum(), init=xi, multi_start=False)
+        budget.spend("plan_eval", max(res.evaluations, 1), eval_cost_s)
+        f = feats(res.trajectory)
+        mismatch = float(np.linalg.norm(f - phi_h))
+        if mismatch < best:
+            theta, phi_r, xi, best = cand, f, res.trajectory, mismatch
+        else:
+            step *= 0.5
+    return theta, before, best, k
+
+
 class _LinearOnline(AdaptationMethod):
     n_perturbations: ClassVar[int] = 1
     # seconds per cost evaluation of the optimiser on the reference machine (docs/baselines.md)
-    WORK_COST_S: ClassVar[Dict[str, float]] = {"plan_eval": 4e-3}
+    WORK_COST_S: ClassVar[Dict[str, float]] = {"plan_eval": 6e-3}
 
     def __init__(self, seed: int = 0, preference=None, *, learning_rate: float = 60.0, smoothness: float = 0.2,
                  max_iter: int = 60) -> None:
@@ -90,29 +126,12 @@ class _LinearOnline(AdaptationMethod):
         (pert,) = self._check_perturbations(perturbations)[:1]
         budget.restart()
         fs = self.features(scene)
-        off = scene.carried_offset
         xi_h = corrected_trajectory(scene, pert)
         self.planner.remember([xi_h])
-        phi_h = fs.of(xi_h.transformed(off))
-        xi_r = straight_line(scene.start, scene.goal, scene.steps)  # the unadapted plan (theta = 0)
-        phi_r = fs.of(xi_r.transformed(off))
-        theta = np.zeros(len(fs))
-        before = float(np.linalg.norm(phi_r - phi_h))
-        best = (np.inf, theta.copy())
-        k = 0
-        while k == 0 or not budget.exhausted():  # at least one update: Bajcsy et al.'s one-shot rule
-            k += 1
-            theta = theta + self.learning_rate / np.sqrt(k) * (phi_r - phi_h)
-            res = self.planner.plan(scene, self._reward(fs, theta), init=xi_r, multi_start=False)
-            budget.spend("plan_eval", max(res.evaluations, 1), self.WORK_COST_S["plan_eval"])
-            xi_r = res.trajectory
-            phi_r = fs.of(xi_r.transformed(off))
-            mismatch = float(np.linalg.norm(phi_r - phi_h))
-            if mismatch < best[0]:
-                best = (mismatch, theta.copy())
-        # keep the weights whose plan matched the human best (a late step may overshoot)
-        self.theta = best[1]
-        return AdaptReport("feature_mismatch", before, best[0], k, budget.elapsed(), budget.work_s, dict(budget.units))
+        phi_h = fs.of(xi_h.transformed(scene.carried_offset))
+        self.theta, before, after, k = match_features(self.planner, scene, fs, phi_h, budget, self.learning_rate,
+                                                      self.WORK_COST_S["plan_eval"])
+        return AdaptReport.of("feature_mismatch", before, after, k, budget)
 
     def plan(self, scene: PlanningScene) -> Trajectory:
         if self.theta is None:

@@ -96,8 +96,7 @@ class OPAMethod(AdaptationMethod):
         budget.spend("adapt_iter", res.iterations, self.WORK_COST_S["adapt_iter"])
         self._adapted = True
         hist = res.loss_history or [float("nan")]
-        return AdaptReport("opa_adapt_loss", float(hist[0]), float(min(hist)), res.iterations, budget.elapsed(),
-                           budget.work_s, dict(budget.units))
+        return AdaptReport.of("opa_adapt_loss", hist[0], min(hist), res.iterations, budget)
 
     def plan(self, scene: PlanningScene) -> Trajectory:
         poses = self._planner(scene).plan(scene.graph, scene.start, scene.goal)

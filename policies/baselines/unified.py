@@ -54,7 +54,7 @@ def deform(p: torch.Tensor, R: torch.Tensor, n: int, gen: torch.Generator, pos_s
 class Unified(AdaptationMethod):
     name = "unified"
     n_perturbations: ClassVar[int] = 10
-    WORK_COST_S: ClassVar[Dict[str, float]] = {"train_step": 6e-3}
+    WORK_COST_S: ClassVar[Dict[str, float]] = {"train_step": 45e-3}
 
     def __init__(self, seed: int = 0, preference=None, *, members: int = 5, hidden: int = 32, lr: float = 3e-3,
                  deformations: int = 16, reward_scale: float = 1.0, disagreement: float = 1.0, smoothness: float = 0.2,
@@ -123,8 +123,7 @@ class Unified(AdaptationMethod):
         for n in self.nets:
             for prm in n.parameters():
                 prm.requires_grad_(False)
-        return AdaptReport("bradley_terry_loss", before, held_out_loss(), steps, budget.elapsed(), budget.work_s,
-                           dict(budget.units))
+        return AdaptReport.of("bradley_terry_loss", before, held_out_loss(), steps, budget)
 
     def reward(self, scene: PlanningScene):
         obj = object_state(scene.objects())

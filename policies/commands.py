@@ -1,0 +1,152 @@
+"""CLI of the policy package: `opa data generate`, `opa train`, `opa eval synthetic`, `opa bench policy`, `opa viz [policy]`.
+
+Defaults reproduce the shipped checkpoints:
+    opa data generate --dim 3 && opa train --dim 3      # -> checkpoints/opa_3d.pt (+ .train.json)
+    opa data generate --dim 2 && opa train --dim 2      # -> checkpoints/opa_2d.pt
+"""
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from opa.commands import Command
+
+
+def _data_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--dim", type=int, choices=(2, 3), default=3)
+    p.add_argument("--kind", choices=("pos", "rot", "all"), default="all",
+                   help="pos: elastic-band position data; rot: rotation data; all: both (default)")
+    p.add_argument("--n", type=int, default=None, help="trajectories (default 2000 per kind)")
+    p.add_argument("--seed", type=int, default=None, help="default: 1 for pos, 2 for rot (with --kind all, rot uses seed+1)")
+    p.add_argument("--out", type=Path, default=None, help="directory (default runs/synthetic/{dim}d_{kind}); with --kind all a parent "
+                   "directory that gets {dim}d_pos and {dim}d_rot")
+    p.add_argument("--workers", type=int, default=2, help="processes (the data do not depend on it)")
+    p.add_argument("--no-progress", action="store_true")
+
+
+def _data_run(args: argparse.Namespace) -> int:
+    from policies.data import DEFAULT_N, DEFAULT_SEED, default_data_dir, generate
+
+    kinds = ("pos", "rot") if args.kind == "all" else (args.kind,)
+    for i, kind in enumerate(kinds):
+        seed = DEFAULT_SEED[kind] if args.seed is None else args.seed + (i if args.kind == "all" else 0)
+        if args.out is None:
+            out = default_data_dir(args.dim, kind)
+        else:
+            out = args.out / f"{args.dim}d_{kind}" if args.kind == "all" else args.out
+        meta = generate(args.dim, kind, args.n or DEFAULT_N[kind], seed, out, workers=args.workers,
+                        progress=not args.no_progress)
+        print(f"{out}: {meta['n_train']} train / {meta['n_test']} test steps from {meta['n']} trajectories "
+              f"(seed {seed}) in {meta['wall_time_s']:.1f} s")
+    return 0
+
+
+def _train_args(p: argparse.ArgumentParser) -> None:
+    from policies.train import TrainConfig
+
+    d = TrainConfig()
+    p.add_argument("--dim", type=int, choices=(2, 3), default=3)
+    p.add_argument("--pos-data", default="", help="position data directory (default runs/synthetic/{dim}d_pos)")
+    p.add_argument("--rot-data", default="", help="rotation data directory (default runs/synthetic/{dim}d_rot)")
+    p.add_argument("--out", type=Path, default=None, help="checkpoint file (default checkpoints/opa_{dim}d.pt)")
+    p.add_argument("--pos-epochs", type=int, default=d.pos_epochs)
+    p.add_argument("--rot-epochs", type=int, default=d.rot_epochs)
+    p.add_argument("--batch-size", type=int, default=d.batch_size)
+    p.add_argument("--lr", type=float, default=d.lr)
+    p.add_argument("--seed", type=int, default=d.seed)
+    p.add_argument("--resume", type=Path, default=None, help="continue from this checkpoint (its epoch / phase / optimizer)")
+    p.add_argument("--no-progress", action="store_true")
+
+
+def _train_run(args: argparse.Namespace) -> int:
+    from policies.train import TrainConfig, train, write_train_record
+
+    cfg = TrainConfig(dim=args.dim, pos_data=args.pos_data, rot_data=args.rot_data, pos_epochs=args.pos_epochs,
+                      rot_epochs=args.rot_epochs, batch_size=args.batch_size, lr=args.lr, seed=args.seed)
+    out = args.out or Path("checkpoints") / f"opa_{args.dim}d.pt"
+    metrics = train(cfg, out, resume=args.resume, progress=not args.no_progress)
+    record = write_train_record(out)
+    print(f"{out}: pos train/test {metrics['pos_train_loss']:.4f}/{metrics['pos_test_loss']:.4f}, "
+          f"rot train/test {metrics['rot_train_loss']:.4f}/{metrics['rot_test_loss']:.4f}, "
+          f"{metrics['train_wall_time_s']:.1f} s; record {record}")
+    return 0
+
+
+def _eval_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--checkpoint", default="opa_3d", help="registry name (opa_3d, opa_2d) or checkpoint file")
+    p.add_argument("--n", type=int, default=200, help="held-out scenes")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--budget", type=float, default=1.0, help="adaptation time budget per scene (s)")
+    p.add_argument("--json", type=Path, default=None, help="write the metrics (and per-scene rows) here")
+    p.add_argument("--no-progress", action="store_true")
+
+
+def _eval_run(args: argparse.Namespace) -> int:
+    import torch
+
+    from policies.eval_synthetic import evaluate
+    from policies.resolve import load_checkpoint
+
+    torch.set_num_threads(1)
+    policy = load_checkpoint(args.checkpoint)
+    res = evaluate(policy, args.n, args.seed, args.budget, progress=not args.no_progress)
+    b, a = res["before"], res["after"]
+    print(f"{'':28s}{'before':>10s}{'after':>10s}")
+    print(f"{'position correct rate':28s}{b['position_correct_rate']:>10.3f}{a['position_correct_rate']:>10.3f}")
+    print(f"{'rotation error median (deg)':28s}{b['rotation_error_deg_median']:>10.2f}{a['rotation_error_deg_median']:>10.2f}")
+    print(f"{'rotation error p90 (deg)':28s}{b['rotation_error_deg_p90']:>10.2f}{a['rotation_error_deg_p90']:>10.2f}")
+    print(f"adaptation time median {res['adapt_time_s_median']:.3f} s (p90 {res['adapt_time_s_p90']:.3f} s), "
+          f"converged {res['converged_rate']:.2f}, n={res['n']}, seed={args.seed}")
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(res, indent=2))
+    return 0
+
+
+def _bench_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--checkpoint", default="opa_3d", help="registry name or checkpoint file")
+    p.add_argument("--json", type=Path, default=None)
+    p.add_argument("--repeats", type=int, default=200, help="forward calls per object count")
+
+
+def _bench_run(args: argparse.Namespace) -> int:
+    from policies.bench import run_bench
+    from policies.resolve import load_checkpoint
+
+    res = run_bench(load_checkpoint(args.checkpoint), repeats=args.repeats)
+    print("forward ms (median):", {k: round(v, 4) for k, v in res["forward_ms_median"].items()})
+    print("agent step ms (median):", {k: round(v, 4) for k, v in res["agent_step_ms_median"].items()})
+    print("adaptation s vs restarts (median):", {k: round(v, 4) for k, v in res["adapt_s_median_vs_restarts"].items()})
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(res, indent=2))
+    return 0
+
+
+def _viz_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--checkpoint", default="opa_2d", help="a 2-D checkpoint (registry name or file)")
+    p.add_argument("--out", type=Path, default=Path("runs/viz"), help="directory for the PNGs")
+    p.add_argument("--seed", type=int, default=0)
+
+
+def _viz_run(args: argparse.Namespace) -> int:
+    from policies.resolve import load_checkpoint
+    from policies.viz import write_all
+
+    for path in write_all(load_checkpoint(args.checkpoint), args.out, seed=args.seed):
+        print(path)
+    return 0
+
+
+COMMANDS = [
+    Command("data", "generate", "synthetic pre-training data (elastic bands / rotation expert) for the OPA policy",
+            _data_args, _data_run),
+    Command("train", None, "train the OPA policy (position phase, then rotation) and write the checkpoint",
+            _train_args, _train_run),
+    Command("eval", "synthetic", "one-shot adaptation on held-out synthetic scenes: before/after metrics",
+            _eval_args, _eval_run),
+    Command("bench", "policy", "policy forward time vs object count, adaptation time vs restarts", _bench_args, _bench_run),
+    Command("viz", "policy", "PNGs: 2-D rollouts with attention arrows, and the c_P repel->attract sweep (paper Fig. 4)",
+            _viz_args, _viz_run, default=True),
+]

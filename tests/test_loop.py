@@ -1,0 +1,110 @@
+"""The closed loop with the pretrained policy: goal reaching, and one-shot adaptation from a shipped perturbation."""
+import dataclasses
+
+import numpy as np
+import pytest
+
+from opa_tasks.poses import Pose
+
+TASK = "OPA-CanInspection-v1"
+NEW_SCENES = (101, 102, 103, 104, 105)
+
+
+@pytest.fixture(scope="module")
+def loop():
+    import torch
+
+    from opa.dataset_record import make_env
+    from policies.ik import PandaIK
+
+    torch.set_num_threads(1)
+    env = make_env(TASK)
+    ik = PandaIK(Pose.from_sapien(env.unwrapped.agent.robot.pose))
+    yield env, ik
+    env.close()
+
+
+def _agent():
+    from opa.runner import load_agent
+
+    return load_agent("opa_3d")  # through checkpoints.load, as `opa demo` does
+
+
+def _run(env, agent, ik, scene_seed=None, **cfg):
+    from opa.runner import RunnerConfig, run_episode
+
+    opts = {"scene": "train"} if scene_seed is None else {"scene": "new", "scene_seed": scene_seed}
+    return run_episode(env, agent, ik, RunnerConfig(**{"perception": False, **cfg}), reset_kwargs=dict(seed=0, options=opts))
+
+
+def test_plan_ends_exactly_at_the_goal_within_step_limits(loop):
+    from opa.runner import Planner
+    from perception.pipeline import ground_truth_scene_graph
+
+    env, ik = loop
+    agent = _agent()
+    u = env.unwrapped
+    env.reset(seed=0, options={"scene": "new", "scene_seed": 7})
+    plan = Planner(agent, ik, u.carried_name, u.carried_offset, 150).plan(ground_truth_scene_graph(env), u.tcp_pose(), u.goal_tcp_pose)
+    assert plan[0].distance_to(u.tcp_pose()) < 1e-6
+    assert plan[-1].distance_to(u.goal_tcp_pose) < 1e-6 and plan[-1].angle_to(u.goal_tcp_pose) < 1e-6
+    steps = np.array([a.distance_to(b) for a, b in zip(plan[:-1], plan[1:])])
+    assert steps.max() < 3 * agent.step_m
+    assert all(ik.solve(p, ik.solve(plan[0], env.unwrapped.agent.robot.get_qpos()[0].numpy()).q).reached for p in plan[::10])
+
+
+def test_unadapted_policy_reaches_the_goal_in_every_new_scene(loop):
+    env, ik = loop
+    agent = _agent()
+    for s in NEW_SCENES:
+        r = _run(env, agent, ik, s)
+        assert r.goal_reached and not r.timed_out, (s, r.metrics())
+        assert r.ik_unreached_steps <= 2, (s, r.ik_unreached_steps)
+
+
+def test_adapting_from_a_shipped_perturbation_helps_in_training_and_new_scenes(loop):
+    from opa.dataset import load_dataset
+    from opa.demo import _carried_frame, shipped_dataset
+    from opa.runner import Planner
+    from perception.pipeline import ground_truth_scene_graph
+    from policies.adapt import adapt
+
+    env, ik = loop
+    u = env.unwrapped
+    agent = _agent()
+    scenes = (None,) + NEW_SCENES[:3]
+    before = [_run(env, agent, ik, s) for s in scenes]
+    pert = load_dataset(shipped_dataset(TASK), TASK).episodes[0].perturbation
+    env.reset(seed=0, options={"scene": "train"})
+    graph = Planner(agent, ik, u.carried_name, u.carried_offset, 1).policy_graph(ground_truth_scene_graph(env))
+    res = adapt(agent, graph, _carried_frame(pert), budget_s=1.0, start=u.carried_pose(), goal=u.goal_carried_pose)
+    assert res.wall_time_s < 1.5
+    after = [_run(env, agent, ik, s) for s in scenes]
+    b_train, a_train = before[0], after[0]
+    assert a_train.min_distance_m < b_train.min_distance_m - 0.02
+    assert a_train.rotation_loss_rad < b_train.rotation_loss_rad - 0.1
+    mean = lambda rs, k: float(np.mean([getattr(r, k) for r in rs]))  # noqa: E731
+    assert mean(after[1:], "min_distance_m") < mean(before[1:], "min_distance_m") - 0.02
+    assert mean(after[1:], "rotation_loss_rad") < mean(before[1:], "rotation_loss_rad") - 0.1
+    assert all(r.goal_reached for r in after)
+
+
+def test_perception_in_the_loop_reaches_the_goal(loop):
+    env, ik = loop
+    r = _run(env, _agent(), ik, NEW_SCENES[0], perception=True, perception_every=10)
+    assert r.graph_source == "perception"
+    assert r.goal_reached and not r.timed_out, r.metrics()
+
+
+def test_bad_runner_settings_are_refused():
+    from opa.runner import RunnerConfig
+
+    with pytest.raises(ValueError, match="perception_every"):
+        RunnerConfig(perception_every=0)
+
+
+def test_demo_refuses_a_bad_preference(capsys):
+    from opa.cli import main
+
+    assert main(["demo", "--preference", '{"distanse": 0.3}', "--out", "/nonexistent/never"]) == 2
+    assert "distanse" in capsys.readouterr().err

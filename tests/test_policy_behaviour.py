@@ -1,0 +1,175 @@
+"""Behaviour of the shipped OPA checkpoints (checkpoints/opa_2d.pt, opa_3d.pt): goal reaching,
+attract vs repel, the learned care offset, one-shot adaptation, and what adaptation may touch."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from scipy.spatial.transform import Rotation
+
+from opa_tasks.feedback import Perturbation
+from opa_tasks.poses import Pose
+from perception.scene_graph import ObjectNode, SceneGraph
+from policies import synthetic as syn
+from policies.adapt import adapt
+from policies.agent import OPAAgent
+from policies.model import ATTRACT, REPEL
+from policies.resolve import SHIPPED_DIR, load_checkpoint
+from policies.units import to_metres, to_units
+
+STEP = syn.DEFAULT_STEP
+
+
+@pytest.fixture(scope="module", params=[2, 3], ids=["2d", "3d"])
+def policy(request):
+    torch.set_num_threads(1)
+    return load_checkpoint(str(SHIPPED_DIR / f"opa_{request.param}d.pt"))
+
+
+@pytest.fixture(scope="module")
+def policy3():
+    torch.set_num_threads(1)
+    return load_checkpoint(str(SHIPPED_DIR / "opa_3d.pt"))
+
+
+def _pose(p_units, dim, rot=None):
+    p = np.zeros(3)
+    p[:dim] = to_metres(np.asarray(p_units, dtype=float))
+    return Pose.from_rotation(rot if rot is not None else Rotation.identity(), p)
+
+
+def _scene(rng, dim, policy, lateral=0.3):
+    s, g = syn.sample_start_goal(rng, dim)
+    p, r = syn.sample_object_near_path(rng, s, g, policy.config.agent_radius, max_lateral=lateral, along=(0.4, 0.6))
+    graph = SceneGraph(nodes=(ObjectNode(0, "thing", _pose(p, dim), float(to_metres(r))),), source="synthetic")
+    return s, g, p, r, graph
+
+
+def _min_dist(poses, p, dim):
+    return min(np.linalg.norm(to_units(q.p[:dim]) - p) for q in poses)
+
+
+def _n_steps(s, g):
+    return int(1.6 * np.linalg.norm(g - s) / STEP) + 10
+
+
+def test_reaches_the_goal_without_objects_in_95_percent_of_scenes(policy):
+    dim = policy.config.dim
+    rng = np.random.default_rng(101)
+    reached = 0
+    n = 40
+    for _ in range(n):
+        s, g = syn.sample_start_goal(rng, dim)
+        agent = OPAAgent(policy, step_m=float(to_metres(STEP)))
+        poses = agent.rollout(_pose(s, dim), _pose(g, dim), SceneGraph(nodes=()), _n_steps(s, g))
+        reached += np.linalg.norm(to_units(poses[-1].p[:dim]) - g) < 1e-6  # the last step snaps only from within one step
+    assert reached / n >= 0.95
+
+
+def test_attract_brings_the_agent_closer_than_repel(policy):
+    dim = policy.config.dim
+    rng = np.random.default_rng(102)
+    closer = 0
+    n = 12
+    for _ in range(n):
+        s, g, p, r, graph = _scene(rng, dim, policy)
+        d = {}
+        for kind in ("attract", "repel"):
+            agent = OPAAgent(policy, step_m=float(to_metres(STEP)))
+            agent.features["thing"] = policy.typed_features(kind, "ignore")
+            d[kind] = _min_dist(agent.rollout(_pose(s, dim), _pose(g, dim), graph, _n_steps(s, g)), p, dim)
+        closer += d["attract"] + 0.2 * (r + policy.config.agent_radius) < d["repel"]
+    assert closer == n
+
+
+def test_learned_care_offset_matches_the_true_offset_within_10_deg(policy):
+    dim = policy.config.dim
+    learned, true = policy.learned_care_offset(), syn.true_care_offset(dim)
+    if dim == 2:
+        err = abs((learned[0] - true + np.pi) % (2 * np.pi) - np.pi)
+    else:
+        err = (Rotation.from_quat(learned[[1, 2, 3, 0]]).inv() * true).magnitude()
+    assert np.rad2deg(err) < 10.0
+
+
+def test_perturbation_toward_an_object_flips_ignore_to_attract(policy):
+    dim = policy.config.dim
+    rng = np.random.default_rng(103)
+    s, g, p, r, graph = _scene(rng, dim, policy, lateral=0.6)
+    agent = OPAAgent(policy, step_m=float(to_metres(STEP)))
+    before = agent.rollout(_pose(s, dim), _pose(g, dim), graph, _n_steps(s, g))
+    ign = agent.features["thing"].copy()
+    # the human drags the agent from a pose on its way to the object's centre
+    i = int(np.argmin([np.linalg.norm(to_units(q.p[:dim]) - p) for q in before]))
+    pert = Perturbation(poses=(before[max(0, i - 8)], _pose(p, dim)), start_step=0, end_step=8)
+    agent.reset(_pose(s, dim), _pose(g, dim))
+    res = adapt(agent, graph, pert, budget_s=2.0)
+    t = policy.pos_table.detach().numpy()
+    lam = lambda c: float((c - t[REPEL]) @ (t[ATTRACT] - t[REPEL]) / np.sum((t[ATTRACT] - t[REPEL]) ** 2))
+    assert lam(res.features["thing"].c_p) > lam(ign.c_p) + 0.1  # moved from ignore toward attract
+    after = agent.rollout(_pose(s, dim), _pose(g, dim), graph, _n_steps(s, g))
+    assert _min_dist(after, p, dim) < _min_dist(before, p, dim) - 0.1 * (r + policy.config.agent_radius)
+    assert res.loss_history[-1] <= res.loss_history[0]
+
+
+def test_adaptation_only_touches_the_adaptable_features(policy3):
+    dim = 3
+    rng = np.random.default_rng(104)
+    s, g, p, r, _ = _scene(rng, dim, policy3)
+    graph = SceneGraph(nodes=(ObjectNode(0, "a", _pose(p, dim), 0.1), ObjectNode(1, "b", _pose(p + 2.0, dim), 0.1)))
+    agent = OPAAgent(policy3, step_m=0.02)
+    agent.reset(_pose(s, dim), _pose(g, dim))
+    before_state = {k: v.clone() for k, v in policy3.state_dict().items()}
+    b_before = agent.features_for(["a", "b"])[1].copy()
+    seen = []
+
+    def check(module, inputs, output):  # during adaptation: weights frozen, features differentiable
+        seen.append((all(not q.requires_grad for q in policy3.parameters()), inputs[0].requires_grad))
+
+    h = policy3.pos_net.register_forward_hook(check)
+    try:
+        pert = Perturbation(poses=(_pose(s, dim), _pose(p, dim, Rotation.from_rotvec([0.5, 0, 0]))), start_step=0, end_step=5)
+        res = adapt(agent, graph, pert, budget_s=1.0, names=["a"])
+    finally:
+        h.remove()
+    assert seen and all(frozen for frozen, _ in seen) and any(grad for _, grad in seen)
+    for k, v in policy3.state_dict().items():
+        assert torch.equal(v, before_state[k]), k
+    assert all(q.requires_grad for q in policy3.parameters())  # restored afterwards
+    assert np.array_equal(agent.features["b"].c_p, b_before.c_p) and np.array_equal(agent.features["b"].offset, b_before.offset)
+    assert not np.array_equal(res.features["a"].c_r, b_before.c_r) or not np.array_equal(res.features["a"].offset, b_before.offset)
+
+
+def test_adapted_features_stay_finite_and_in_their_learned_ranges(policy):
+    dim = policy.config.dim
+    rng = np.random.default_rng(105)
+    s, g, p, r, graph = _scene(rng, dim, policy)
+    bounds = policy.feature_bounds()
+    # an absurd correction (far away, flipped orientation) pushes features toward their limits
+    far = _pose(p + 40.0, dim, Rotation.from_rotvec([0, 0, np.pi * 0.99]))
+    pert = Perturbation(poses=(_pose(s, dim), far), start_step=0, end_step=1)
+    res = adapt(policy, graph, pert, budget_s=0.5, start=_pose(s, dim), goal=_pose(g, dim))
+    f = res.features["thing"]
+    for v in (f.c_p, f.c_r, f.offset):
+        assert np.isfinite(v).all()
+    assert np.all(f.c_p >= bounds["c_p"][0] - 1e-6) and np.all(f.c_p <= bounds["c_p"][1] + 1e-6)
+    assert np.all(f.c_r >= bounds["c_r"][0] - 1e-6) and np.all(f.c_r <= bounds["c_r"][1] + 1e-6)
+    if dim == 3:
+        assert abs(np.linalg.norm(f.offset) - 1.0) < 1e-6
+    assert np.isfinite(res.loss_history).all() and res.wall_time_s > 0
+
+
+def test_agent_starts_new_objects_at_ignore_and_keeps_features_by_name(policy3):
+    agent = OPAAgent(policy3, step_m=0.02)
+    graph = SceneGraph(nodes=(ObjectNode(0, "x", Pose(np.array([0.2, 0.0, 0.0]), [1, 0, 0, 0]), 0.1),))
+    start, goal = Pose(np.zeros(3), [1, 0, 0, 0]), Pose(np.array([0.5, 0.0, 0.0]), [1, 0, 0, 0])
+    poses = agent.rollout(start, goal, graph, 5)
+    assert len(poses) == 6 and poses[0] is start
+    ign = policy3.ignore_features()
+    assert np.array_equal(agent.features["x"].c_p, ign.c_p) and np.array_equal(agent.features["x"].c_r, ign.c_r)
+    step = np.linalg.norm(poses[1].p - poses[0].p)
+    assert step == pytest.approx(0.02, rel=1e-4)
+    with pytest.raises(ValueError, match="duplicate"):
+        agent.step(start, SceneGraph(nodes=graph.nodes * 2), goal)

@@ -1,0 +1,109 @@
+"""OPA policy core without a trained checkpoint: files, configs, data determinism, input checks, training smoke."""
+from __future__ import annotations
+
+import types
+
+import numpy as np
+import pytest
+import torch
+
+from opa_tasks.feedback import Perturbation
+from opa_tasks.poses import Pose
+from perception.scene_graph import ObjectNode, SceneGraph
+from policies import data as pdata
+from policies.adapt import adapt
+from policies.checkpoint_io import load_policy, read_checkpoint, save_policy
+from policies.model import OPAPolicy, PolicyConfig
+from policies.train import TrainConfig, train
+
+
+def _graph():
+    return SceneGraph(nodes=(ObjectNode(0, "cup", Pose(np.array([0.3, 0.0, 0.0]), [1, 0, 0, 0]), 0.1),))
+
+
+def test_save_load_roundtrip_gives_identical_outputs(tmp_path):
+    pol = OPAPolicy(PolicyConfig(dim=3), seed=3)
+    f = save_policy(pol, tmp_path / "p.pt", {"dim": 3}, {"x": 1.0})
+    back = load_policy(f)
+    x = torch.randn(5, 3)
+    nodes = torch.randn(5, 4, 3) * 3
+    r = torch.rand(5, 4) + 0.5
+    c = torch.randn(5, 4, 1)
+    v1, a1 = pol.position_action(x, nodes, r, c, nodes[:, -1])
+    v2, a2 = back.position_action(x, nodes, r, c, nodes[:, -1])
+    assert torch.equal(v1, v2) and torch.equal(a1, a2)
+
+
+def test_config_that_does_not_match_weights_is_rejected_naming_the_field(tmp_path):
+    pol = OPAPolicy(PolicyConfig(dim=3))
+    f = save_policy(pol, tmp_path / "p.pt", {}, {})
+    blob = read_checkpoint(f)
+    blob["policy_config"]["dim"] = 2
+    torch.save(blob, tmp_path / "bad.pt")
+    with pytest.raises(ValueError, match=r"'dim' is 2 .* dim=3"):
+        load_policy(tmp_path / "bad.pt")
+    blob["policy_config"]["dim"] = 3
+    blob["policy_config"]["pos_feat_dim"] = 4
+    torch.save(blob, tmp_path / "bad2.pt")
+    with pytest.raises(ValueError, match=r"pos_feat_dim' is 4 .* pos_feat_dim=1"):
+        load_policy(tmp_path / "bad2.pt")
+    with pytest.raises(ValueError, match="rot_feat_dim"):
+        save_policy(pol, tmp_path / "c.pt", {"rot_feat_dim": 2}, {})
+
+
+def test_data_are_deterministic_per_seed_and_independent_of_workers(tmp_path):
+    pdata.generate(3, "pos", 6, 5, tmp_path / "a", workers=1, progress=False)
+    pdata.generate(3, "pos", 6, 5, tmp_path / "b", workers=2, progress=False)
+    pdata.generate(3, "pos", 6, 6, tmp_path / "c", workers=1, progress=False)
+    a, b, c = (pdata.load(tmp_path / k, "train") for k in "abc")
+    for k in ("agent", "label", "nodes_p", "node_type"):
+        assert np.array_equal(a[k], b[k])
+    assert a["agent"].shape != c["agent"].shape or not np.array_equal(a["agent"], c["agent"])
+    np.testing.assert_allclose(np.linalg.norm(a["label"], axis=1), 1.0, atol=1e-5)
+
+
+def test_rotation_data_mark_care_steps_and_balance_needs_them(tmp_path):
+    meta = pdata.generate(2, "rot", 20, 2, tmp_path / "r", workers=1, progress=False)
+    d = pdata.load(tmp_path / "r", "train")
+    care_obj = d["node_type"][:, 0] == 1
+    assert d["changing"].any() and not d["changing"][~care_obj].any()
+    assert 0 < meta["changing_fraction_train"] < 1
+
+
+def test_bad_data_arguments_are_rejected(tmp_path):
+    with pytest.raises(ValueError, match="--dim"):
+        pdata.generate(4, "pos", 10, 0, tmp_path)
+    with pytest.raises(ValueError, match="--kind"):
+        pdata.generate(3, "vel", 10, 0, tmp_path)
+    with pytest.raises(FileNotFoundError, match="opa data generate"):
+        pdata.load(tmp_path / "missing", "train")
+
+
+def test_training_smoke_and_resume(tmp_path):
+    for kind in ("pos", "rot"):
+        pdata.generate(2, kind, 12, 1, tmp_path / kind, workers=1, progress=False)
+    cfg = TrainConfig(dim=2, pos_data=str(tmp_path / "pos"), rot_data=str(tmp_path / "rot"), pos_epochs=1, rot_epochs=1,
+                      batch_size=32)
+    m1 = train(cfg, tmp_path / "a.pt", progress=False, log=lambda s: None)
+    assert np.isfinite(m1["pos_test_loss"]) and np.isfinite(m1["rot_test_loss"])
+    cfg2 = TrainConfig(**{**cfg.to_dict(), "rot_epochs": 2})
+    m2 = train(cfg2, tmp_path / "b.pt", resume=tmp_path / "a.pt", progress=False, log=lambda s: None)
+    # the resumed run keeps the first run's history and adds one rotation epoch
+    assert [h["epoch"] for h in m2["history"]["rot"]] == [1, 2]
+    assert m2["history"]["pos"] == m1["history"]["pos"]
+    assert 0.0 <= read_checkpoint(tmp_path / "b.pt")["metrics"]["ignore_calibration"]["lambda_p"] <= 1.0
+
+
+def test_perturbation_with_fewer_than_two_poses_or_nan_is_rejected():
+    pol = OPAPolicy(PolicyConfig(dim=3))
+    p = Pose(np.zeros(3), [1, 0, 0, 0])
+    with pytest.raises(ValueError, match="at least two poses"):
+        Perturbation(poses=(p,), start_step=0, end_step=0)
+    with pytest.raises(ValueError, match="at least two poses"):
+        adapt(pol, _graph(), types.SimpleNamespace(poses=(p,)), start=p, goal=p)
+    bad = Pose(np.ones(3), [1, 0, 0, 0])
+    object.__setattr__(bad, "p", np.array([np.nan, 0.0, 0.0]))
+    with pytest.raises(ValueError, match="NaN"):
+        adapt(pol, _graph(), types.SimpleNamespace(poses=(p, bad)), start=p, goal=p)
+    with pytest.raises(ValueError, match="NaN"):
+        Perturbation.from_arrays(np.array([[0, 0, 0], [np.nan, 0, 0]]), np.array([[1, 0, 0, 0]] * 2), start_step=0, end_step=1)

@@ -1,0 +1,79 @@
+"""Env interface details that the other packages rely on, and the `opa render` command."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from opa.cli import main as opa_main
+from opa_tasks.preference import Preference
+
+TASK = "OPA-CanInspection-v1"
+
+
+@pytest.fixture(scope="module")
+def env(env_factory):
+    return env_factory(TASK, "rgbd", sensor_configs={"width": 160, "height": 120})
+
+
+def test_camera_resolution_is_configurable(env):
+    obs, _ = env.reset(seed=0)
+    u = env.unwrapped
+    assert set(u.camera_names()) == {"cam_left", "cam_right", "cam_overhead"}
+    for cam in u.camera_names():
+        assert obs["sensor_data"][cam]["rgb"].shape == (1, 120, 160, 3)
+        K = obs["sensor_param"][cam]["intrinsic_cv"][0].numpy()
+        assert K[0, 2] == pytest.approx(80) and K[1, 2] == pytest.approx(60)
+
+
+def test_interface_poses_are_consistent(env):
+    env.reset(seed=0)
+    u = env.unwrapped
+    gt = u.ground_truth_poses()
+    assert list(gt) == list(u.catalogue.names())
+    assert u.tcp_pose().distance_to(u.start_tcp_pose) < 2e-3
+    assert u.tcp_pose().angle_to(u.start_tcp_pose) < 1e-2
+    carried = u.tcp_pose() * u.carried_offset
+    assert carried.distance_to(gt[u.carried_name]) < 1e-5 and carried.distance_to(u.carried_pose()) < 1e-5
+    assert u.scene_seed is None and u.preference_target == u.preference.target
+    assert u.goal_carried_pose.distance_to(u.goal_tcp_pose * u.carried_offset) < 1e-9
+    # evaluate() agrees with a recomputation from the public poses
+    info = u.evaluate()
+    target = gt[u.preference.target]
+    assert float(info["distance_to_preference"]) == pytest.approx(u.carried_pose().distance_to(target), abs=1e-5)
+    desired = u.preference.desired_orientation(target)
+    assert float(info["angle_error"]) == pytest.approx(u.carried_pose().angle_to(desired), abs=1e-4)
+
+
+def test_preference_object_and_option_errors(env):
+    u = env.unwrapped
+    p = Preference("toolbox", 0.3)
+    env.reset(options={"preference": p})
+    assert u.preference is p
+    with pytest.raises(ValueError, match="scene_seed"):
+        env.reset(options={"scene_seed": 3})
+    with pytest.raises(ValueError, match="exclude"):
+        env.reset(options={"preference": p, "randomize_preference": True})
+    with pytest.raises(ValueError, match="randomize_preference"):
+        env.reset(options={"randomize_preference": "yes"})
+    with pytest.raises(ValueError, match="allowed"):
+        env.reset(options={"preference": {"target": u.carried_name}})
+    env.reset(seed=4, options={"scene": "new"})
+    assert isinstance(u.scene_seed, int)
+
+
+def test_opa_render_writes_every_camera(tmp_path, capsys):
+    rc = opa_main(["render", "--task", TASK, "--out", str(tmp_path), "--camera-size", "96x72", "--scene", "new", "--scene-seed", "5"])
+    assert rc == 0
+    import imageio.v2 as imageio
+
+    folder = tmp_path / TASK
+    names = sorted(p.name for p in folder.glob("*.png"))
+    assert names == ["cam_left.png", "cam_overhead.png", "cam_right.png", "render_camera.png"]
+    img = imageio.imread(folder / "cam_left.png")
+    assert img.shape == (72, 96, 3) and img.std() > 5  # a real picture, not a blank frame
+    assert str(folder) in capsys.readouterr().out
+
+
+def test_opa_render_bad_task(capsys):
+    assert opa_main(["render", "--task", "OPA-Nope-v1"]) == 2
+    assert "OPA-CanInspection-v1" in capsys.readouterr().err
