@@ -91,19 +91,27 @@ class Registry:
              progress: Optional[bool] = None) -> Path:
         """A verified local file for ``name``, downloading into the cache only if no local copy matches."""
         e = self.entry(name)
+        bad = []
         for location in ("shipped", "cached"):
             c = self.check(e, location)
             if c.ok:
                 return c.path
             if c.present:
-                self.log(f"{location} copy {c.path} does not match the manifest {self.manifest_path} "
-                         f"(size {c.actual_size}, expected {e.size}); ignoring it")
+                what = (f"size {c.actual_size}, expected {e.size}" if c.actual_size != e.size
+                        else f"sha256 {c.actual_sha256}, expected {e.sha256}")
+                bad.append(f"{location} copy {c.path} does not match the manifest {self.manifest_path} ({what})")
+                self.log(bad[-1] + "; ignoring it")
         if offline is None:
             offline = self.environ.get(OFFLINE_VAR, "") not in ("", "0")
+        hint = (": " + "; ".join(bad) + " (if it was retrained, run `opa checkpoints register`)") if bad else ""
+        where = (f"checkpoint {name!r} has no verified local copy (shipped: {self.shipped_path(e)}, "
+                 f"cached: {self.cached_path(e)})")
         if offline:
-            raise FileNotFoundError(
-                f"checkpoint {name!r} is neither shipped ({self.shipped_path(e)}) nor cached "
-                f"({self.cached_path(e)}) and downloads are off ({OFFLINE_VAR} is set)")
+            raise FileNotFoundError(f"{where} and downloads are off ({OFFLINE_VAR} is set){hint}")
+        if not self.urls(e):
+            raise ValueError(f"{where} and no usable URL: the manifest URLs {list(e.urls)} need {BASE_URL_VAR} "
+                             f"(no public host is configured); set it or run `opa checkpoints download "
+                             f"{name} --url URL`{hint}")
         return self.download(name, policy=policy, progress=progress)
 
     def download(self, name: str, url: Optional[str] = None, force: bool = False,

@@ -2,8 +2,9 @@
 
 * ``ik_ms_median``: one mink IK solve as the loop makes it (every control step of the
   ground-truth episodes, warm-started from the previous command).
-* ``control_step_ms_median``: one closed-loop OPA step + its IK, per control step: the agent's
-  next carried-object pose from the scene graph, converted to the TCP, solved by IK.
+* ``control_step_ms_median``: policy + IK per control step: one OPA step (the agent's next
+  carried-object pose from the scene graph, 2 control steps long) and the IK of its control-step
+  waypoints, divided by the control steps it covers.
 * ``realtime_factor_gt``: simulated time / wall time of whole episodes (reset, planning, IK,
   physics) with the ground-truth scene graph; median over the episodes.
 * ``realtime_factor_perception``: the same with the cameras rendered and perception run on every
@@ -21,10 +22,13 @@ from opa_tasks.poses import Pose
 BENCH_SCENE_SEEDS = (201, 202, 203)
 
 
-def control_step_times(env, agent, ik, planner, graph, steps: int = 60, ik_iters: int = 20) -> List[float]:
-    """Times (ms) of one closed-loop control step along the policy's own rollout in the current scene:
-    `agent.step` (next carried-object pose), the runner's per-step rotation limit, the TCP pose, and
-    `ik.solve` (warm-started from the previous solution, at most `ik_iters` iterations as in the loop)."""
+def control_step_times(env, agent, ik, planner, graph, steps: int = 40, ik_iters: int = 20) -> List[float]:
+    """Time (ms) per control step of the closed loop along the policy's own rollout in the current scene.
+
+    One policy step (`agent.step`, `planner.sub` control steps long) is rate-limited in rotation as
+    the plan is, split into `planner.sub` TCP waypoints and each solved by the IK (warm-started, at
+    most `ik_iters` iterations, as in the loop); the time of all that divided by `planner.sub` is
+    one sample."""
     from scipy.spatial.transform import Rotation, Slerp
 
     from opa.runner import robot_qpos
@@ -35,17 +39,20 @@ def control_step_times(env, agent, ik, planner, graph, steps: int = 60, ik_iters
     pose, goal = u.carried_pose(), u.goal_carried_pose
     agent.reset(pose, goal)
     q = robot_qpos(env)
+    max_turn = planner.sub * planner.ROT_STEP_RAD
     out = []
     for _ in range(steps):
         t0 = time.perf_counter()
         nxt = agent.step(pose, g, goal)
         turn = pose.angle_to(nxt)
-        if turn > planner.ROT_STEP_RAD:  # the plan never turns faster than this either
-            s = planner.ROT_STEP_RAD / turn
-            nxt = Pose.from_rotation(Slerp([0.0, 1.0], Rotation.concatenate([pose.rotation, nxt.rotation]))(s), nxt.p)
-        res = ik.solve(nxt * offset_inv, q, ik_iters)
-        out.append((time.perf_counter() - t0) * 1e3)
-        pose, q = nxt, res.q
+        slerp = Slerp([0.0, 1.0], Rotation.concatenate([pose.rotation, nxt.rotation]))
+        s_end = min(1.0, max_turn / turn) if turn > 1e-9 else 1.0
+        for k in range(1, planner.sub + 1):
+            s = k / planner.sub
+            wp = Pose.from_rotation(slerp(s * s_end), pose.p + s * (nxt.p - pose.p))
+            q = ik.solve(wp * offset_inv, q, ik_iters).q
+        out.append((time.perf_counter() - t0) * 1e3 / planner.sub)
+        pose = wp
     return out
 
 

@@ -108,7 +108,7 @@ class _Frames:
         img = self.env.render()
         img = np.ascontiguousarray((img.cpu().numpy() if hasattr(img, "cpu") else np.asarray(img)).reshape(-1, *img.shape[-3:])[0])
         cv2.rectangle(img, (0, 0), (img.shape[1], 34), (0, 0, 0), -1)
-        cv2.putText(img, self.caption, (10, 24), cv2.FONT_HERSHEY_SIMPLEX, 0.7, (255, 255, 255), 2, cv2.LINE_AA)
+        cv2.putText(img, self.caption, (10, 24), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (255, 255, 255), 2, cv2.LINE_AA)
         self.frames.append(img)
 
 
@@ -182,7 +182,7 @@ def run_demo(cfg: DemoConfig, agent=None) -> DemoResult:
 
     # The human's correction: a shipped one, or a fresh one when the preference is not the shipped one.
     bar.set_postfix_str("human correction")
-    frames.caption = "HUMAN CORRECTION (simulated human drags the end effector)"
+    frames.caption = "HUMAN CORRECTION - simulated human drags the gripper"
     env.reset(seed=0, options={"scene": "train", **pref_opts})
     start_c, goal_c = u.carried_pose(), u.goal_carried_pose
     shipped_pref = None

@@ -44,7 +44,7 @@ class RunnerConfig:
     replan_move_m: float = 0.02
     goal_pos_tol_m: float = 0.01
     goal_rot_tol_rad: float = 0.05
-    plan_steps: int = 150  # < max_steps: room to settle at the goal
+    plan_steps: int = 150  # control steps; < max_steps leaves room to settle at the goal
     settle_steps: int = 2
     ik_iters: int = 20  # per control step: the waypoint is one step away, so 1-2 iterations is the norm
 
@@ -99,7 +99,8 @@ class EpisodeResult:
                 "steps": self.steps, "timed_out": self.timed_out}
 
 
-STEP_M = 0.01  # the OPA agent's step per control step: 0.2 m/s at ManiSkill's 20 Hz control
+STEP_M = 0.02  # the OPA agent's step (set once, here); its rollout is resampled to CONTROL_STEP_M
+CONTROL_STEP_M = 0.01  # distance per control step: 0.2 m/s at ManiSkill's 20 Hz control
 
 
 def load_agent(checkpoint: str = "opa_3d", step_m: float = STEP_M):
@@ -181,8 +182,11 @@ class Planner:
     MAX_KNOTS = 20
     ROT_STEP_RAD = 0.08  # largest orientation change per control step (1.6 rad/s at 20 Hz)
 
-    def __init__(self, agent, ik, carried_name: str, carried_offset: Pose, plan_steps: int) -> None:
+    def __init__(self, agent, ik, carried_name: str, carried_offset: Pose, plan_steps: int,
+                 control_step_m: float = CONTROL_STEP_M) -> None:
         self.agent = agent
+        # control steps per policy step: the policy plans coarser than the arm moves (half the rollout cost)
+        self.sub = max(1, int(round(float(agent.step_m) / control_step_m)))
         self.ik = ik
         self.carried_name = carried_name
         self.offset = carried_offset
@@ -198,7 +202,7 @@ class Planner:
         g = self.policy_graph(graph)
         self.agent.reset(start, goal)
         poses = [start]
-        for _ in range(self.plan_steps):
+        for _ in range(max(1, self.plan_steps // self.sub)):
             poses.append(self.agent.step(poses[-1], g, goal))
             if np.linalg.norm(poses[-1].p - goal.p) < 1e-6:
                 break
@@ -215,7 +219,7 @@ class Planner:
         nominal = self.nominal(graph, start, goal)
         step_m = float(self.agent.step_m)
         # Enough steps that the goal can be met at the policy's own speed, whatever the rollout did.
-        need = max(int(np.ceil(start.distance_to(goal) / step_m)), int(np.ceil(start.angle_to(goal) / self.ROT_STEP_RAD))) + 1
+        need = max(int(np.ceil(start.distance_to(goal) / step_m)), int(np.ceil(start.angle_to(goal) / (self.sub * self.ROT_STEP_RAD)))) + 1
         if len(nominal) < need:
             nominal = nominal + [nominal[-1]] * (need - len(nominal))
         # Optimise on at most MAX_KNOTS knots (SLSQP is cubic in their number), then resample to
@@ -231,9 +235,9 @@ class Planner:
         else:
             dp = np.linalg.norm(np.diff([p.p for p in knots], axis=0), axis=1)
             limits = StepLimits(max(1.25 * stride * step_m, 1.1 * float(dp.max()), 1.5 * start.distance_to(goal) / n),
-                                float(min(max(stride * self.ROT_STEP_RAD, 1.5 * start.angle_to(goal) / n), 3.0)))
+                                float(min(max(stride * self.sub * self.ROT_STEP_RAD, 1.5 * start.angle_to(goal) / n), 3.0)))
             opt = list(project_to_goal(Trajectory.from_poses(knots), start, goal, limits).trajectory.poses())
-        carried = _resample(opt, [b - a for a, b in zip(idx[:-1], idx[1:])])
+        carried = _resample(opt, [(b - a) * self.sub for a, b in zip(idx[:-1], idx[1:])])
         return [c * self.offset_inv for c in carried]
 
     def _reachable(self, knots: List[Pose], q_start) -> List[Pose]:

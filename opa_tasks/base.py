@@ -18,7 +18,6 @@ from dataclasses import dataclass
 from typing import Any, ClassVar, Dict, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
-import sapien
 import torch
 
 from mani_skill.agents.robots import Panda
@@ -169,9 +168,9 @@ class OPATaskEnv(BaseEnv):
 
     # --- reset options --------------------------------------------------------------------------
     def reset(self, seed=None, options=None):
-        options = {} if options is None else dict(options)
-        if not isinstance(options, dict):
+        if options is not None and not isinstance(options, Mapping):
             raise ValueError(f"reset options must be a dict, got {type(options).__name__}")
+        options = {} if options is None else dict(options)
         unknown = sorted(set(options) - set(_MANISKILL_KEYS) - set(_OPA_KEYS))
         if unknown:
             raise ValueError(f"unknown reset option(s) {unknown}; allowed keys: {sorted(_MANISKILL_KEYS + _OPA_KEYS)}")

@@ -38,6 +38,7 @@ def bench_task(task_id: str, runs: int = 5, seeds: int = 20) -> Dict[str, object
         timings[mode] = {"reset": reset, "step": step}
         if mode == "rgbd":
             visible = detected = total = anywhere = 0
+            objects_seen = {o.name: 0 for o in u.catalogue.objects}
             for s in range(seeds):
                 obs, _ = env.reset(seed=s, options={"scene": "new", "scene_seed": s})
                 exp = {e.tag_id for e in expected_visible(env, obs)}
@@ -48,12 +49,16 @@ def bench_task(task_id: str, runs: int = 5, seeds: int = 20) -> Dict[str, object
                 detected += len(exp & seen)
                 total += len(u.catalogue.tag_ids())
                 anywhere += len(seen & set(u.catalogue.tag_ids()))
+                for o in u.catalogue.objects:
+                    objects_seen[o.name] += bool(seen & set(o.tag_ids))
             markers = {
                 "seeds": seeds,
                 "visible_total": visible,
                 "visible_detected_rate": detected / visible if visible else float("nan"),
                 "markers_total": total,
                 "any_camera_rate": anywhere / total if total else float("nan"),
+                # per object: fraction of seeds in which at least one of its markers was detected
+                "object_detected_rate": {n: c / seeds for n, c in objects_seen.items()} if seeds else {},
                 "camera_size": list(obs["sensor_data"][next(iter(obs["sensor_data"]))]["rgb"].shape[2:0:-1]),
             }
         env.close()

@@ -56,6 +56,9 @@ def make_catalogue() -> TaskCatalogue:
             face_marker(10, 0.14, (tx / 2, 0.0, 0.06), (1, 0, 0)),
             face_marker(11, 0.14, (-tx / 2, 0.0, 0.06), (-1, 0, 0)),
             top_marker(12, 0.1, tz / 2 + 0.17 + 0.07),
+            # on the outer faces of the arms, seen by the side cameras
+            face_marker(15, 0.068, (0.0, -ty / 2 - 0.095, 0.05), (0, -1, 0)),
+            face_marker(16, 0.068, (0.0, ty / 2 + 0.095, 0.05), (0, 1, 0)),
         ),
         color=vest, static=True,
         parts=(
@@ -134,6 +137,7 @@ class CanInspectionEnv(OPATaskEnv):
     DEFAULT_PREFERENCE = Preference("inspector", 0.35, (0.0, 0.0, 0.0, 1.0))
     CARRIED_OFFSET = CARRIED_OFFSET
     GRIP_WIDTH = CAN_D
+    CAMERA_FOV = 0.72  # a little narrower than the default: larger can tags, the bench still in view
 
     def _build_scenery(self):
         build_scenery(self.scene, "floor", floor_parts(-TABLE_HEIGHT))
@@ -184,10 +188,10 @@ class CanInspectionEnv(OPATaskEnv):
 
     def _camera_poses(self):
         return {
-            "cam_left": ((-0.30, -0.95, 0.80), (0.05, -0.05, 0.12)),
-            "cam_right": ((-0.30, 0.95, 0.80), (0.05, 0.05, 0.12)),
+            "cam_left": ((-0.55, -0.85, 0.95), (0.1, -0.12, 0.15)),
+            "cam_right": ((-0.55, 0.85, 0.95), (0.1, 0.12, 0.15)),
             "cam_overhead": ((-0.10, 0.0, 1.45), (0.05, 0.0, 0.0)),
         }
 
     def _render_camera_pose(self):
-        return (0.45, -1.5, 0.9), (-0.05, 0.05, 0.12)
+        return (-0.75, -1.35, 1.0), (0.05, 0.05, 0.15)

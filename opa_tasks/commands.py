@@ -74,6 +74,9 @@ def _bench_run(args: argparse.Namespace) -> int:
               f"markers detected {r['markers']['visible_detected_rate']:.3f} of the visible ones "
               f"({r['markers']['visible_total']} over {args.seeds} seeds), "
               f"{r['markers']['any_camera_rate']:.3f} of all markers")
+        rates = r["markers"].get("object_detected_rate", {})
+        if rates:
+            print("  objects seen (fraction of seeds): " + ", ".join(f"{n} {v:.2f}" for n, v in rates.items()))
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(results, indent=2))

@@ -62,7 +62,8 @@ def quad_mesh(side: float):
     """Vertices (4,3), triangles (2,3), normals (4,3), uvs (4,2) of a square in the z=0 plane facing +z.
 
     UV (0,0) is the top-left texel of the image (Vulkan convention), so the image's up is +y and its
-    right is +x when looking at the face from +z (not mirrored; checked by tests/test_tasks_markers.py).
+    right is +x when looking at the face from +z (not mirrored; checked by tests/test_tasks_catalogue.py
+    and, in a real render, by tests/test_tasks_conformance.py).
     """
     h = side / 2.0
     vertices = np.array([[-h, h, 0.0], [h, h, 0.0], [h, -h, 0.0], [-h, -h, 0.0]], dtype=np.float32)

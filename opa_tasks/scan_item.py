@@ -174,4 +174,4 @@ class ScanItemEnv(OPATaskEnv):
         }
 
     def _render_camera_pose(self):
-        return (0.95, -1.3, 1.05), (-0.05, 0.0, 0.2)
+        return (0.75, -1.05, 0.9), (-0.05, 0.0, 0.25)

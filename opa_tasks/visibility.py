@@ -13,7 +13,6 @@ from typing import Dict, List
 import numpy as np
 
 from opa_tasks.markers import tag_corners_in_marker_frame
-from opa_tasks.poses import Pose
 
 
 @dataclass(frozen=True)

@@ -8,12 +8,13 @@ from __future__ import annotations
 
 import os
 import time
+from dataclasses import replace
 from typing import Dict, List
 
 import numpy as np
 
 from perception.camera import camera_views
-from perception.depth import backproject, check_depth
+from perception.depth import check_depth
 from perception.marker_detection import detect_markers
 from perception.marker_pose import project
 from perception.metrics import rotation_error_deg, translation_error_mm
@@ -93,15 +94,19 @@ def bench(task: str, seed: int, reps: int, width=None, height=None, cams=(), con
     for k in ("detect", "pnp", "backproject", "icp", "total"):
         stages[f"{k}_per_frame"] = float(np.median([t[k] for t in timings]))
     stages["frame_per_camera"] = stages["total_per_frame"] / len(views)
-    rois = [(v, perceiver._roi(v, e.marker_pose, perceiver.model(n))) for n, e in first.estimates.items() for v in views]
-    rois = [(v, r) for v, r in rois if r is not None]
-    stages["backproject_per_roi"] = _median_ms(lambda: [backproject(depths[v.name], v.K, v.T_world_cam, r) for v, r in rois], reps) / max(1, len(rois))
-    icp_inputs = []
-    for n, e in first.estimates.items():
-        model = perceiver.model(n)
-        pts = [backproject(depths[v.name], v.K, v.T_world_cam, r) for v, r in rois if perceiver._roi(v, e.marker_pose, model) == r]
-        icp_inputs.append((np.vstack(pts) if pts else np.zeros((0, 3)), model, e.marker_pose, cat.get(n).symmetry))
+    stages["backproject_per_object"] = _median_ms(
+        lambda: [perceiver.object_points(views, depths, n, e.marker_pose) for n, e in first.estimates.items()], reps
+    ) / max(1, len(first.estimates))
+    icp_inputs = [(perceiver.object_points(views, depths, n, e.marker_pose), perceiver.model(n), e.marker_pose, cat.get(n).symmetry)
+                  for n, e in first.estimates.items()]
     stages["icp_per_object"] = _median_ms(lambda: [refine_icp(p, m, i, config.icp, s) for p, m, i, s in icp_inputs], reps) / max(1, len(icp_inputs))
+    # one camera alone: the "one 640x480 frame" figure (the camera that sees the most objects)
+    best = max(views, key=lambda v: len({cat.by_tag(d.tag_id)[0].name for d in first.detections[v.name] if cat.by_tag(d.tag_id)}))
+    single = Perceiver(cat, replace(config, cameras=(best.name,)))
+    single.perceive(obs)
+    one = [single.perceive(obs) for _ in range(reps)]
+    stages["single_camera_frame"] = float(np.median([r.timings_ms["total"] for r in one]))
+    single_info = {"camera": best.name, "objects_found": len(one[-1].estimates)}
 
     comparison = {}
     for backend in ("aruco", "apriltag"):
@@ -124,5 +129,6 @@ def bench(task: str, seed: int, reps: int, width=None, height=None, cams=(), con
         "n_objects_found": len(first.estimates), "n_tags": n_tags,
         "load_average_1min": os.getloadavg()[0],
         "stages_ms_median": stages,
+        "single_camera": single_info,
         "detector_comparison": comparison,
     }

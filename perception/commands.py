@@ -27,12 +27,15 @@ def _scene_args(p: argparse.ArgumentParser) -> None:
                    help="move camera NAME to eye e looking at target t (world, m); repeatable")
     p.add_argument("--backend", default="aruco", choices=("aruco", "apriltag"), help="marker detector")
     p.add_argument("--no-icp", action="store_true", help="marker (+depth distance) poses only, no ICP")
+    p.add_argument("--use-cameras", default=None, metavar="NAME[,NAME]",
+                   help="perceive with these cameras only (default: all cameras of the task)")
 
 
 def _perception_config(args):
     from perception.pipeline import PerceptionConfig
 
-    return PerceptionConfig(backend=args.backend, use_icp=not args.no_icp)
+    cams = tuple(c for c in args.use_cameras.split(",") if c) if args.use_cameras else None
+    return PerceptionConfig(backend=args.backend, use_icp=not args.no_icp, cameras=cams)
 
 
 def _cameras(args):

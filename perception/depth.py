@@ -66,25 +66,21 @@ def backproject(
     u0, v0, u1, v1 = max(0, u0), max(0, v0), min(w, u1), min(h, v1)
     if u1 - u0 < 2 or v1 - v0 < 2:
         return np.zeros((0, 3))
-    crop = np.ascontiguousarray(depth_mm[v0:v1, u0:u1])
+    raw = depth_mm[v0:v1, u0:u1]
+    # metres, with the truncation undone (+0.5 mm) on valid pixels; holes stay 0 and are skipped
+    crop = np.where(raw > 0, (raw.astype(np.float32) + TRUNCATION_BIAS_MM) / np.float32(MM_PER_M), np.float32(0.0))
     intr = o3d.camera.PinholeCameraIntrinsic(
         u1 - u0, v1 - v0, float(K[0, 0]), float(K[1, 1]), float(K[0, 2]) - u0, float(K[1, 2]) - v0
     )
     pcd = o3d.geometry.PointCloud.create_from_depth_image(
-        o3d.geometry.Image(crop),
+        o3d.geometry.Image(np.ascontiguousarray(crop, dtype=np.float32)),
         intr,
         np.linalg.inv(T_world_cam),  # open3d wants world -> camera
-        depth_scale=MM_PER_M,
+        depth_scale=1.0,
         depth_trunc=depth_trunc_m,
         stride=stride,
     )
-    pts = np.asarray(pcd.points)
-    if len(pts) == 0:
-        return np.zeros((0, 3))
-    # undo the truncation: move each point 0.5 mm further along its ray (scale about the camera centre)
-    c = T_world_cam[:3, 3]
-    z = (pts - c) @ T_world_cam[:3, 2]
-    return c + (pts - c) * (1.0 + (TRUNCATION_BIAS_MM / MM_PER_M) / np.maximum(z, 1e-6))[:, None]
+    return np.asarray(pcd.points)
 
 
 def depth_at(depth_mm: np.ndarray, uv: np.ndarray) -> np.ndarray:

@@ -244,14 +244,15 @@ def evaluate(cfg: EvalConfig, log=print) -> dict:
         occ_recs: List[ObjectRecord] = []
         frame_ms: List[float] = []
         stage_ms: Dict[str, List[float]] = {}
-        tracking = {"hidden_frames": 0, "hidden_tracked": 0, "hidden_missing": 0}
+        tracking = {"hidden_frames": 0, "hidden_seen_before": 0, "hidden_tracked": 0, "hidden_never_seen": 0}
         cam_info = {}
         for i in range(cfg.n):
             obs, _ = env.reset(seed=cfg.seed + i, options=scene_options(cfg.seed + i))
             rest_q = u.agent.robot.get_qpos()[0].cpu().numpy().copy()
             gt = u.ground_truth_poses()
             tracker = Tracker()
-            views = camera_views(obs)
+            used = list(cfg.perception.cameras) if cfg.perception.cameras else None
+            views = camera_views(obs, used)
             cam_info = {v.name: [int(v.shape[1]), int(v.shape[0])] for v in views}
             if i == 0:  # warm-up: lazy imports (open3d) and model clouds are not per-frame costs
                 perceiver.perceive(obs)
@@ -262,25 +263,32 @@ def evaluate(cfg: EvalConfig, log=print) -> dict:
                 stage_ms.setdefault(k, []).append(v)
             recs = score_frame(res, views, cat, gt, "rest")
             rest_recs += recs
+            seen = {r.name for r in recs if r.detected}
             if cfg.occlusion:
                 for q in occluding_postures(env) + [rest_q]:
                     o = render_with_qpos(env, q)
                     gt = u.ground_truth_poses()  # dynamic objects may not move: no physics step is taken
                     r2 = perceiver.perceive(o, tracker)
-                    fr = score_frame(r2, camera_views(o), cat, gt, "occluding")
+                    fr = score_frame(r2, camera_views(o, used), cat, gt, "occluding")
                     occ_recs += fr
                     for r in fr:
                         if not r.visible:
                             tracking["hidden_frames"] += 1
-                            tracking["hidden_tracked"] += int(r.in_graph and not r.fresh)
-                            tracking["hidden_missing"] += int(not r.in_graph)
+                            if r.name in seen:  # hidden now, measured earlier: must be tracked, not dropped
+                                tracking["hidden_seen_before"] += 1
+                                tracking["hidden_tracked"] += int(r.in_graph)
+                            else:
+                                tracking["hidden_never_seen"] += int(not r.in_graph)
+                        if r.detected:
+                            seen.add(r.name)
                 render_with_qpos(env, rest_q)
             log(f"scene {i}: detected {sum(r.detected for r in recs)}/{sum(r.visible for r in recs)} visible, "
                 f"frame {frame_ms[-1]:.1f} ms")
         names = cat.names()
         out = {
             "task": cfg.task, "seed": cfg.seed, "n": cfg.n, "cameras": cam_info,
-            "config": {"backend": cfg.perception.backend, "use_icp": cfg.perception.use_icp},
+            "config": {"backend": cfg.perception.backend, "use_icp": cfg.perception.use_icp,
+                       "cameras_used": list(cfg.perception.cameras) if cfg.perception.cameras else "all"},
             **_summary(rest_recs, names),
         }
         out["overall"]["frame_ms_median"] = float(np.median(frame_ms))
@@ -289,7 +297,7 @@ def evaluate(cfg: EvalConfig, log=print) -> dict:
         if cfg.occlusion:
             occ = _summary(occ_recs, names)
             t = tracking
-            occ["overall"]["hidden_tracked_rate"] = t["hidden_tracked"] / t["hidden_frames"] if t["hidden_frames"] else None
+            occ["overall"]["hidden_tracked_rate"] = t["hidden_tracked"] / t["hidden_seen_before"] if t["hidden_seen_before"] else None
             occ["overall"].update(t)
             out["occluded"] = occ
         return out

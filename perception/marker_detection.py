@@ -14,6 +14,7 @@ from typing import List
 import numpy as np
 
 BACKENDS = ("aruco", "apriltag")
+APRILTAG_PIXEL_OFFSET = 0.5
 
 
 @dataclass(frozen=True)
@@ -83,7 +84,8 @@ def detect_markers(rgb, backend: str = "aruco", camera: str = "") -> List[Marker
         found = [] if ids is None else [(int(i), c.reshape(4, 2)) for i, c in zip(ids.ravel(), corners)]
     elif backend == "apriltag":
         # pupil-apriltags wraps the other way round (TR, TL, BL, BR in the image): reorder to aruco's.
-        found = [(int(d.tag_id), np.asarray(d.corners)[[1, 0, 3, 2]]) for d in _apriltag_detector().detect(gray)]
+        # Its coordinates also put pixel centres at +0.5 (measured: a square edge at 99.5 reads 99.9).
+        found = [(int(d.tag_id), np.asarray(d.corners)[[1, 0, 3, 2]] - APRILTAG_PIXEL_OFFSET) for d in _apriltag_detector().detect(gray)]
     else:
         raise ValueError(f"marker backend: unknown {backend!r}, allowed: {', '.join(BACKENDS)}")
     found.sort(key=lambda t: (t[0], float(t[1][:, 0].mean())))

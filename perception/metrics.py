@@ -1,8 +1,8 @@
 """Pose errors that respect an object's shape symmetry, and ADD / ADD-S.
 
-symmetry (catalogue): "none"; "cylinder_z" (any turn about the object's z, plus the flip if the
-cylinder is also symmetric end-to-end is NOT assumed); "box" (the proper rotations that map the
-box onto itself: the three half-turns, more when two sides are equal).
+symmetry (catalogue): "none"; "cylinder_z" (any turn about the object's z is equivalent; an
+end-to-end flip is not, caps and handles differ); "box" (the proper rotations that map the box
+onto itself: the three half-turns, and quarter-turns too about an axis whose two sides are equal).
 """
 from __future__ import annotations
 

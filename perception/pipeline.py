@@ -8,13 +8,13 @@ from __future__ import annotations
 import time
 import warnings
 from collections import defaultdict
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Dict, List, Optional, Tuple
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from opa_tasks.poses import Pose, wxyz_to_xyzw, xyzw_to_wxyz
+from opa_tasks.poses import Pose
 from perception.camera import CameraView, camera_views
 from perception.depth import backproject, check_depth, depth_at
 from perception.marker_detection import MarkerDetection, detect_markers
@@ -217,6 +217,20 @@ class Perceiver:
         u1, v1 = np.ceil(uv.max(axis=0)).astype(int) + m + 1
         return int(u0), int(v0), int(u1), int(v1)
 
+    def object_points(self, views, depths, name: str, pose: Pose) -> np.ndarray:
+        """World points of every depth camera's ROI around the object's box at ``pose`` (strided if large)."""
+        model = self.model(name)
+        clouds = []
+        for v in views:  # every camera with depth that sees the object's box helps
+            if depths.get(v.name) is None:
+                continue
+            roi = self._roi(v, pose, model)
+            if roi is not None:
+                npx = max(1, (roi[2] - roi[0]) * (roi[3] - roi[1]))
+                stride = max(1, int(np.ceil(np.sqrt(npx / self.config.roi_max_pixels))))
+                clouds.append(backproject(depths[v.name], v.K, v.T_world_cam, roi, stride=stride))
+        return np.vstack(clouds) if clouds else np.zeros((0, 3))
+
     # --- one step ---------------------------------------------------------------------------
     def perceive(self, observation: dict, tracker: Optional[Tracker] = None, step: Optional[int] = None) -> PerceptionResult:
         cfg, cat = self.config, self.catalogue
@@ -277,16 +291,7 @@ class Perceiver:
             if cfg.use_icp:
                 t0 = time.perf_counter()
                 model = self.model(name)
-                clouds = []
-                for v in views:  # every camera with depth that sees the object's box helps
-                    if depths[v.name] is None:
-                        continue
-                    roi = self._roi(v, marker_pose, model)
-                    if roi is not None:
-                        npx = max(1, (roi[2] - roi[0]) * (roi[3] - roi[1]))
-                        stride = max(1, int(np.sqrt(npx / cfg.roi_max_pixels)))
-                        clouds.append(backproject(depths[v.name], v.K, v.T_world_cam, roi, stride=stride))
-                pts = np.vstack(clouds) if clouds else np.zeros((0, 3))
+                pts = self.object_points(views, depths, name, marker_pose)
                 t1 = time.perf_counter()
                 t["backproject"] += t1 - t0
                 est.icp = refine_icp(pts, model, marker_pose, cfg.icp, cat.get(name).symmetry)

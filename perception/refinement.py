@@ -15,7 +15,6 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy.spatial import cKDTree
-from scipy.spatial.transform import Rotation
 
 from opa_tasks.poses import Pose
 
@@ -26,14 +25,15 @@ SUPPORT_SLICE_M = 0.003
 
 @dataclass(frozen=True)
 class IcpConfig:
-    crop_margin_m: float = 0.012  # keep observed points this close to the model at the marker pose
+    crop_margin_m: float = 0.008  # keep observed points this close to the model at the marker pose
     max_corr_m: float = 0.006  # correspondence distance of the (single-scale) ICP
     iterations: int = 10
+    converged_m: float = 5e-5  # stop once a step moves the object's extent by less than this
     min_points: int = 40
     min_fitness: float = 0.6
     max_rmse_m: float = 0.003  # point-to-plane
-    max_shift_m: float = 0.02  # a refinement moving further than this from the markers failed
-    max_turn_deg: float = 10.0
+    max_shift_m: float = 0.004  # the depth-checked marker pose is ~1-2 mm good: ICP refines it, never overrules it
+    max_turn_deg: float = 5.0
     max_points: int = 300  # subsample the observed cloud for speed (deterministic stride)
     min_rel_eig: float = 0.02  # directions weaker than this (relative) are left at the marker's value
 
@@ -96,8 +96,8 @@ class ModelCloud:
         # and next to a side face they drag the object sideways. The bottom itself is never seen.
         keep &= points_obj[:, 2] > self.lo[2] + SUPPORT_SLICE_M
         pts = points_obj[keep]
-        if len(pts) > 4 * max_points:  # deterministic thinning before the tree query
-            pts = pts[:: len(pts) // (4 * max_points)]
+        if len(pts) > 2 * max_points:  # deterministic thinning before the tree query
+            pts = pts[:: len(pts) // (2 * max_points)]
         d, _ = self.tree.query(pts, distance_upper_bound=margin)
         return pts[np.isfinite(d)]
 
@@ -139,7 +139,11 @@ def refine_icp(
     T_world_obj = init * D^-1. ``symmetry`` is accepted for the record; the degenerate-direction
     test already keeps the marker's turn about a cylinder's axis.
     """
-    pts_obj = model.crop(init.inv().transform_points(scene_world), cfg.crop_margin_m, cfg.max_points) if len(scene_world) else scene_world
+    import cv2
+
+    T_obj_world = np.linalg.inv(init.matrix())
+    pts_obj = scene_world @ T_obj_world[:3, :3].T + T_obj_world[:3, 3]
+    pts_obj = model.crop(pts_obj, cfg.crop_margin_m, cfg.max_points) if len(pts_obj) else pts_obj
     n = len(pts_obj)
     if n < cfg.min_points:
         return IcpResult(init, False, 0.0, float("inf"), n, f"only {n} depth points near the object")
@@ -152,9 +156,9 @@ def refine_icp(
         step, _ = _solve_step(src, model, corr, cfg.min_rel_eig)
         if step is None:
             break
-        dR = Rotation.from_rotvec(step[:3]).as_matrix()
+        dR = cv2.Rodrigues(step[:3].reshape(3, 1))[0]  # scipy's Rotation costs more than the step itself
         R, t = dR @ R, dR @ t + step[3:]
-        if np.linalg.norm(step[:3]) * model.scale < 1e-5 and np.linalg.norm(step[3:]) < 1e-5:
+        if it >= 2 and np.linalg.norm(step[:3]) * model.scale < cfg.converged_m and np.linalg.norm(step[3:]) < cfg.converged_m:
             break
     D = Pose.from_rotation(R, t)
     refined = init * D.inv()

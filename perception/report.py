@@ -36,6 +36,7 @@ def eval_table(out: dict) -> str:
              "", "robot at rest:", ""] + _rows(out)
     if "occluded" in out:
         oc = out["occluded"]["overall"]
-        lines += ["", f"arm reaching over the objects: hidden object-frames {oc['hidden_frames']}, "
-                      f"tracked {oc['hidden_tracked']}, missing {oc['hidden_missing']}", ""] + _rows(out["occluded"])
+        lines += ["", f"arm reaching over the objects: object-frames with no visible marker {oc['hidden_frames']}; "
+                      f"of those seen earlier {oc['hidden_seen_before']}, kept as tracked {oc['hidden_tracked']}; "
+                      f"never seen (so missing) {oc['hidden_never_seen']}", ""] + _rows(out["occluded"])
     return "\n".join(lines)

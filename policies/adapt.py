@@ -78,6 +78,7 @@ class AdaptResult:
     position_loss: float
     rotation_loss: float
     stop_reason: str = ""
+    cpu_time_s: float = 0.0  # process CPU time: the wall time without other processes' share of the cores
 
 
 def validate_perturbation(perturbation: Perturbation) -> None:
@@ -142,6 +143,24 @@ def _random_offsets(gen: torch.Generator, shape, dim: int) -> torch.Tensor:
     return q / q.norm(dim=-1, keepdim=True)
 
 
+NEAR_SRD = 2.0
+
+
+def objects_near_correction(policy: OPAPolicy, scene: SceneTensors, perturbation: Perturbation) -> List[str]:
+    """Objects the correction passes within NEAR_SRD size-relative distance of (else the nearest one).
+
+    Only these are adapted by default: an object the correction never comes near gets (almost) no
+    gradient, and Adam, which normalises step sizes, would still walk its features to random values."""
+    dim = policy.config.dim
+    pts = np.array([pose_position(p, dim) for p in perturbation.poses])
+    x0, x1 = pts[0], pts[-1]
+    pts = np.concatenate([pts, x0[None] + np.linspace(0, 1, 11)[:, None] * (x1 - x0)[None]])
+    d = np.linalg.norm(pts[:, None] - scene.positions.numpy()[None].astype(float), axis=-1)
+    srd = (d / (scene.radii.numpy()[None].astype(float) + policy.config.agent_radius)).min(0)
+    near = [n for n, v in zip(scene.names, srd) if v < NEAR_SRD]
+    return near or [scene.names[int(np.argmin(srd))]]
+
+
 def adapt(agent_or_policy: Union[OPAAgent, OPAPolicy], graph: SceneGraph, perturbation: Perturbation,
           budget_s: float = 1.0, *, start: Optional[Pose] = None, goal: Optional[Pose] = None,
           names: Optional[Sequence[str]] = None, config: Optional[AdaptConfig] = None,
@@ -150,9 +169,11 @@ def adapt(agent_or_policy: Union[OPAAgent, OPAPolicy], graph: SceneGraph, pertur
 
     agent_or_policy: an `OPAAgent` (its features are the starting point and are updated in place;
         start/goal default to the agent's) or an `OPAPolicy` (start and goal must be given).
-    names: objects to adapt (default: every object in `graph`); the others keep their features.
+    names: objects to adapt (default: `objects_near_correction`, those the correction passes within
+        2 size-relative distances of, else the nearest); the others keep their features.
     initial: starting features per name when adapting a bare policy (default "ignore")."""
     t_start = time.perf_counter()
+    cpu_start = time.process_time()
     validate_perturbation(perturbation)
     if not (np.isfinite(budget_s) and budget_s > 0):
         raise ValueError(f"adapt budget_s must be a finite number > 0 (seconds), got {budget_s!r}")
@@ -170,10 +191,14 @@ def adapt(agent_or_policy: Union[OPAAgent, OPAPolicy], graph: SceneGraph, pertur
     scene = SceneTensors.from_graph(graph, dim)
     if len(scene.names) == 0:
         raise ValueError("adapt: the scene graph has no objects, so there is nothing to adapt")
-    names = list(scene.names) if names is None else list(names)
+    if names is None:
+        names = objects_near_correction(policy, scene, perturbation)
+    names = list(names)
     unknown = [n for n in names if n not in scene.names]
     if unknown:
         raise ValueError(f"adapt names {unknown} are not in the scene graph (objects: {list(scene.names)})")
+    if not names:
+        raise ValueError("adapt names is empty: nothing to adapt")
     if agent:
         current = {n: f.copy() for n, f in zip(scene.names, agent.features_for(scene.names))}
     else:
@@ -297,7 +322,6 @@ def adapt(agent_or_policy: Union[OPAAgent, OPAPolicy], graph: SceneGraph, pertur
     # orientation at the correction's states), so each takes its own best restart.
     kp = int(torch.argmin(best_p)) if torch.isfinite(best_p).any() else 0
     kr = int(torch.argmin(best_r)) if torch.isfinite(best_r).any() else 0
-    k = kp
     out = {n: current[n].copy() for n in scene.names}
     for j, n in enumerate(names):
         o = best[2][kr, j].numpy().astype(np.float64)
@@ -309,4 +333,4 @@ def adapt(agent_or_policy: Union[OPAAgent, OPAPolicy], graph: SceneGraph, pertur
     if agent:
         agent.features.update(out)
     return AdaptResult(out, history, time.perf_counter() - t_start, stop == "converged", it, R, (kp, kr),
-                       float(best_p[kp]), float(best_r[kr]), stop)
+                       float(best_p[kp]), float(best_r[kr]), stop, time.process_time() - cpu_start)

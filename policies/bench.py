@@ -82,13 +82,15 @@ def run_bench(policy: OPAPolicy, repeats: int = 200, restarts: Sequence[int] = R
                  "load_average_1min": os.getloadavg()[0] if hasattr(os, "getloadavg") else None}
     out["forward_ms_median"] = {str(n): forward_ms(policy, n, repeats) for n in OBJECT_COUNTS}
     out["agent_step_ms_median"] = {str(n): agent_step_ms(policy, n, max(10, repeats // 4)) for n in OBJECT_COUNTS}
-    adapt_t, rot_err, pos_ok = {}, {}, {}
+    adapt_t, adapt_cpu, rot_err, pos_ok = {}, {}, {}, {}
     for r in restarts:
         rows = [eval_scene(policy, seed, i, 1.0, AdaptConfig(restarts=r)) for i in range(scenes)]
         adapt_t[str(r)] = float(np.median([row["adapt_time_s"] for row in rows]))
+        adapt_cpu[str(r)] = float(np.median([row["adapt_cpu_s"] for row in rows]))
         rot_err[str(r)] = float(np.median([row["rot_err_after_deg"] for row in rows]))
         pos_ok[str(r)] = float(np.mean([row["position_correct"] for row in rows]))
     out["adapt_s_median_vs_restarts"] = adapt_t
+    out["adapt_cpu_s_median_vs_restarts"] = adapt_cpu
     out["adapt_rotation_error_deg_median_vs_restarts"] = rot_err
     out["adapt_position_correct_rate_vs_restarts"] = pos_ok
     out["adapt_scenes"] = scenes

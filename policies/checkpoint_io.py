@@ -90,7 +90,10 @@ def load_policy(path: Union[str, Path]) -> OPAPolicy:
     blob = read_checkpoint(path)
     check_config_matches(blob["policy_config"], blob["state_dict"], str(path))
     policy = OPAPolicy(PolicyConfig.from_dict(blob["policy_config"]))
-    policy.load_state_dict(blob["state_dict"])
+    try:
+        policy.load_state_dict(blob["state_dict"])
+    except RuntimeError as exc:  # same sizes, other layout: e.g. a file from an older architecture
+        raise ValueError(f"{path}: weights do not fit this code's OPAPolicy ({str(exc).splitlines()[-1].strip()})") from None
     policy.eval()
     policy.checkpoint_info = {"path": str(path), "config": blob["config"], "metrics": blob["metrics"]}
     return policy

@@ -96,7 +96,8 @@ def _eval_run(args: argparse.Namespace) -> int:
     print(f"{'position correct rate':28s}{b['position_correct_rate']:>10.3f}{a['position_correct_rate']:>10.3f}")
     print(f"{'rotation error median (deg)':28s}{b['rotation_error_deg_median']:>10.2f}{a['rotation_error_deg_median']:>10.2f}")
     print(f"{'rotation error p90 (deg)':28s}{b['rotation_error_deg_p90']:>10.2f}{a['rotation_error_deg_p90']:>10.2f}")
-    print(f"adaptation time median {res['adapt_time_s_median']:.3f} s (p90 {res['adapt_time_s_p90']:.3f} s), "
+    print(f"adaptation time median {res['adapt_time_s_median']:.3f} s wall (p90 {res['adapt_time_s_p90']:.3f} s), "
+          f"{res['adapt_cpu_time_s_median']:.3f} s CPU, "
           f"converged {res['converged_rate']:.2f}, n={res['n']}, seed={args.seed}")
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
@@ -108,16 +109,20 @@ def _bench_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--checkpoint", default="opa_3d", help="registry name or checkpoint file")
     p.add_argument("--json", type=Path, default=None)
     p.add_argument("--repeats", type=int, default=200, help="forward calls per object count")
+    p.add_argument("--scenes", type=int, default=10, help="synthetic scenes per restart count for the adaptation timing")
 
 
 def _bench_run(args: argparse.Namespace) -> int:
     from policies.bench import run_bench
     from policies.resolve import load_checkpoint
 
-    res = run_bench(load_checkpoint(args.checkpoint), repeats=args.repeats)
+    if args.repeats < 1 or args.scenes < 1:
+        raise ValueError(f"--repeats and --scenes must be >= 1, got {args.repeats} and {args.scenes}")
+    res = run_bench(load_checkpoint(args.checkpoint), repeats=args.repeats, scenes=args.scenes)
     print("forward ms (median):", {k: round(v, 4) for k, v in res["forward_ms_median"].items()})
     print("agent step ms (median):", {k: round(v, 4) for k, v in res["agent_step_ms_median"].items()})
-    print("adaptation s vs restarts (median):", {k: round(v, 4) for k, v in res["adapt_s_median_vs_restarts"].items()})
+    print("adaptation s vs restarts (median wall):", {k: round(v, 4) for k, v in res["adapt_s_median_vs_restarts"].items()})
+    print("adaptation s vs restarts (median CPU):", {k: round(v, 4) for k, v in res["adapt_cpu_s_median_vs_restarts"].items()})
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(res, indent=2))

@@ -1,7 +1,8 @@
 """`opa eval synthetic`: one-shot adaptation on held-out synthetic scenes (paper sec. V-B experiment).
 
 Scene i of seed S (rng ``[S, i, 7]``, disjoint from the training streams): start, goal, and ONE new
-object near the straight path, whose true behaviour is drawn at random: attract or repel for
+object near the straight path (0.2-0.6 of its reach off the line, so the ignore rollout neither
+misses it nor runs through its centre, and both "closer" and "farther" are possible), whose true behaviour is drawn at random: attract or repel for
 position, and an arbitrary offset (uniform on SO(3) in 3-D, on the circle in 2-D; the training
 offset is one fixed rotation) that the carried object must keep relative to the object near it.
 The expert is the elastic band for that behaviour with the rotation expert's orientation. The policy
@@ -16,7 +17,8 @@ Metrics (before = ignore initialisation, after = adapted):
       adaptation the policy *is* the ignore rollout, so this is 0 by construction.
   rotation_error_deg_median / _p90: angle between the rollout's orientation at its closest approach
       to the object and the object's orientation times the true offset.
-  adapt_time_s_median: wall time of `adapt` per scene (budget --budget seconds).
+  adapt_time_s_median: wall time of `adapt` per scene (budget --budget seconds); on a machine whose
+      cores are shared, adapt_cpu_time_s_median (this process's CPU time) is the load-free figure.
 """
 from __future__ import annotations
 
@@ -66,7 +68,7 @@ def make_scene(policy: OPAPolicy, seed: int, index: int, step: float = syn.DEFAU
     ra = policy.config.agent_radius
     rng = np.random.default_rng([seed, index, EVAL_STREAM])
     start, goal = syn.sample_start_goal(rng, dim)
-    po, ro = syn.sample_object_near_path(rng, start, goal, ra, max_lateral=0.6, along=(0.35, 0.65))
+    po, ro = syn.sample_object_near_path(rng, start, goal, ra, max_lateral=0.6, along=(0.35, 0.65), min_lateral=0.2)
     kind = "attract" if rng.random() < 0.5 else "repel"
     offset = rng.uniform(-np.pi, np.pi) if dim == 2 else Rotation.random(random_state=int(rng.integers(2**31 - 1)))
     rs = syn.random_orientation(rng, dim)
@@ -119,7 +121,7 @@ def eval_scene(policy: OPAPolicy, seed: int, index: int, budget_s: float, adapt_
     reached = np.linalg.norm(after[-1].p - sc.goal.p) * 10.0 <= step + 1e-6
     return {"index": index, "kind": sc.kind, "min_dist_before": db / sc.reach, "min_dist_after": da / sc.reach,
             "position_correct": bool(correct), "rot_err_before_deg": _angle_deg(before[kb], sc.desired, dim),
-            "rot_err_after_deg": _angle_deg(after[ka], sc.desired, dim), "adapt_time_s": res.wall_time_s,
+            "rot_err_after_deg": _angle_deg(after[ka], sc.desired, dim), "adapt_time_s": res.wall_time_s, "adapt_cpu_s": res.cpu_time_s,
             "adapt_iters": res.iterations, "converged": res.converged, "goal_reached_after": bool(reached)}
 
 
@@ -135,6 +137,7 @@ def summarize(rows: List[Dict]) -> Dict:
     return {"before": block("before"), "after": block("after"),
             "adapt_time_s_median": float(np.median([r["adapt_time_s"] for r in rows])),
             "adapt_time_s_p90": float(np.percentile([r["adapt_time_s"] for r in rows], 90)),
+            "adapt_cpu_time_s_median": float(np.median([r["adapt_cpu_s"] for r in rows])),
             "converged_rate": float(np.mean([r["converged"] for r in rows])),
             "position_correct_rate_attract": float(np.mean([r["position_correct"] for r in att])) if att else None,
             "position_correct_rate_repel": float(np.mean([r["position_correct"] for r in rep])) if rep else None,

@@ -12,8 +12,10 @@ Rotation network (nodes: objects + start + goal). Edge input per node i:
     rotation preference c_R,i (Fr). Start and goal are imaginary objects with identity offset.
 Each relation network: MLP f1 -> edge feature, MLP f2 -> attention logit, softmax over nodes;
 the aggregator sums the weighted edges and normalises (2-D rotation: one unit vector; 3-D: each
-axis normalised, y Gram-Schmidt'ed against x). The rotation edge MLP is residual around the
-modified orientation, so the learned offset, not the MLP, carries the relative rotation.
+axis normalised, y Gram-Schmidt'ed against x). The rotation edge MLP outputs a positive magnitude
+that scales the modified orientation (edges are weighted rotations), so the learned offset, not the
+MLP, carries the relative rotation: a free MLP output absorbs a fixed rotation (in 2-D it is linear)
+and leaves the offset meaningless.
 
 Learned per-type tables are used in training (position: repel / attract / goal; rotation:
 ignore / care / start / goal, plus one learned care offset). At test time every object gets its
@@ -152,7 +154,7 @@ class OPAPolicy(nn.Module):
         with torch.random.fork_rng(devices=[]):  # seeded MLP initialisation without touching the caller's RNG
             torch.manual_seed(seed)
             self.pos_net = RelationNetwork(c.dim + 2 + c.pos_feat_dim, c.dim, c.hidden, c.layers)
-            self.rot_net = RelationNetwork(c.rot_dim + 1 + c.rot_feat_dim, c.rot_dim, c.hidden, c.layers)
+            self.rot_net = RelationNetwork(c.rot_dim + 1 + c.rot_feat_dim, 1, c.hidden, c.layers)
         self.pos_table = nn.Parameter(0.1 * torch.randn(len(POS_TYPES), c.pos_feat_dim, generator=gen))
         self.rot_table = nn.Parameter(0.1 * torch.randn(len(ROT_TYPES), c.rot_feat_dim, generator=gen))
         # Starts at identity: the offset is then pulled straight toward the true one (no 180-deg saddle).
@@ -195,8 +197,11 @@ class OPAPolicy(nn.Module):
         _, _, srd = self._size_relative_distance(agent, nodes_p, nodes_r)
         mod = self.modified_orientation(nodes_rot, offsets)
         x = torch.cat([mod, srd.unsqueeze(-1), c_r], dim=-1)
-        e, a = self.rot_net(x, mask)
-        e = mod + e  # residual: the edge is the (offset) node orientation plus a learned correction
+        gain, a = self.rot_net(x, mask)
+        # The edge is the node's (offset) orientation times a positive learned magnitude: edges are
+        # weighted rotations, so only the offset can rotate (an MLP could absorb a fixed rotation,
+        # which in 2-D is linear, and the learned offset would then mean nothing).
+        e = nn.functional.softplus(gain + 1.0) * mod
         w = (a.unsqueeze(-1) * e).sum(-2)
         return (safe_normalize(w) if self.config.dim == 2 else gram_schmidt_6d(w)), a
 

@@ -56,17 +56,18 @@ def sample_start_goal(rng: np.random.Generator, dim: int) -> Tuple[np.ndarray, n
 
 def sample_object_near_path(rng: np.random.Generator, start: np.ndarray, goal: np.ndarray,
                             agent_radius: float = DEFAULT_AGENT_RADIUS, max_lateral: float = 0.8,
-                            along: Tuple[float, float] = (0.3, 0.7)) -> Tuple[np.ndarray, float]:
+                            along: Tuple[float, float] = (0.3, 0.7), min_lateral: float = 0.05) -> Tuple[np.ndarray, float]:
     """An object between start and goal whose reach the straight line crosses (lateral offset < reach).
 
-    along: range of the object's position along start->goal, as a fraction."""
+    along: range of the object's position along start->goal, as a fraction; min_lateral/max_lateral:
+    range of its distance from the straight line, as a fraction of its reach."""
     radius = rng.uniform(*RADIUS_RANGE)
     axis = goal - start
     u = axis / np.linalg.norm(axis)
     lat = random_unit(rng, len(start))
     lat = lat - (lat @ u) * u
     lat /= np.linalg.norm(lat) + 1e-12
-    p = start + rng.uniform(*along) * axis + lat * rng.uniform(0.05, max_lateral) * (radius + agent_radius)
+    p = start + rng.uniform(*along) * axis + lat * rng.uniform(min_lateral, max_lateral) * (radius + agent_radius)
     return p, radius
 
 

@@ -265,8 +265,11 @@ def test_bad_shipped_copy_falls_back_to_download(tmp_path, http):
     assert reg.path("tiny", policy=FAST, progress=False) == reg.cache_dir / "tiny.pt"
     offline = Registry(manifest_path=reg.manifest_path, cache_dir=tmp_path / "empty", log=lambda s: None,
                        environ={"OPA_OFFLINE": "1"})
-    with pytest.raises(FileNotFoundError, match="OPA_OFFLINE"):
+    with pytest.raises(FileNotFoundError, match="OPA_OFFLINE.*shipped copy .*tiny.pt does not match.*size 43, expected"):
         offline.path("tiny")
+    no_host = Registry(manifest_path=reg.manifest_path, cache_dir=tmp_path / "empty", log=lambda s: None, environ={})
+    with pytest.raises(ValueError, match="need OPA_CHECKPOINT_BASE_URL.*opa checkpoints register"):
+        no_host.path("tiny")
 
 
 def test_proxy_from_environment_is_used(tmp_path, http, monkeypatch):

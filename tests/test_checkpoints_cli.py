@@ -74,7 +74,7 @@ def test_list_download_verify_path(repo, capsys):
     assert opa(repo, "verify", "beta") == 1
     assert "beta  cached  MISMATCH" in capsys.readouterr().out
     assert opa(repo, "path", "beta", "--offline") == 2  # a bad copy is never handed out
-    assert "neither shipped" in capsys.readouterr().err
+    assert "has no verified local copy" in capsys.readouterr().err
 
 
 def test_unknown_name_exits_2_and_lists_known(repo, capsys):

@@ -1,5 +1,5 @@
 """The closed loop with the pretrained policy: goal reaching, and one-shot adaptation from a shipped perturbation."""
-import dataclasses
+import json
 
 import numpy as np
 import pytest
@@ -108,3 +108,29 @@ def test_demo_refuses_a_bad_preference(capsys):
 
     assert main(["demo", "--preference", '{"distanse": 0.3}', "--out", "/nonexistent/never"]) == 2
     assert "distanse" in capsys.readouterr().err
+
+
+def test_demo_cli_writes_the_table(tmp_path, capsys):
+    from opa.cli import main
+
+    out = tmp_path / "demo"
+    assert main(["demo", "--no-perception", "--new-scenes", "1", "--no-video", "--out", str(out), "--json", str(tmp_path / "t.json")]) == 0
+    printed = capsys.readouterr().out
+    assert "before" in printed and "after" in printed and "wall time" in printed
+    table = json.loads((tmp_path / "t.json").read_text())
+    for when in ("before", "after"):
+        for scene in ("train_scene", "new_scenes"):
+            assert set(table[when][scene]) >= {"position_loss_m", "rotation_loss_rad", "goal_reached_rate"}
+    assert table["after"]["train_scene"]["position_loss_m"] < table["before"]["train_scene"]["position_loss_m"]
+    assert (out / "paths.png").stat().st_size > 10_000
+
+
+def test_demo_with_a_custom_preference_uses_a_fresh_correction(tmp_path, capsys):
+    from opa.cli import main
+
+    pref = '{"distance": 0.3}'
+    assert main(["demo", "--no-perception", "--new-scenes", "1", "--no-video", "--out", str(tmp_path), "--preference", pref]) == 0
+    table = json.loads((tmp_path / "demo.json").read_text())
+    assert table["preference"]["distance"] == 0.3 and table["preference"]["target"] == "inspector"
+    assert table["perturbation"].startswith("fresh")
+    assert table["after"]["train_scene"]["position_loss_m"] < table["before"]["train_scene"]["position_loss_m"]

@@ -173,3 +173,20 @@ def test_agent_starts_new_objects_at_ignore_and_keeps_features_by_name(policy3):
     assert step == pytest.approx(0.02, rel=1e-4)
     with pytest.raises(ValueError, match="duplicate"):
         agent.step(start, SceneGraph(nodes=graph.nodes * 2), goal)
+
+
+def test_objects_the_correction_never_comes_near_keep_their_features(policy3):
+    dim = 3
+    rng = np.random.default_rng(106)
+    s, g, p, r, _ = _scene(rng, dim, policy3)
+    far = p + np.array([0.0, 0.0, 6.0])
+    graph = SceneGraph(nodes=(ObjectNode(0, "near", _pose(p, dim), float(to_metres(r))),
+                              ObjectNode(1, "far", _pose(far, dim), 0.1)))
+    agent = OPAAgent(policy3, step_m=0.02)
+    agent.reset(_pose(s, dim), _pose(g, dim))
+    far_before = agent.features_for(["near", "far"])[1].copy()
+    pert = Perturbation(poses=(_pose(s + 0.5 * (p - s), dim), _pose(p, dim)), start_step=0, end_step=5)
+    adapt(agent, graph, pert, budget_s=1.0)
+    after = agent.features["far"]
+    assert np.array_equal(after.c_p, far_before.c_p) and np.array_equal(after.c_r, far_before.c_r)
+    assert np.array_equal(after.offset, far_before.offset)

@@ -1,7 +1,6 @@
 """Env interface details that the other packages rely on, and the `opa render` command."""
 from __future__ import annotations
 
-import numpy as np
 import pytest
 
 from opa.cli import main as opa_main
@@ -77,3 +76,14 @@ def test_opa_render_writes_every_camera(tmp_path, capsys):
 def test_opa_render_bad_task(capsys):
     assert opa_main(["render", "--task", "OPA-Nope-v1"]) == 2
     assert "OPA-CanInspection-v1" in capsys.readouterr().err
+
+
+def test_opa_bench_tasks_json(tmp_path):
+    out = tmp_path / "bench.json"
+    assert opa_main(["bench", "tasks", "--task", "OPA-CupLowTable-v1", "--runs", "1", "--seeds", "1", "--json", str(out)]) == 0
+    import json
+
+    r = json.loads(out.read_text())["OPA-CupLowTable-v1"]
+    assert set(r["timings_s"]) == {"state", "rgbd"} and all(v > 0 for m in r["timings_s"].values() for v in m.values())
+    assert 0 <= r["markers"]["visible_detected_rate"] <= 1 and r["markers"]["visible_total"] > 0
+    assert set(r["markers"]["object_detected_rate"]) == {"cup", "start_table", "middle_table", "end_table"}

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from opa_tasks.catalogue import MarkerSpec, catalogue_for, face_marker
-from opa_tasks.markers import quad_mesh, quad_side, tag_corners_in_marker_frame, tag_image
+from opa_tasks.markers import quad_mesh, quad_side, tag_image
 from opa_tasks.poses import Pose
 from opa_tasks.registration import TASKS
 from perception.marker_detection import detect_markers

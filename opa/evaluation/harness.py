@@ -100,7 +100,7 @@ def _run_cell_star(args) -> dict:
     return run_cell(*args)
 
 
-def prepare(config: EvalConfig, out_dir: Optional[Path] = None, log=print) -> Workload:
+def prepare(config: EvalConfig, perturbations_path: Optional[Path] = None, log=print) -> Workload:
     """Build the scenes (simulator, renderer for perception) and the perturbations of every trial."""
     from opa.evaluation.config import task_default_preference
     from opa.evaluation.perturbations import dataset_trials, kinematic_trials, resolve_source, save_perturbations
@@ -111,32 +111,67 @@ def prepare(config: EvalConfig, out_dir: Optional[Path] = None, log=print) -> Wo
     t0 = time.perf_counter()
     scenes = build_scenes(config.task, config.scenes, config.seed, config.poses, pref, config.steps)
     log(f"built {len(scenes)} scenes ({config.poses} poses) in {time.perf_counter() - t0:.1f} s")
-    source = resolve_source(config.perturbations, config.task, pref)
+    source = config.perturbations if config.perturbations in ("kinematic",) or config.perturbations.endswith(".h5") \
+        else resolve_source(config.perturbations, config.task, pref)
     if source == "kinematic":
         perts = kinematic_trials(scenes[0], config.trials, config.seed, config.task)
     else:
         perts = dataset_trials(source, config.task, config.trials, pref)
     log(f"perturbations: {source} ({config.trials} trial(s) x {len(perts[0])})")
-    if out_dir is not None:
-        save_perturbations(Path(out_dir) / "perturbations.json", perts, source)
+    if perturbations_path is not None:
+        save_perturbations(Path(perturbations_path), perts, source)
     ckpt = None
     if "opa" in config.methods:
-        import checkpoints
-
-        ckpt = str(checkpoints.path(config.checkpoint) if not Path(config.checkpoint).is_file() else config.checkpoint)
+        ckpt = _snapshot_checkpoint(config.checkpoint, log)
     return Workload(config, tuple(scenes), perts, ckpt)
+
+
+def _snapshot_checkpoint(name: str, log) -> str:
+    """A private copy of the checkpoint file, so every cell of the run uses the same weights even
+    if the file is replaced meanwhile; its sha256 goes to the log."""
+    import hashlib
+    import shutil
+    import tempfile
+
+    import checkpoints
+
+    src = Path(name) if Path(name).is_file() else Path(checkpoints.path(name))
+    dst = Path(tempfile.mkdtemp(prefix="opa-eval-")) / src.name
+    shutil.copyfile(src, dst)
+    log(f"checkpoint {name}: {src} sha256 {hashlib.sha256(dst.read_bytes()).hexdigest()}")
+    return str(dst)
+
+
+def resolve_config(config: EvalConfig) -> EvalConfig:
+    """`config` with --perturbations resolved ('auto' -> 'kinematic' or the dataset path), so the
+    results file records the source actually used."""
+    from dataclasses import replace
+
+    from opa.evaluation.config import task_default_preference
+    from opa.evaluation.perturbations import resolve_source
+    from opa_tasks.preference import Preference
+
+    pref = Preference.from_dict(config.preference) if config.preference is not None else task_default_preference(config.task)
+    return replace(config, perturbations=resolve_source(config.perturbations, config.task, pref))
 
 
 def run(config: EvalConfig, json_path: Path, *, progress: bool = True, log=print,
         work: Optional[Workload] = None) -> ResultsFile:
     """Run every cell of `config` not yet in `json_path` (resuming), saving after each."""
+    if work is None:
+        config = resolve_config(config)
+    else:  # a prepared workload (tests, calibration) fixes the perturbation source
+        from dataclasses import replace
+
+        config = replace(config, perturbations=work.config.perturbations)
     results = ResultsFile(json_path, config)  # refuses a file of another configuration before any work
     todo = [c for c in config.cells() if not results.done(*c)]
     log(f"{len(config.cells()) - len(todo)} of {len(config.cells())} cells already in {json_path}; running {len(todo)}")
     if not todo:
         results.save()
         return results
-    work = work or prepare(config, Path(json_path).parent, log)
+    json_path = Path(json_path)
+    work = work or prepare(config, json_path.with_name(json_path.stem + ".perturbations.json"), log)
     from tqdm import tqdm
 
     bar = tqdm(total=len(todo), desc="cells", unit="cell", disable=not progress, file=sys.stderr)

@@ -64,7 +64,8 @@ def build_scenes(task: str, n_new: int, seed: int, poses: str, preference: Optio
             gt = u.ground_truth_poses()
             graph = scene_graph_from_observation(obs, u.catalogue) if perceive else ground_truth_scene_graph(env)
             planning = PlanningScene(graph, u.start_tcp_pose, u.goal_tcp_pose, u.carried_name, u.carried_offset,
-                                     steps=steps, name=kind if s is None else f"new-{s}")
+                                     steps=steps, name=kind if s is None else f"new-{s}",
+                                     roles={o.name: o.role for o in u.catalogue.objects})
             out.append(EvalScene(kind, s, planning, gt, u.preference, u.goal_carried_pose,
                                  Pose.from_sapien(u.agent.robot.pose), tuple(getattr(graph, "warnings", ()))))
             if progress is not None:

@@ -37,6 +37,7 @@ class PlanningScene:
     steps: number of waypoints of a planned trajectory; limits: per-step limits (None: derived
         from the start-goal motion by `StepLimits.for_motion`).
     name: "original" or "new-<seed>", for messages.
+    roles: catalogue role per object name ("preference", "distractor", "fixture", ...), if known.
     """
 
     graph: SceneGraph
@@ -47,6 +48,7 @@ class PlanningScene:
     steps: int = 30
     limits: Optional[StepLimits] = None
     name: str = "original"
+    roles: Dict[str, str] = field(default_factory=dict)
 
     def step_limits(self) -> StepLimits:
         return self.limits or StepLimits.for_motion(self.start, self.goal, self.steps)

@@ -6,7 +6,7 @@ Bajcsy et al.'s linear reward r = -theta . Phi(xi).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Dict, List, Sequence, Tuple
+from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 import torch
@@ -74,13 +74,15 @@ def random_offsets(n: int, seed: int) -> np.ndarray:
 
 
 def candidate_features(objects: Dict[str, Pose], target: str, n_distractors: int = 5, n_offsets: int = 30,
-                       offsets_seed: int = 0) -> FeatureSet:
+                       offsets_seed: int = 0, roles: Optional[Dict[str, str]] = None) -> FeatureSet:
     """Online's hand-designed features: distance to the target and `n_distractors` other objects
     (raw distance, d* = 0), and orientation error to each of those objects' orientations under
-    `n_offsets` random offsets (the same offsets in every scene): (1 + n_d) * (1 + n_offsets) features."""
+    `n_offsets` random offsets (the same offsets in every scene): (1 + n_d) * (1 + n_offsets) features.
+    The other objects are the scene's distractors first (by `roles`), then any others, scene order."""
     if target not in objects:
         raise ValueError(f"preference target {target!r} is not in the scene; objects: {sorted(objects)}")
-    others = [n for n in objects if n != target][:n_distractors]
+    roles = roles or {}
+    others = sorted((n for n in objects if n != target), key=lambda n: roles.get(n) != "distractor")[:n_distractors]
     names = [target] + others
     offs = random_offsets(n_offsets, offsets_seed) if n_offsets > 0 else np.zeros((0, 3, 3))
     rot_names, rots = [], []

@@ -48,7 +48,7 @@ class FERL(AdaptationMethod):
 
     # --- features ---------------------------------------------------------------------------
     def _base(self, scene: PlanningScene) -> FeatureSet:
-        return candidate_features(scene.objects(), self.preference.target, n_offsets=0)
+        return candidate_features(scene.objects(), self.preference.target, n_offsets=0, roles=scene.roles)
 
     def _learned(self, cp: torch.Tensor, cR: torch.Tensor, objects) -> torch.Tensor:
         lo, hi = self.norm

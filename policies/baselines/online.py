@@ -4,9 +4,9 @@ Reward r(xi) = -theta . Phi(xi) over hand-designed cost features Phi of the carr
 trajectory. Each update moves the weights by the difference between the features of the robot's
 current plan and of the human's corrected trajectory, theta += alpha (Phi(xi_R) - Phi(xi_H)),
 then the robot replans with the new reward. Bajcsy et al. make one such update per correction;
-given more time we repeat update-and-replan (feature matching, `match_features`, with the step
-halved whenever a step does not bring the plan's features closer to the human's) until the budget
-is spent. Own objective: ||Phi(xi_R) - Phi(xi_H)||.
+given more time we repeat update-and-replan (`match_features`, step alpha / sqrt(k)) until the
+budget is spent and keep the weights whose plan's features came closest to the human's. Own
+objective: ||Phi(xi_R) - Phi(xi_H)||.
 
 * Online*: exactly the true features (distance error to the preference object, orientation error
   to its desired relative orientation).
@@ -68,12 +68,12 @@ class LinearRewardPlanner:
 
 def match_features(planner: LinearRewardPlanner, scene: PlanningScene, phi, phi_h: np.ndarray, budget: Budget,
                    learning_rate: float, eval_cost_s: float):
-    """Bajcsy et al.'s update repeated within the budget, with step-size backtracking.
+    """Bajcsy et al.'s update, repeated (update, replan) until the budget is spent.
 
-    phi(carried_p, carried_R) -> cost features (torch); phi_h: the human's features. From the best
-    weights so far, theta' = theta + step (Phi(xi_R) - Phi(xi_H)); replan (warm start); keep theta'
-    if the plan's features are closer to the human's, else halve the step. Returns (theta,
-    mismatch before, best mismatch, updates made)."""
+    phi(carried_p, carried_R) -> cost features (torch); phi_h: the human's features. Update k:
+    theta += learning_rate / sqrt(k) * (Phi(xi_R) - Phi(xi_H)), then replan (warm start). The
+    weights whose plan came closest to the human's features are kept. Returns (theta, mismatch
+    of the unadapted plan, best mismatch, updates made)."""
     off = scene.carried_offset
 
     def feats(traj: Trajectory) -> np.ndarray:
@@ -84,21 +84,19 @@ def match_features(planner: LinearRewardPlanner, scene: PlanningScene, phi, phi_
     xi = straight_line(scene.start, scene.goal, scene.steps)  # the unadapted plan (theta = 0)
     phi_r = feats(xi)
     theta = np.zeros(len(phi_r))
-    before = best = float(np.linalg.norm(phi_r - phi_h))
-    step, k = learning_rate, 0
+    before = float(np.linalg.norm(phi_r - phi_h))
+    best, best_theta, k = np.inf, theta, 0
     while k == 0 or not budget.exhausted():  # at least one update: the one-shot rule of Bajcsy et al.
         k += 1
-        cand = theta + step * (phi_r - phi_h)
-        th = torch.as_tensor(cand, dtype=torch.float64)
+        theta = theta + learning_rate / np.sqrt(k) * (phi_r - phi_h)
+        th = torch.as_tensor(theta, dtype=torch.float64)
         res = planner.plan(scene, lambda cp, cR: -(th * phi(cp, cR)).sum(), init=xi, multi_start=False)
         budget.spend("plan_eval", max(res.evaluations, 1), eval_cost_s)
-        f = feats(res.trajectory)
-        mismatch = float(np.linalg.norm(f - phi_h))
+        xi, phi_r = res.trajectory, feats(res.trajectory)
+        mismatch = float(np.linalg.norm(phi_r - phi_h))
         if mismatch < best:
-            theta, phi_r, xi, best = cand, f, res.trajectory, mismatch
-        else:
-            step *= 0.5
-    return theta, before, best, k
+            best, best_theta = mismatch, theta.copy()
+    return best_theta, before, best, k
 
 
 class _LinearOnline(AdaptationMethod):
@@ -157,4 +155,4 @@ class Online(_LinearOnline):
 
     def features(self, scene: PlanningScene) -> FeatureSet:
         # the offsets are one fixed draw per method instance, the same in every scene
-        return candidate_features(scene.objects(), self.preference.target, offsets_seed=self.seed)
+        return candidate_features(scene.objects(), self.preference.target, offsets_seed=self.seed, roles=scene.roles)

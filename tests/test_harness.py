@@ -1,0 +1,89 @@
+"""`opa eval adaptation` harness: deterministic per seed, resumable, refuses foreign files and bad input."""
+import json
+from dataclasses import replace
+
+import pytest
+
+from opa.cli import main
+from opa.evaluation.config import EvalConfig
+from opa.evaluation.harness import prepare, run
+from opa.evaluation.report import write_outputs
+
+TASK = "OPA-CanInspection-v1"
+CFG = EvalConfig(task=TASK, methods=("online_star", "unified"), budgets=(0.2, 0.4), scenes=1, trials=1, seed=0,
+                 steps=10)
+
+
+@pytest.fixture(scope="module")
+def work():
+    return prepare(CFG, None, log=lambda *_: None)
+
+
+@pytest.fixture(scope="module")
+def reference(work, tmp_path_factory):
+    path = tmp_path_factory.mktemp("ref") / "ref.json"
+    run(CFG, path, progress=False, log=lambda *_: None, work=work)
+    return json.loads(path.read_text())
+
+
+def test_results_shape_and_outputs(reference, tmp_path):
+    res = reference["results"]
+    assert set(res) == {"online_star", "unified"}
+    for m in res:
+        assert set(res[m]) == {"0.2", "0.4"}
+        for b in res[m]:
+            for kind in ("original", "new"):
+                for metric in ("position_loss_m", "rotation_loss_rad", "goal_reached_rate"):
+                    s = res[m][b][kind][metric]
+                    assert set(s) == {"mean", "std", "n"} and s["n"] == 1
+    outs = write_outputs(reference, tmp_path / "r.json", tmp_path / "plots", None)
+    assert "| Online* | 0.2 |" in (tmp_path / "r.md").read_text()
+    for p in outs["plots"]:
+        assert (tmp_path / "plots" / p.split("/")[-1]).stat().st_size > 10_000
+
+
+def test_same_seed_same_numbers(work, reference, tmp_path):
+    path = tmp_path / "again.json"
+    run(CFG, path, progress=False, log=lambda *_: None, work=work)
+    assert json.loads(path.read_text())["results"] == reference["results"]
+
+
+def test_resumed_run_matches_uninterrupted_and_skips_finished_cells(work, reference, tmp_path):
+    path = tmp_path / "resumed.json"
+    path.write_text(json.dumps(reference))
+    doc = json.loads(path.read_text())
+    lost = "unified|0.4|0"  # as if the run was killed before this cell finished
+    kept = doc["cells"]["online_star|0.2|0"]
+    del doc["cells"][lost]
+    path.write_text(json.dumps(doc))
+    run(CFG, path, progress=False, log=lambda *_: None, work=work)
+    again = json.loads(path.read_text())
+    assert again["results"] == reference["results"]
+    assert again["cells"]["online_star|0.2|0"] == kept  # finished cells are not recomputed
+    assert lost in again["cells"]
+
+
+def test_results_file_of_another_configuration_is_refused_untouched(reference, tmp_path):
+    path = tmp_path / "other.json"
+    path.write_text(json.dumps(reference))
+    before = path.read_bytes()
+    for other in (replace(CFG, seed=1), replace(CFG, poses="perception"), replace(CFG, clock="wall")):
+        with pytest.raises(ValueError, match="another configuration"):
+            run(other, path, progress=False, log=lambda *_: None)
+    assert path.read_bytes() == before
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--methods", "opa,bogus"], "unknown method"),
+    (["--task", "OPA-Nope-v1"], "unknown task"),
+    (["--budgets", "1,0"], "must be > 0"),
+    (["--budgets", "-3"], "must be > 0"),
+    (["--preference", '{"distance": 0.2,'], "not valid JSON"),
+    (["--preference", '{"distanc": 0.2}'], "unknown preference key"),
+    (["--preference", '{"target": "moon"}'], "allowed"),
+])
+def test_bad_input_is_a_clear_error(argv, message, tmp_path, capsys):
+    out = tmp_path / "bad.json"
+    assert main(["eval", "adaptation", "--json", str(out), *argv]) == 2
+    assert message in capsys.readouterr().err
+    assert not out.exists()
