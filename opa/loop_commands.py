@@ -137,7 +137,7 @@ def _info_run(args) -> int:
         return 0
     print(f"{s['file']}: {s['episodes']} episodes of {s['env_id']}")
     print(f"preference: {json.dumps(s['preference'])}")
-    print(f"human noise: {json.dumps(s['noise'])}")
+    print(f"human noise (traj_0; each episode has its own seed): {json.dumps(s['noise'])}")
     print(f"{'traj':8} {'seed':>5} {'scene':6} {'steps':>5} {'correction steps':>17} {'length m':>9} {'moved m':>8} {'turned deg':>10}")
     for e in s["per_episode"]:
         print(f"{e['traj']:8} {e['seed']!s:>5} {e['scene']!s:6} {e['steps']:>5} {e['perturbation_start_step']:>8}-{e['perturbation_end_step']:<8} "

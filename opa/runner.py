@@ -47,6 +47,9 @@ class RunnerConfig:
     plan_steps: int = 150  # control steps; < max_steps leaves room to settle at the goal
     settle_steps: int = 2
     ik_iters: int = 20  # per control step: the waypoint is one step away, so 1-2 iterations is the norm
+    stuck_steps: int = 3  # consecutive unreached IK steps before reconfiguring in joint space
+    reconfigure_ahead: int = 5  # ... to the plan's waypoint this many steps further on
+    max_reconfigurations: int = 3  # then straight to the goal in joint space
 
     def __post_init__(self) -> None:
         if self.perception_every < 1:
@@ -76,6 +79,7 @@ class EpisodeResult:
     graph_source: str = "ground_truth"
     scene_seed: Optional[int] = None
     initial_graph: Optional[SceneGraph] = None  # the scene graph the first plan was made from
+    joint_space_escapes: int = 0  # joint-space reconfigurations (the Cartesian plan was not followable there)
 
     @property
     def position_loss_m(self) -> float:
@@ -268,6 +272,22 @@ def _resample(knots: List[Pose], counts: List[int]) -> List[Pose]:
     return out
 
 
+def joint_path_to(ik, q_from: np.ndarray, target: Pose, seeds, dt: float, speed: float = 0.6):
+    """Straight line in joint space from `q_from` to an IK solution of `target` (the one nearest
+    `q_from` among the seeds' solutions), each joint at most `speed` x its speed limit.
+
+    Joint limits are a box, so the line stays within them: this is how the loop gets past a
+    Cartesian stretch it cannot follow on the current joint branch (typically the wrist at its
+    limit). Returns (joint waypoints, whether the target was reached)."""
+    from policies.panda_model import VELOCITY_LIMITS
+
+    sols = [ik.solve(target, s, 200) for s in seeds]
+    reached = [r for r in sols if r.reached]
+    best = min(reached or sols, key=(lambda r: float(np.abs(r.q - q_from).max())) if reached else (lambda r: r.pos_err_m))
+    n = max(1, int(np.ceil(float(np.max(np.abs(best.q - q_from) / (speed * VELOCITY_LIMITS * dt))))))
+    return [q_from + (k / n) * (best.q - q_from) for k in range(1, n + 1)], bool(best.reached)
+
+
 def run_episode(env, agent, ik, config: RunnerConfig = RunnerConfig(), *, reset_kwargs: Optional[dict] = None,
                 human=None, perturb_at: Optional[int] = None, on_step: Optional[Callable] = None,
                 stop_after_perturbation: bool = False) -> EpisodeResult:
@@ -299,6 +319,9 @@ def run_episode(env, agent, ik, config: RunnerConfig = RunnerConfig(), *, reset_
     ev = u.evaluate()
     d_pref, d_err, ang = [_scalar(ev["distance_to_preference"])], [_scalar(ev["distance_error"])], [_scalar(ev["angle_error"])]
     unreached, pert, step, at_goal_for, q_cmd, finished = 0, None, 0, 0, None, False
+    q_start = robot_qpos(env)[:7]
+    escape, escape_i, fail_run, escapes, resume = None, 0, 0, 0, None
+    dt = 1.0 / float(u.control_freq)
 
     def record_state(e):
         tcp.append(u.tcp_pose())
@@ -321,27 +344,48 @@ def run_episode(env, agent, ik, config: RunnerConfig = RunnerConfig(), *, reset_
                 break
             graph = timed("perception", graphs, step)
             plan = timed("plan", planner.plan, graph, u.tcp_pose(), goal, robot_qpos(env))
-            plan_graph, cursor, n_plans, q_cmd = graph, 1, n_plans + 1, None
+            plan_graph, cursor, n_plans, q_cmd, escape = graph, 1, n_plans + 1, None, None
             continue
         if step > 0 and step % config.perception_every == 0:
             graph = timed("perception", graphs, step)
             if _max_move(graph, plan_graph, u.carried_name) > config.replan_move_m:
                 plan = timed("plan", planner.plan, graph, u.tcp_pose(), goal, robot_qpos(env))
-                plan_graph, cursor, n_plans = graph, 1, n_plans + 1
+                plan_graph, cursor, n_plans, escape = graph, 1, n_plans + 1, None
         t0 = time.perf_counter()
-        waypoint = plan[min(cursor, len(plan) - 1)]
-        # Warm start from the last commanded joints: they solve the previous waypoint, one step away.
-        res = timed("ik", ik.solve, waypoint, q_cmd if q_cmd is not None else robot_qpos(env), config.ik_iters)
-        q_cmd = res.q
-        unreached += 0 if res.reached else 1
-        action = ik.joint_action(res.q, grip)
+        if escape is None:
+            waypoint = plan[min(cursor, len(plan) - 1)]
+            # Warm start from the last commanded joints: they solve the previous waypoint, one step away.
+            res = timed("ik", ik.solve, waypoint, q_cmd if q_cmd is not None else robot_qpos(env), config.ik_iters)
+            q_cmd = res.q
+            unreached += 0 if res.reached else 1
+            fail_run = 0 if res.reached else fail_run + 1
+            if fail_run >= config.stuck_steps or (cursor >= len(plan) - 1 and not res.reached):
+                # The plan cannot be followed on this joint branch: reconfigure in joint space to a
+                # waypoint a little further on (another branch), or, after `max_reconfigurations`
+                # or when that fails, to the goal itself.
+                seeds = (ik.rest_qpos, q_start, q_cmd)
+                resume = min(cursor + config.reconfigure_ahead, len(plan) - 1)
+                escape, ok = (None, False)
+                if escapes < config.max_reconfigurations and resume < len(plan) - 1:
+                    escape, ok = joint_path_to(ik, q_cmd, plan[resume], seeds, dt)
+                if not ok:
+                    escape, _ = joint_path_to(ik, q_cmd, goal, seeds, dt)
+                    resume = None
+                escape_i, escapes, fail_run = 0, escapes + 1, 0
+        if escape is not None:
+            q_cmd = escape[min(escape_i, len(escape) - 1)]
+            escape_i += 1
+            if escape_i >= len(escape) and resume is not None:  # back on the Cartesian plan
+                escape, cursor = None, resume
+        action = ik.joint_action(q_cmd, grip)
         timings["control_step"].append((time.perf_counter() - t0) * 1e3)
         obs, _, _, _, info = timed("env_step", env.step, action)
         cursor += 1
         step += 1
         after_step(obs, action, info)
         here = tcp[-1]
-        if cursor >= len(plan) and here.distance_to(goal) < config.goal_pos_tol_m and here.angle_to(goal) < config.goal_rot_tol_rad:
+        plan_done = escape_i >= len(escape) if escape is not None else cursor >= len(plan)
+        if plan_done and here.distance_to(goal) < config.goal_pos_tol_m and here.angle_to(goal) < config.goal_rot_tol_rad:
             at_goal_for += 1
             if at_goal_for >= config.settle_steps:
                 finished = True
@@ -353,4 +397,4 @@ def run_episode(env, agent, ik, config: RunnerConfig = RunnerConfig(), *, reset_
         goal_reached=goal_reached, timed_out=not finished, steps=step,
         sim_time_s=step / float(u.control_freq), wall_time_s=wall, plans=n_plans, ik_unreached_steps=unreached,
         timings_ms=timings, perturbation=pert, graph_source=graph.source, scene_seed=u.scene_seed,
-        initial_graph=first_graph)
+        initial_graph=first_graph, joint_space_escapes=escapes)

@@ -110,7 +110,7 @@ class OPATaskEnv(BaseEnv):
         """Static decoration that is not a catalogue object (floor, tables, walls)."""
 
     def _camera_poses(self) -> Dict[str, Tuple[Sequence[float], Sequence[float]]]:
-        """{camera name: (eye, target)} in the world frame."""
+        """{camera name: (eye, target) or (eye, target, vertical fov in rad)} in the world frame."""
         raise NotImplementedError
 
     def _render_camera_pose(self) -> Tuple[Sequence[float], Sequence[float]]:
@@ -137,10 +137,12 @@ class OPATaskEnv(BaseEnv):
     @property
     def _default_sensor_configs(self):
         w, h = self.CAMERA_RESOLUTION
-        return [
-            CameraConfig(name, pose=look_at(eye, target), width=w, height=h, fov=self.CAMERA_FOV, near=0.01, far=10.0)
-            for name, (eye, target) in self._camera_poses().items()
-        ]
+        configs = []
+        for name, view in self._camera_poses().items():
+            eye, target = view[0], view[1]
+            fov = view[2] if len(view) > 2 else self.CAMERA_FOV
+            configs.append(CameraConfig(name, pose=look_at(eye, target), width=w, height=h, fov=fov, near=0.01, far=10.0))
+        return configs
 
     @property
     def _default_human_render_camera_configs(self):

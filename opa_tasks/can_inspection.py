@@ -190,7 +190,7 @@ class CanInspectionEnv(OPATaskEnv):
         return {
             "cam_left": ((-0.55, -0.85, 0.95), (0.1, -0.12, 0.15)),
             "cam_right": ((-0.55, 0.85, 0.95), (0.1, 0.12, 0.15)),
-            "cam_overhead": ((-0.10, 0.0, 1.45), (0.05, 0.0, 0.0)),
+            "cam_overhead": ((-0.10, 0.0, 1.45), (0.05, 0.0, 0.0), 0.85),  # wider: the whole bench
         }
 
     def _render_camera_pose(self):

@@ -16,7 +16,7 @@ ITEM = (0.06, 0.06, 0.10)  # printed part, long axis = its z
 SCANNER = (0.16, 0.16, 0.12)
 SCANNER_Z = 0.68  # scanner body centre above the bench: high enough for the arm to pass under it
 POST_X = 0.26  # gantry post, relative to the scanner (on the far side of the path)
-PRINTER_BASE = (0.30, 0.30, 0.10)
+PRINTER_BASE = (0.30, 0.30, 0.12)
 BED_X = -0.04  # print bed centre relative to the printer base
 BIN = (0.26, 0.24, 0.16)
 
@@ -40,9 +40,9 @@ def _printer() -> ObjectSpec:
     return ObjectSpec(
         "printer", "fixture", "box", PRINTER_BASE, radius=0.25, color=FRAME, static=True, symmetry="none",
         markers=(
-            face_marker(40, 0.075, (0.0, -by / 2, 0.0), (0, -1, 0)),
-            face_marker(41, 0.075, (0.0, by / 2, 0.0), (0, 1, 0)),
-            face_marker(42, 0.075, (-bx / 2, 0.0, 0.0), (-1, 0, 0)),
+            face_marker(40, 0.09, (0.0, -by / 2, 0.0), (0, -1, 0)),
+            face_marker(41, 0.09, (0.0, by / 2, 0.0), (0, 1, 0)),
+            face_marker(42, 0.09, (-bx / 2, 0.0, 0.0), (-1, 0, 0)),
         ),
         parts=tuple(parts),
     )
@@ -60,6 +60,7 @@ def _scanner() -> ObjectSpec:
             face_marker(44, 0.09, (0.0, sy / 2, 0.0), (0, 1, 0)),
             face_marker(45, 0.09, (-sx / 2, 0.0, 0.0), (-1, 0, 0)),
             face_marker(46, 0.075, (POST_X - 0.05, 0.0, -0.2), (-1, 0, 0)),  # on the post, facing the robot
+            top_marker(55, 0.06, beam_z + 0.02),  # on the beam right above the scanner, for the overhead camera
         ),
         parts=(
             ShapePart("cylinder", (0.09, 0.09, 0.02), at(0, 0, -sz / 2 - 0.01), DARK),  # lens, looking down
@@ -169,7 +170,7 @@ class ScanItemEnv(OPATaskEnv):
     def _camera_poses(self):
         return {
             "cam_left": ((0.25, -1.0, 0.95), (-0.05, -0.12, 0.2)),
-            "cam_right": ((-0.30, 1.0, 0.95), (0.05, 0.05, 0.28)),
+            "cam_right": ((-0.30, 1.0, 0.95), (0.05, 0.12, 0.2)),
             "cam_overhead": ((-0.45, 0.0, 1.55), (0.05, 0.0, 0.05)),
         }
 

@@ -68,14 +68,17 @@ def _pose_errors(perceiver: Perceiver, obs, catalogue, gt) -> Dict[str, float]:
     }
 
 
-def bench(task: str, seed: int, reps: int, width=None, height=None, cams=(), config: PerceptionConfig = PerceptionConfig()) -> dict:
+def bench(task: str, seed: int, reps: int, width=None, height=None, cams=(), config: PerceptionConfig = PerceptionConfig(),
+          scene: str = "train") -> dict:
     from perception.evaluation import make_env, scene_options
 
     if reps < 1:
         raise ValueError(f"--reps: need at least 1, got {reps}")
     env = make_env(task, width, height, cams)
     try:
-        raw, _ = env.reset(seed=seed, options=scene_options(seed))
+        if scene not in ("train", "new"):
+            raise ValueError(f"--scene: expected 'train' or 'new', got {scene!r}")
+        raw, _ = env.reset(seed=seed, options=scene_options(seed) if scene == "new" else None)
         obs = _to_numpy(raw)
         cat = env.unwrapped.catalogue
         gt = env.unwrapped.ground_truth_poses()
@@ -124,7 +127,7 @@ def bench(task: str, seed: int, reps: int, width=None, height=None, cams=(), con
             **_pose_errors(Perceiver(cat, PerceptionConfig(backend=backend, use_icp=config.use_icp)), obs, cat, gt),
         }
     return {
-        "task": task, "seed": seed, "reps": reps,
+        "task": task, "scene": scene, "seed": seed, "reps": reps,
         "cameras": {v.name: [int(v.shape[1]), int(v.shape[0])] for v in views},
         "n_objects_found": len(first.estimates), "n_tags": n_tags,
         "load_average_1min": os.getloadavg()[0],

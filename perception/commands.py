@@ -78,6 +78,8 @@ def _eval_run(args) -> int:
 def _bench_args(p: argparse.ArgumentParser) -> None:
     _scene_args(p)
     p.add_argument("--reps", type=int, default=20, help="timed repetitions per stage")
+    p.add_argument("--scene", default="train", choices=("train", "new"),
+                   help="the task's fixed training layout (default) or the randomised layout of --seed")
     p.add_argument("--json", default=None, help="write the timings here")
 
 
@@ -85,7 +87,7 @@ def _bench_run(args) -> int:
     _single_thread()
     from perception.bench import bench
 
-    out = bench(args.task, args.seed, args.reps, args.width, args.height, _cameras(args), _perception_config(args))
+    out = bench(args.task, args.seed, args.reps, args.width, args.height, _cameras(args), _perception_config(args), args.scene)
     for k, v in out["stages_ms_median"].items():
         print(f"{k:>22s}: {v:8.2f} ms")
     if args.json:

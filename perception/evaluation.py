@@ -66,7 +66,13 @@ def make_env(task: str, width=None, height=None, cams: Sequence[CameraOverride] 
 
     import opa_tasks  # noqa: F401  (registers the tasks)
 
-    env = gym.make(task, obs_mode="rgbd", render_backend="cpu", sensor_configs=sensor_overrides(width, height, cams))
+    try:
+        env = gym.make(task, obs_mode="rgbd", render_backend="cpu", sensor_configs=sensor_overrides(width, height, cams))
+    except AttributeError as exc:  # ManiSkill reads an unknown camera name as an unknown CameraConfig field
+        from opa_tasks.base import CAMERA_NAMES
+
+        raise ValueError(f"--camera-pose: task {task} has no camera {[c.name for c in cams]} ({exc}); "
+                         f"cameras: {list(CAMERA_NAMES)}") from exc
     u = env.unwrapped
     known = set(u._sensor_configs)
     for c in cams:

@@ -43,7 +43,7 @@ def _data_run(args: argparse.Namespace) -> int:
 
 
 def _train_args(p: argparse.ArgumentParser) -> None:
-    from policies.train import TrainConfig
+    from policies.train_config import TrainConfig
 
     d = TrainConfig()
     p.add_argument("--dim", type=int, choices=(2, 3), default=3)
@@ -60,11 +60,12 @@ def _train_args(p: argparse.ArgumentParser) -> None:
 
 
 def _train_run(args: argparse.Namespace) -> int:
+    from policies.paths import default_checkpoint
     from policies.train import TrainConfig, train, write_train_record
 
     cfg = TrainConfig(dim=args.dim, pos_data=args.pos_data, rot_data=args.rot_data, pos_epochs=args.pos_epochs,
                       rot_epochs=args.rot_epochs, batch_size=args.batch_size, lr=args.lr, seed=args.seed)
-    out = args.out or Path("checkpoints") / f"opa_{args.dim}d.pt"
+    out = args.out or default_checkpoint(args.dim)
     metrics = train(cfg, out, resume=args.resume, progress=not args.no_progress)
     record = write_train_record(out)
     print(f"{out}: pos train/test {metrics['pos_train_loss']:.4f}/{metrics['pos_test_loss']:.4f}, "

@@ -31,6 +31,7 @@ from typing import Dict, List, Optional, Union
 import numpy as np
 
 from policies import synthetic as syn
+from policies.paths import default_data_dir  # noqa: F401 (part of this module's API)
 from policies.units import DEFAULT_AGENT_RADIUS, DEFAULT_GOAL_RADIUS, UNITS_PER_METRE
 
 DATA_FORMAT = 1
@@ -38,10 +39,6 @@ KINDS = ("pos", "rot")
 DEFAULT_N = {"pos": 2000, "rot": 2000}
 DEFAULT_SEED = {"pos": 1, "rot": 2}
 TEST_FRACTION = 0.1
-
-
-def default_data_dir(dim: int, kind: str) -> Path:
-    return Path("runs") / "synthetic" / f"{dim}d_{kind}"  # runs/ is git-ignored: data are regenerated, not committed
 
 
 def _check(dim: int, kind: str) -> None:

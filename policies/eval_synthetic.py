@@ -35,7 +35,7 @@ from policies import synthetic as syn
 from policies.adapt import AdaptConfig, adapt
 from policies.agent import OPAAgent
 from policies.model import OPAPolicy
-from policies.units import to_metres
+from policies.units import to_metres, to_units
 
 EVAL_STREAM = 7
 MARGIN = 0.05  # fraction of the reach the min distance must move by to count as a behaviour change
@@ -81,7 +81,7 @@ def make_scene(policy: OPAPolicy, seed: int, index: int, step: float = syn.DEFAU
 
 
 def _closest(poses: List[Pose], scene: SyntheticScene, dim: int):
-    d = np.array([np.linalg.norm(p.p[:dim] * 10.0 - scene.obj_p) for p in poses])  # metres -> units
+    d = np.array([np.linalg.norm(to_units(p.p[:dim]) - scene.obj_p) for p in poses])
     k = int(np.argmin(d))
     return k, float(d[k])
 
@@ -99,7 +99,7 @@ def eval_scene(policy: OPAPolicy, seed: int, index: int, budget_s: float, adapt_
     dim = policy.config.dim
     sc = make_scene(policy, seed, index, step)
     agent = OPAAgent(policy, step_m=float(to_metres(step)))
-    L = np.linalg.norm(sc.goal.p - sc.start.p) * 10.0
+    L = to_units(np.linalg.norm(sc.goal.p - sc.start.p))
     n_steps = int(np.ceil(1.6 * L / step)) + 10
     before = agent.rollout(sc.start, sc.goal, sc.graph, n_steps)
     kb, db = _closest(before, sc, dim)
@@ -108,7 +108,7 @@ def eval_scene(policy: OPAPolicy, seed: int, index: int, budget_s: float, adapt_
     end_p = np.zeros(3)
     end_p[:dim] = to_metres(sc.expert[ke])
     end = Pose(end_p, sc.desired.q)
-    d_end = np.array([np.linalg.norm(p.p[:dim] * 10.0 - sc.expert[ke]) for p in before])
+    d_end = np.array([np.linalg.norm(to_units(p.p[:dim]) - sc.expert[ke]) for p in before])
     cand = [i for i in range(0, max(kb, 1)) if d_end[i] <= 1.5 * sc.reach]
     i0 = cand[0] if cand else max(0, kb - 5)
     pert = Perturbation(poses=(before[i0], end), start_step=i0, end_step=i0 + 1, scene_seed=seed, task="synthetic")
@@ -118,7 +118,7 @@ def eval_scene(policy: OPAPolicy, seed: int, index: int, budget_s: float, adapt_
     ka, da = _closest(after, sc, dim)
     margin = MARGIN * sc.reach
     correct = (da < db - margin) if sc.kind == "attract" else (da > db + margin)
-    reached = np.linalg.norm(after[-1].p - sc.goal.p) * 10.0 <= step + 1e-6
+    reached = to_units(np.linalg.norm(after[-1].p - sc.goal.p)) <= step + 1e-6
     return {"index": index, "kind": sc.kind, "min_dist_before": db / sc.reach, "min_dist_after": da / sc.reach,
             "position_correct": bool(correct), "rot_err_before_deg": _angle_deg(before[kb], sc.desired, dim),
             "rot_err_after_deg": _angle_deg(after[ka], sc.desired, dim), "adapt_time_s": res.wall_time_s, "adapt_cpu_s": res.cpu_time_s,

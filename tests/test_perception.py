@@ -205,3 +205,23 @@ def test_other_task_scenes_within_tolerance(task):
     t = [translation_error_mm(n.pose, gt[n.name]) for n in graph]
     r = [rotation_error_deg(n.pose, gt[n.name], cat.get(n.name).symmetry, cat.get(n.name).size) for n in graph]
     assert np.median(t) < 3.0 and np.median(r) < 2.0, (t, r)
+
+
+def test_eval_runs_on_overridden_cameras_and_reports_the_public_keys():
+    from perception.evaluation import CameraOverride, EvalConfig, evaluate
+
+    cam = CameraOverride("cam_overhead", (0.0, 0.0, 1.2), (0.1, 0.0, 0.0))
+    out = evaluate(EvalConfig("OPA-ScanItem-v1", seed=3, n=1, width=320, height=240, cameras=(cam,), occlusion=False),
+                   log=lambda *_: None)
+    assert out["cameras"]["cam_overhead"] == [320, 240] and out["cameras"]["cam_left"] == [320, 240]
+    for key in ("detection_rate", "translation_mm_median", "rotation_deg_median", "add_success_rate", "frame_ms_median"):
+        assert key in out["overall"]
+    assert set(out["per_object"]) == set(make_env_catalogue_names("OPA-ScanItem-v1"))
+    with pytest.raises(ValueError, match="no camera.*cam_nope"):
+        evaluate(EvalConfig("OPA-ScanItem-v1", n=1, cameras=(CameraOverride("cam_nope", (0, 0, 1), (0, 0, 0)),)))
+
+
+def make_env_catalogue_names(task):
+    from opa_tasks.catalogue import catalogue_for
+
+    return catalogue_for(task).names()

@@ -111,6 +111,9 @@ def prepare(config: EvalConfig, perturbations_path: Optional[Path] = None, log=p
     t0 = time.perf_counter()
     scenes = build_scenes(config.task, config.scenes, config.seed, config.poses, pref, config.steps)
     log(f"built {len(scenes)} scenes ({config.poses} poses) in {time.perf_counter() - t0:.1f} s")
+    for sc in scenes:
+        if sc.planning.graph.missing:
+            log(f"  scene {sc.planning.name}: not perceived: {list(sc.planning.graph.missing)}")
     source = config.perturbations if config.perturbations in ("kinematic",) or config.perturbations.endswith(".h5") \
         else resolve_source(config.perturbations, config.task, pref)
     if source == "kinematic":

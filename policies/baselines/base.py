@@ -54,8 +54,14 @@ class PlanningScene:
         return self.limits or StepLimits.for_motion(self.start, self.goal, self.steps)
 
     def objects(self) -> Dict[str, Pose]:
-        """Poses of every object except the carried one, in the graph's (catalogue) order."""
+        """Poses of every object seen, except the carried one, in the graph's (catalogue) order."""
         return {n.name: n.pose for n in self.graph if n.name != self.carried}
+
+    def object_names(self) -> Tuple[str, ...]:
+        """Every object the task has (seen or not), except the carried one: the fixed layout of
+        features and raw states, so weights learned in one scene apply in another."""
+        names = [n for n in self.roles if n != self.carried] if self.roles else list(self.objects())
+        return tuple(names)
 
 
 class Budget:

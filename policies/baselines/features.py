@@ -38,6 +38,7 @@ class FeatureSet:
     dist_targets: np.ndarray
     desired_distances: np.ndarray
     rot_targets: np.ndarray
+    mask: Optional[np.ndarray] = None  # (F,) 0 for features of objects not seen in this scene (constant 0)
 
     def __len__(self) -> int:
         return len(self.names)
@@ -51,7 +52,8 @@ class FeatureSet:
             feats.append(dev.mean(0))
         if len(self.rot_targets):
             feats.append(orientation_error(R, _t(self.rot_targets)).mean(0))
-        return torch.cat(feats)
+        out = torch.cat(feats)
+        return out if self.mask is None else out * _t(self.mask)
 
     def of(self, traj: Trajectory) -> np.ndarray:
         with torch.no_grad():
@@ -60,12 +62,12 @@ class FeatureSet:
 
 def true_features(objects: Dict[str, Pose], target: str, distance: float, relative_orientation_wxyz) -> FeatureSet:
     """Online*'s two features: distance error to the preference object and orientation error to
-    its desired relative orientation (R_target * R_rel)."""
-    if target not in objects:
-        raise ValueError(f"preference target {target!r} is not in the scene; objects: {sorted(objects)}")
-    tp = objects[target]
+    its desired relative orientation (R_target * R_rel). A target not seen gives constant-0 features."""
+    seen = target in objects
+    tp = objects[target] if seen else Pose.identity()
     R_des = (tp * Pose(np.zeros(3), np.asarray(relative_orientation_wxyz, dtype=float))).R
-    return FeatureSet((f"dist:{target}", f"rot:{target}"), tp.p[None], np.array([distance]), R_des[None])
+    return FeatureSet((f"dist:{target}", f"rot:{target}"), tp.p[None], np.array([distance]), R_des[None],
+                      None if seen else np.zeros(2))
 
 
 def random_offsets(n: int, seed: int) -> np.ndarray:
@@ -74,32 +76,41 @@ def random_offsets(n: int, seed: int) -> np.ndarray:
 
 
 def candidate_features(objects: Dict[str, Pose], target: str, n_distractors: int = 5, n_offsets: int = 30,
-                       offsets_seed: int = 0, roles: Optional[Dict[str, str]] = None) -> FeatureSet:
+                       offsets_seed: int = 0, roles: Optional[Dict[str, str]] = None,
+                       all_names: Optional[Sequence[str]] = None) -> FeatureSet:
     """Online's hand-designed features: distance to the target and `n_distractors` other objects
     (raw distance, d* = 0), and orientation error to each of those objects' orientations under
     `n_offsets` random offsets (the same offsets in every scene): (1 + n_d) * (1 + n_offsets) features.
-    The other objects are the scene's distractors first (by `roles`), then any others, scene order."""
-    if target not in objects:
-        raise ValueError(f"preference target {target!r} is not in the scene; objects: {sorted(objects)}")
+    The other objects are the task's distractors first (by `roles`), then any others, in the order
+    of `all_names` (default: the objects seen); an object not seen gives constant-0 features."""
     roles = roles or {}
-    others = sorted((n for n in objects if n != target), key=lambda n: roles.get(n) != "distractor")[:n_distractors]
+    pool = list(all_names) if all_names is not None else list(objects)
+    others = sorted((n for n in pool if n != target), key=lambda n: roles.get(n) != "distractor")[:n_distractors]
     names = [target] + others
+    pose = {n: objects.get(n, Pose.identity()) for n in names}
+    seen = {n: float(n in objects) for n in names}
     offs = random_offsets(n_offsets, offsets_seed) if n_offsets > 0 else np.zeros((0, 3, 3))
-    rot_names, rots = [], []
+    rot_names, rots, rot_mask = [], [], []
     for n in names:
         for k, off in enumerate(offs):
             rot_names.append(f"rot:{n}:{k}")
-            rots.append(objects[n].R @ off)
+            rots.append(pose[n].R @ off)
+            rot_mask.append(seen[n])
+    mask = np.array([seen[n] for n in names] + rot_mask)
     return FeatureSet(tuple(f"dist:{n}" for n in names) + tuple(rot_names),
-                      np.stack([objects[n].p for n in names]), np.zeros(len(names)),
-                      np.stack(rots) if rots else np.zeros((0, 3, 3)))
+                      np.stack([pose[n].p for n in names]), np.zeros(len(names)),
+                      np.stack(rots) if rots else np.zeros((0, 3, 3)), None if mask.all() else mask)
 
 
-def object_state(objects: Dict[str, Pose]) -> torch.Tensor:
-    """Every object's position and 6-D rotation (first two columns), scene order: (9 * n_objects,)."""
-    if not objects:
+def object_state(objects: Dict[str, Pose], names: Optional[Sequence[str]] = None) -> torch.Tensor:
+    """Every object's position and 6-D rotation (first two columns) in the order of `names`
+    (default: the objects given); an object not seen is 9 zeros: (9 * n_objects,)."""
+    names = list(objects) if names is None else list(names)
+    if not names:
         return torch.zeros(0, dtype=torch.float64)
-    return torch.cat([torch.cat([_t(p.p), _t(p.R[:, :2]).reshape(6)]) for p in objects.values()])
+    zero = torch.zeros(9, dtype=torch.float64)
+    return torch.cat([torch.cat([_t(objects[n].p), _t(objects[n].R[:, :2]).reshape(6)]) if n in objects else zero
+                      for n in names])
 
 
 def raw_state(p: torch.Tensor, R: torch.Tensor, objects: Dict[str, Pose] | torch.Tensor) -> torch.Tensor:

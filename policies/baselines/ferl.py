@@ -32,7 +32,7 @@ def _t(x) -> torch.Tensor:
 class FERL(AdaptationMethod):
     name = "ferl"
     n_perturbations: ClassVar[int] = 10
-    WORK_COST_S: ClassVar[Dict[str, float]] = {"train_step": 3e-3, "plan_eval": 6e-3}
+    WORK_COST_S: ClassVar[Dict[str, float]] = {"train_step": 2.9e-3, "plan_eval": 2.7e-3}
     FEATURE_SHARE = 0.75
 
     def __init__(self, seed: int = 0, preference=None, *, hidden: int = 64, lr: float = 3e-3,
@@ -48,7 +48,8 @@ class FERL(AdaptationMethod):
 
     # --- features ---------------------------------------------------------------------------
     def _base(self, scene: PlanningScene) -> FeatureSet:
-        return candidate_features(scene.objects(), self.preference.target, n_offsets=0, roles=scene.roles)
+        return candidate_features(scene.objects(), self.preference.target, n_offsets=0, roles=scene.roles,
+                                  all_names=scene.object_names())
 
     def _learned(self, cp: torch.Tensor, cR: torch.Tensor, objects) -> torch.Tensor:
         lo, hi = self.norm
@@ -56,7 +57,7 @@ class FERL(AdaptationMethod):
 
     def features(self, scene: PlanningScene):
         base = self._base(scene)
-        objects = object_state(scene.objects())
+        objects = object_state(scene.objects(), scene.object_names())
 
         def phi(cp: torch.Tensor, cR: torch.Tensor) -> torch.Tensor:
             parts = [base(cp, cR)]
@@ -87,7 +88,7 @@ class FERL(AdaptationMethod):
         perts = self._check_perturbations(perturbations)
         budget.restart()
         torch.manual_seed(self.seed)
-        objects = scene.objects()
+        objects = object_state(scene.objects(), scene.object_names())
         off = scene.carried_offset
         traces = []
         for p in perts:

@@ -102,7 +102,7 @@ def match_features(planner: LinearRewardPlanner, scene: PlanningScene, phi, phi_
 class _LinearOnline(AdaptationMethod):
     n_perturbations: ClassVar[int] = 1
     # seconds per cost evaluation of the optimiser on the reference machine (docs/baselines.md)
-    WORK_COST_S: ClassVar[Dict[str, float]] = {"plan_eval": 6e-3}
+    WORK_COST_S: ClassVar[Dict[str, float]] = {"plan_eval": 2.0e-3}
 
     def __init__(self, seed: int = 0, preference=None, *, learning_rate: float = 60.0, smoothness: float = 0.2,
                  max_iter: int = 60) -> None:
@@ -155,4 +155,5 @@ class Online(_LinearOnline):
 
     def features(self, scene: PlanningScene) -> FeatureSet:
         # the offsets are one fixed draw per method instance, the same in every scene
-        return candidate_features(scene.objects(), self.preference.target, offsets_seed=self.seed, roles=scene.roles)
+        return candidate_features(scene.objects(), self.preference.target, offsets_seed=self.seed, roles=scene.roles,
+                                  all_names=scene.object_names())

@@ -56,7 +56,7 @@ class OPAMethod(AdaptationMethod):
     name = "opa"
     n_perturbations: ClassVar[int] = 1
     # seconds per iteration of `adapt` (all restarts, one Adam step) on the reference machine
-    WORK_COST_S: ClassVar[Dict[str, float]] = {"adapt_iter": 6.5e-3}
+    WORK_COST_S: ClassVar[Dict[str, float]] = {"adapt_iter": 6.6e-3}
 
     def __init__(self, seed: int = 0, preference=None, *, agent=None, planner=None, adapt_config=None) -> None:
         super().__init__(seed, preference)  # the preference is not used: OPA learns it from the correction

@@ -54,7 +54,7 @@ def deform(p: torch.Tensor, R: torch.Tensor, n: int, gen: torch.Generator, pos_s
 class Unified(AdaptationMethod):
     name = "unified"
     n_perturbations: ClassVar[int] = 10
-    WORK_COST_S: ClassVar[Dict[str, float]] = {"train_step": 45e-3}
+    WORK_COST_S: ClassVar[Dict[str, float]] = {"train_step": 60e-3}
 
     def __init__(self, seed: int = 0, preference=None, *, members: int = 5, hidden: int = 32, lr: float = 3e-3,
                  deformations: int = 16, reward_scale: float = 1.0, disagreement: float = 1.0, smoothness: float = 0.2,
@@ -83,7 +83,7 @@ class Unified(AdaptationMethod):
         objects = scene.objects()
         off = scene.carried_offset
         robot = straight_line(scene.start, scene.goal, scene.steps).transformed(off)
-        obj = object_state(objects)
+        obj = object_state(objects, scene.object_names())
         corrections = [corrected_trajectory(scene, p) for p in perts]
         self.planner.remember(corrections)
         positives = [c.transformed(off) for c in corrections]
@@ -126,7 +126,7 @@ class Unified(AdaptationMethod):
         return AdaptReport.of("bradley_terry_loss", before, held_out_loss(), steps, budget)
 
     def reward(self, scene: PlanningScene):
-        obj = object_state(scene.objects())
+        obj = object_state(scene.objects(), scene.object_names())
         scale = self.reward_scale
 
         kappa = self.disagreement

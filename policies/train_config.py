@@ -1,0 +1,57 @@
+"""Training configuration (no torch import, so the CLI can show its defaults cheaply)."""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+from typing import Any, Dict, Mapping
+
+from policies.paths import default_data_dir
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Everything that determines a trained checkpoint (with the data it names)."""
+
+    dim: int = 3
+    pos_data: str = ""  # "" -> runs/synthetic/{dim}d_pos
+    rot_data: str = ""
+    pos_epochs: int = 12
+    rot_epochs: int = 12
+    batch_size: int = 128
+    lr: float = 2e-3
+    seed: int = 0
+    hidden: int = 64
+    layers: int = 2
+    pos_feat_dim: int = 1
+    rot_feat_dim: int = 1
+    changing_fraction: float = 0.5
+    attn_warmup_epochs: int = 1  # epochs with uniform attention at the start of each phase (see RelationNetwork)
+
+    def __post_init__(self) -> None:
+        if self.dim not in (2, 3):
+            raise ValueError(f"train config 'dim' must be 2 or 3, got {self.dim!r}")
+        for name in ("pos_epochs", "rot_epochs"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"train config '{name}' must be >= 0, got {getattr(self, name)!r}")
+        if self.batch_size < 2:
+            raise ValueError(f"train config 'batch_size' must be >= 2, got {self.batch_size!r}")
+        if not 0.0 <= self.changing_fraction <= 1.0:
+            raise ValueError(f"train config 'changing_fraction' must be in [0, 1], got {self.changing_fraction!r}")
+
+    def data_dir(self, kind: str) -> Path:
+        given = self.pos_data if kind == "pos" else self.rot_data
+        return Path(given) if given else default_data_dir(self.dim, kind)
+
+    def policy_config(self):
+        from policies.model import PolicyConfig
+
+        return PolicyConfig(dim=self.dim, pos_feat_dim=self.pos_feat_dim, rot_feat_dim=self.rot_feat_dim,
+                            hidden=self.hidden, layers=self.layers)
+
+    def to_dict(self) -> Dict[str, Any]:
+        return asdict(self)
+
+    @staticmethod
+    def from_dict(d: Mapping[str, Any]) -> "TrainConfig":
+        allowed = {f.name for f in fields(TrainConfig)}
+        return TrainConfig(**{k: v for k, v in d.items() if k in allowed})
