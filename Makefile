@@ -9,7 +9,7 @@ setup:
 	@bash scripts/setup.sh
 
 demo: setup
-	$(VENV)/bin/opa render --out runs/demo
+	$(VENV)/bin/opa demo
 
 test: setup
 	$(PY) -m pytest $(PYTEST_ARGS)

@@ -60,7 +60,8 @@ def run_bench(task: str, agent, seeds: Sequence[int] = BENCH_SCENE_SEEDS, percep
     import torch
 
     from opa.dataset_record import make_env
-    from opa.runner import Planner, RunnerConfig, run_episode
+    from opa.planner import Planner
+    from opa.runner import RunnerConfig, run_episode
     from perception.pipeline import ground_truth_scene_graph
     from policies.ik import PandaIK
 

@@ -140,7 +140,8 @@ def run_demo(cfg: DemoConfig, agent=None) -> DemoResult:
     from tqdm import tqdm
 
     from opa.dataset_record import make_env
-    from opa.runner import Planner, gripper_action, load_agent, run_episode
+    from opa.planner import Planner
+    from opa.runner import gripper_action, load_agent, run_episode
     from opa_tasks.human import SimulatedHuman
     from policies.adapt import adapt
     from policies.ik import PandaIK
@@ -236,9 +237,13 @@ def run_demo(cfg: DemoConfig, agent=None) -> DemoResult:
     plot_paths(files["paths"], train_scene, before_train, after_train, pert)
     wall = time.perf_counter() - t0
     table["wall_time_s"] = wall
-    files["json"] = str(cfg.json_path or out / "demo.json")
-    Path(files["json"]).parent.mkdir(parents=True, exist_ok=True)
-    Path(files["json"]).write_text(json.dumps(table, indent=2))
+    files["json"] = str(out / "demo.json")
+    targets = [Path(files["json"])] + ([Path(cfg.json_path)] if cfg.json_path else [])
+    for t in targets:
+        t.parent.mkdir(parents=True, exist_ok=True)
+        t.write_text(json.dumps(table, indent=2))
+    if cfg.json_path:
+        files["json_copy"] = str(cfg.json_path)
     env.close()
     return DemoResult(table, before_train, after_train, before_new, after_new, pert, adapt_time, wall, files)
 
@@ -265,7 +270,7 @@ def plot_paths(path: str, scene: dict, before: EpisodeResult, after: EpisodeResu
         ax.plot(target.p[i], target.p[j], "s", color="tab:orange", ms=12, label=pref.target)
         if (i, j) == (0, 1):
             ax.add_patch(plt.Circle((target.p[0], target.p[1]), pref.distance, color="tab:orange", fill=False, ls=":",
-                                    label=f"preferred distance {pref.distance:.2f} m"))
+                                    label=f"preferred distance {pref.distance:.2f} m (a sphere in 3-D)"))
         ax.set_xlabel(names[0])
         ax.set_ylabel(names[1])
         ax.set_aspect("equal", adjustable="datalim")

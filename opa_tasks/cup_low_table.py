@@ -33,14 +33,14 @@ def _low_table(name: str, first_id: int, color) -> ObjectSpec:
 
 
 def make_catalogue() -> TaskCatalogue:
-    water, white = (0.2, 0.5, 0.95, 1), (0.95, 0.95, 0.93, 1)
+    water, mug = (0.25, 0.55, 1.0, 1), (0.15, 0.55, 0.6, 1)  # a teal mug, so it reads as a cup next to its white tags
     cup = ObjectSpec(
-        "cup", "carried", "cylinder", (CUP_D, CUP_D, CUP_H), radius=0.08, color=white, symmetry="cylinder_z",
+        "cup", "carried", "cylinder", (CUP_D, CUP_D, CUP_H), radius=0.08, color=mug, symmetry="cylinder_z",
         markers=ring_markers(80, 0.045, CUP_D / 2, -0.012),
         parts=(
             ShapePart("cylinder", (CUP_D * 0.88, CUP_D * 0.88, 0.004), at(0, 0, CUP_H / 2 - 0.012), water),  # water surface
             # handle between two markers (at -45 deg) so it hides neither
-            ShapePart("box", (0.02, 0.014, 0.05), yaw_pose(0.7071 * (CUP_D / 2 + 0.01), -0.7071 * (CUP_D / 2 + 0.01), -0.01, -np.pi / 4), white),
+            ShapePart("box", (0.02, 0.014, 0.05), yaw_pose(0.7071 * (CUP_D / 2 + 0.01), -0.7071 * (CUP_D / 2 + 0.01), -0.01, -np.pi / 4), mug),
         ),
     )
     colors = ((0.55, 0.38, 0.25, 1), (0.45, 0.3, 0.2, 1), (0.55, 0.38, 0.25, 1))
@@ -110,4 +110,4 @@ class CupLowTableEnv(OPATaskEnv):
         }
 
     def _render_camera_pose(self):
-        return (0.85, -1.05, 0.45), (-0.15, 0.0, -0.2)
+        return (0.85, -1.1, 0.55), (-0.2, 0.0, -0.12)

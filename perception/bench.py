@@ -94,7 +94,7 @@ def bench(task: str, seed: int, reps: int, width=None, height=None, cams=(), con
     stages["detect_per_image"] = _median_ms(lambda: [detect_markers(v.rgb, config.backend) for v in views], reps) / len(views)
     # PnP = per-camera tag poses, depth check of IPPE's two solutions, fusion (from the pipeline's own timer)
     timings = [perceiver.perceive(obs).timings_ms for _ in range(reps)]
-    for k in ("detect", "pnp", "backproject", "icp", "total"):
+    for k in ("detect", "pnp", "backproject", "icp", "total", "total_cpu"):
         stages[f"{k}_per_frame"] = float(np.median([t[k] for t in timings]))
     stages["frame_per_camera"] = stages["total_per_frame"] / len(views)
     stages["backproject_per_object"] = _median_ms(
@@ -109,6 +109,7 @@ def bench(task: str, seed: int, reps: int, width=None, height=None, cams=(), con
     single.perceive(obs)
     one = [single.perceive(obs) for _ in range(reps)]
     stages["single_camera_frame"] = float(np.median([r.timings_ms["total"] for r in one]))
+    stages["single_camera_frame_cpu"] = float(np.median([r.timings_ms["total_cpu"] for r in one]))
     single_info = {"camera": best.name, "objects_found": len(one[-1].estimates)}
 
     comparison = {}

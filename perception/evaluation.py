@@ -298,6 +298,7 @@ def evaluate(cfg: EvalConfig, log=print) -> dict:
             **_summary(rest_recs, names),
         }
         out["overall"]["frame_ms_median"] = float(np.median(frame_ms))
+        out["overall"]["frame_cpu_ms_median"] = float(np.median(stage_ms["total_cpu"]))
         out["overall"]["n_objects"] = len(names)
         out["timings_ms_median"] = {k: float(np.median(v)) for k, v in stage_ms.items()}
         if cfg.occlusion:

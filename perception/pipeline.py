@@ -235,6 +235,7 @@ class Perceiver:
     def perceive(self, observation: dict, tracker: Optional[Tracker] = None, step: Optional[int] = None) -> PerceptionResult:
         cfg, cat = self.config, self.catalogue
         t = dict.fromkeys(STAGES, 0.0)
+        cpu0 = time.process_time()
         msgs: List[str] = []
 
         def warn(msg: str) -> None:
@@ -304,6 +305,8 @@ class Perceiver:
         graph = graph_from_tracker(cat, own_tracker, estimates, tuple(msgs))
         timings = {k: 1000.0 * v for k, v in t.items()}
         timings["total"] = sum(timings.values())
+        # CPU seconds of this process: on a shared machine wall time mostly measures the neighbours
+        timings["total_cpu"] = 1000.0 * (time.process_time() - cpu0)
         return PerceptionResult(graph, estimates, detections, timings, tuple(msgs))
 
 

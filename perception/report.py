@@ -31,7 +31,8 @@ def _rows(summary: dict):
 def eval_table(out: dict) -> str:
     o = out["overall"]
     lines = [f"## {out['task']}  seeds {out['seed']}..{out['seed'] + out['n'] - 1}  cameras {out['cameras']}",
-             f"frame (all cameras, render excluded): median {o['frame_ms_median']:.1f} ms; stages "
+             f"frame (all cameras, render excluded): median {o['frame_ms_median']:.1f} ms wall, "
+             f"{o.get('frame_cpu_ms_median', float('nan')):.1f} ms CPU; stages (wall) "
              + ", ".join(f"{k} {v:.1f}" for k, v in out.get("timings_ms_median", {}).items()),
              "", "robot at rest:", ""] + _rows(out)
     if "occluded" in out:

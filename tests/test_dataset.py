@@ -4,7 +4,6 @@ import json
 import shutil
 
 import h5py
-import numpy as np
 import pytest
 
 from opa.dataset import load_dataset

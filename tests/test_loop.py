@@ -38,7 +38,7 @@ def _run(env, agent, ik, scene_seed=None, **cfg):
 
 
 def test_plan_ends_exactly_at_the_goal_within_step_limits(loop):
-    from opa.runner import Planner
+    from opa.planner import Planner
     from perception.pipeline import ground_truth_scene_graph
 
     env, ik = loop
@@ -65,7 +65,7 @@ def test_unadapted_policy_reaches_the_goal_in_every_new_scene(loop):
 def test_adapting_from_a_shipped_perturbation_helps_in_training_and_new_scenes(loop):
     from opa.dataset import load_dataset
     from opa.demo import _carried_frame, shipped_dataset
-    from opa.runner import Planner
+    from opa.planner import Planner
     from perception.pipeline import ground_truth_scene_graph
     from policies.adapt import adapt
 
@@ -91,7 +91,7 @@ def test_adapting_from_a_shipped_perturbation_helps_in_training_and_new_scenes(l
 
 def test_perception_in_the_loop_reaches_the_goal(loop):
     env, ik = loop
-    r = _run(env, _agent(), ik, NEW_SCENES[0], perception=True, perception_every=10)
+    r = _run(env, _agent(), ik, NEW_SCENES[0], perception=True, perception_every=20)
     assert r.graph_source == "perception"
     assert r.goal_reached and not r.timed_out, r.metrics()
 

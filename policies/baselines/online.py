@@ -67,7 +67,7 @@ class LinearRewardPlanner:
 
 
 def match_features(planner: LinearRewardPlanner, scene: PlanningScene, phi, phi_h: np.ndarray, budget: Budget,
-                   learning_rate: float, eval_cost_s: float):
+                   learning_rate: float, eval_cost_s: float, max_updates: Optional[int] = None):
     """Bajcsy et al.'s update, repeated (update, replan) until the budget is spent.
 
     phi(carried_p, carried_R) -> cost features (torch); phi_h: the human's features. Update k:
@@ -86,8 +86,8 @@ def match_features(planner: LinearRewardPlanner, scene: PlanningScene, phi, phi_
     theta = np.zeros(len(phi_r))
     before = float(np.linalg.norm(phi_r - phi_h))
     best, best_theta, k = np.inf, theta, 0
-    while k == 0 or not budget.exhausted():  # at least one update: the one-shot rule of Bajcsy et al.
-        k += 1
+    while k == 0 or (not budget.exhausted() and (max_updates is None or k < max_updates)):
+        k += 1  # at least one update: the one-shot rule of Bajcsy et al.
         theta = theta + learning_rate / np.sqrt(k) * (phi_r - phi_h)
         th = torch.as_tensor(theta, dtype=torch.float64)
         res = planner.plan(scene, lambda cp, cR: -(th * phi(cp, cR)).sum(), init=xi, multi_start=False)

@@ -1,0 +1,107 @@
+"""The loop's planner: OPA open-loop rollout -> reachable knots -> goal-enforcing trajopt -> control-step waypoints."""
+from __future__ import annotations
+
+from typing import List
+
+import numpy as np
+
+from opa_tasks.poses import Pose
+from perception.scene_graph import SceneGraph
+
+CONTROL_STEP_M = 0.01  # distance per control step: 0.2 m/s at ManiSkill's 20 Hz control
+
+
+class Planner:
+    """OPA open-loop rollout + goal-enforcing trajectory optimisation, kept within the arm's reach.
+
+    The OPA agent acts on the carried object's pose (what the preference is about); the plan is
+    optimised in that frame and converted to TCP poses with the task's constant carried offset.
+    """
+
+    MAX_KNOTS = 20
+    ROT_STEP_RAD = 0.08  # largest orientation change per control step (1.6 rad/s at 20 Hz)
+
+    def __init__(self, agent, ik, carried_name: str, carried_offset: Pose, plan_steps: int,
+                 control_step_m: float = CONTROL_STEP_M) -> None:
+        self.agent = agent
+        # control steps per policy step: the policy plans coarser than the arm moves (half the rollout cost)
+        self.sub = max(1, int(round(float(agent.step_m) / control_step_m)))
+        self.ik = ik
+        self.carried_name = carried_name
+        self.offset = carried_offset
+        self.offset_inv = carried_offset.inv()
+        self.plan_steps = int(plan_steps)
+
+    def policy_graph(self, graph: SceneGraph) -> SceneGraph:
+        """The graph the policy sees: every object but the carried one (that is the agent itself)."""
+        return SceneGraph(tuple(n for n in graph.nodes if n.name != self.carried_name), graph.source, graph.step, graph.missing)
+
+    def nominal(self, graph: SceneGraph, start: Pose, goal: Pose) -> List[Pose]:
+        """The policy's open-loop rollout of carried-object poses from `start`, until it reaches `goal`."""
+        g = self.policy_graph(graph)
+        self.agent.reset(start, goal)
+        poses = [start]
+        for _ in range(max(1, self.plan_steps // self.sub)):
+            poses.append(self.agent.step(poses[-1], g, goal))
+            if np.linalg.norm(poses[-1].p - goal.p) < 1e-6:
+                break
+        return poses
+
+    def plan(self, graph: SceneGraph, start_tcp: Pose, goal_tcp: Pose, q_start=None) -> List[Pose]:
+        """TCP waypoints, one per control step, from `start_tcp` exactly to `goal_tcp`.
+
+        q_start: the arm's joints now (7 or 9 values); the rollout is projected onto what the arm
+        can reach from there (default: the IK solution of `start_tcp` from the rest pose)."""
+        from policies.trajopt import StepLimits, Trajectory, project_to_goal
+
+        start, goal = start_tcp * self.offset, goal_tcp * self.offset
+        nominal = self.nominal(graph, start, goal)
+        step_m = float(self.agent.step_m)
+        # Enough steps that the goal can be met at the policy's own speed, whatever the rollout did.
+        need = max(int(np.ceil(start.distance_to(goal) / step_m)), int(np.ceil(start.angle_to(goal) / (self.sub * self.ROT_STEP_RAD)))) + 1
+        if len(nominal) < need:
+            nominal = nominal + [nominal[-1]] * (need - len(nominal))
+        # Optimise on at most MAX_KNOTS knots (SLSQP is cubic in their number), then resample to
+        # one waypoint per control step.
+        stride = max(1, int(np.ceil((len(nominal) - 1) / (self.MAX_KNOTS - 1))))
+        idx = list(range(0, len(nominal), stride))
+        if idx[-1] != len(nominal) - 1:
+            idx.append(len(nominal) - 1)
+        knots = self._reachable([nominal[i] for i in idx], q_start)
+        n = len(knots) - 1
+        if n <= 1:
+            opt = [start, goal]
+        else:
+            dp = np.linalg.norm(np.diff([p.p for p in knots], axis=0), axis=1)
+            limits = StepLimits(max(1.25 * stride * step_m, 1.1 * float(dp.max()), 1.5 * start.distance_to(goal) / n),
+                                float(min(max(stride * self.sub * self.ROT_STEP_RAD, 1.5 * start.angle_to(goal) / n), 3.0)))
+            opt = list(project_to_goal(Trajectory.from_poses(knots), start, goal, limits).trajectory.poses())
+        carried = _resample(opt, [(b - a) * self.sub for a, b in zip(idx[:-1], idx[1:])])
+        return [c * self.offset_inv for c in carried]
+
+    def _reachable(self, knots: List[Pose], q_start) -> List[Pose]:
+        """Replace every knot the arm cannot reach by the nearest pose it can (IK best effort from the
+        previous knot's joints, then forward kinematics): the policy's rollout may leave the
+        workspace, the plan must not. Start and goal stay as they are."""
+        q = self.ik.solve(knots[0] * self.offset_inv, q_start if q_start is not None else self.ik.rest_qpos).q
+        out = [knots[0]]
+        for k in knots[1:-1]:
+            res = self.ik.solve(k * self.offset_inv, q, 60)
+            q = res.q
+            out.append(k if res.reached else self.ik.fk(q) * self.offset)
+        return out + [knots[-1]]
+
+
+def _resample(knots: List[Pose], counts: List[int]) -> List[Pose]:
+    """Insert `counts[i] - 1` evenly spaced poses (linear position, slerp) between knots i and i+1."""
+    from scipy.spatial.transform import Rotation, Slerp
+
+    out = [knots[0]]
+    for a, b, c in zip(knots[:-1], knots[1:], counts):
+        if c <= 1:
+            out.append(b)
+            continue
+        slerp = Slerp([0.0, 1.0], Rotation.concatenate([a.rotation, b.rotation]))
+        for s in np.arange(1, c + 1) / c:
+            out.append(Pose.from_rotation(slerp(s), a.p + s * (b.p - a.p)))
+    return out
