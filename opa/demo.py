@@ -47,7 +47,7 @@ class DemoConfig:
     json_path: Optional[Path] = None
     preference: Optional[Preference] = None
     perception: bool = True
-    perception_every: int = 10
+    perception_every: int = 15
     new_scene_seeds: Sequence[int] = NEW_SCENE_SEEDS
     dataset: Optional[Path] = None
     perturbation_index: int = 0
@@ -277,7 +277,7 @@ def plot_paths(path: str, scene: dict, before: EpisodeResult, after: EpisodeResu
         ax.grid(alpha=0.3)
     axes[0].set_title("training scene, top view (carried object)")
     axes[1].set_title("training scene, side view (carried object)")
-    axes[0].legend(loc="best", fontsize=8)
+    axes[0].legend(loc="lower right", fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

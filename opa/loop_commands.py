@@ -47,7 +47,7 @@ def _demo_args(p: argparse.ArgumentParser) -> None:
                    help='hidden preference as JSON (keys target, distance, relative_orientation_wxyz, care_orientation; '
                         'missing keys from the task default), e.g. \'{"distance": 0.3}\'')
     p.add_argument("--no-perception", action="store_true", help="ground-truth scene graph instead of camera perception")
-    p.add_argument("--perception-every", type=int, default=10, help="control steps between perception updates (default %(default)s)")
+    p.add_argument("--perception-every", type=int, default=15, help="control steps between perception updates (default %(default)s)")
     p.add_argument("--new-scenes", type=int, default=5, help="number of new test scenes (default %(default)s)")
     p.add_argument("--dataset", default=None, help="perturbation dataset (.h5) to replay from (default: the shipped one)")
     p.add_argument("--perturbation-index", type=int, default=0, help="which perturbation of the dataset (default 0)")

@@ -101,7 +101,8 @@ class EpisodeResult:
     def metrics(self) -> dict:
         return {"position_loss_m": self.position_loss_m, "rotation_loss_rad": self.rotation_loss_rad,
                 "min_distance_m": self.min_distance_m, "goal_reached": bool(self.goal_reached),
-                "steps": self.steps, "timed_out": self.timed_out}
+                "steps": self.steps, "timed_out": self.timed_out, "wall_time_s": self.wall_time_s,
+                "joint_space_reconfigurations": self.joint_space_escapes}
 
 
 STEP_M = 0.02  # the OPA agent's step (set once, here); its rollout is resampled to CONTROL_STEP_M

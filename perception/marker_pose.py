@@ -6,7 +6,7 @@ printed top, z out of the tag towards the viewer; ``size`` is the side of the bl
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import List, Optional, Sequence, Tuple
+from typing import Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -102,7 +102,3 @@ def project(points: np.ndarray, T_cam_world: np.ndarray, K: np.ndarray) -> Tuple
     z = pc[:, 2]
     uv = (pc @ np.asarray(K).T)[:, :2] / np.where(np.abs(z) < 1e-9, 1e-9, z)[:, None]
     return uv, z
-
-
-def stack_corners(detections: List) -> np.ndarray:
-    return np.vstack([d.corners for d in detections])
