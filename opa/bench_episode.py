@@ -28,14 +28,14 @@ def control_step_times(env, agent, ik, planner, graph, steps: int = 40, ik_iters
     One policy step (`agent.step`, `planner.sub` control steps long) is rate-limited in rotation as
     the plan is, split into `planner.sub` TCP waypoints and each solved by the IK (warm-started, at
     most `ik_iters` iterations, as in the loop); the time of all that divided by `planner.sub` is
-    one sample."""
-    from scipy.spatial.transform import Rotation, Slerp
+    one sample. (The interpolation uses mink's numpy SE3/SO3: wxyz, via `Pose.to_mink`.)"""
+    import mink
 
     from opa.runner import robot_qpos
 
     u = env.unwrapped
     g = planner.policy_graph(graph)
-    offset_inv = u.carried_offset.inv()
+    offset_inv = mink.SE3(u.carried_offset.inv().to_mink())
     pose, goal = u.carried_pose(), u.goal_carried_pose
     agent.reset(pose, goal)
     q = robot_qpos(env)
@@ -44,15 +44,18 @@ def control_step_times(env, agent, ik, planner, graph, steps: int = 40, ik_iters
     for _ in range(steps):
         t0 = time.perf_counter()
         nxt = agent.step(pose, g, goal)
-        turn = pose.angle_to(nxt)
-        slerp = Slerp([0.0, 1.0], Rotation.concatenate([pose.rotation, nxt.rotation]))
-        s_end = min(1.0, max_turn / turn) if turn > 1e-9 else 1.0
+        T0, T1 = mink.SE3(pose.to_mink()), mink.SE3(nxt.to_mink())
+        omega = (T0.rotation().inverse() @ T1.rotation()).log()
+        turn = float(np.linalg.norm(omega))
+        if turn > max_turn:  # the plan never turns faster than this either
+            omega = omega * (max_turn / turn)
+        p0, p1 = T0.translation(), T1.translation()
         for k in range(1, planner.sub + 1):
             s = k / planner.sub
-            wp = Pose.from_rotation(slerp(s * s_end), pose.p + s * (nxt.p - pose.p))
-            q = ik.solve(wp * offset_inv, q, ik_iters).q
+            wp = mink.SE3.from_rotation_and_translation(T0.rotation() @ mink.SO3.exp(s * omega), p0 + s * (p1 - p0))
+            q = ik.solve(Pose.from_mink((wp @ offset_inv).wxyz_xyz), q, ik_iters).q
         out.append((time.perf_counter() - t0) * 1e3 / planner.sub)
-        pose = wp
+        pose = Pose.from_mink(wp.wxyz_xyz)
     return out
 
 

@@ -47,7 +47,7 @@ class Pose:
     q: np.ndarray
 
     def __post_init__(self) -> None:
-        p = np.asarray(self.p, dtype=float).reshape(3)
+        p = np.array(self.p, dtype=float).reshape(3)  # own copy: inputs may be read-only views
         if not np.isfinite(p).all():
             raise ValueError(f"pose position must be finite, got {p.tolist()}")
         object.__setattr__(self, "p", p)

@@ -33,7 +33,11 @@ def test_baseline_improves_its_objective(setup, name):
     rep = m.adapt(train.planning, perts[: m.n_perturbations], Budget(1.0))
     assert np.isfinite(rep.objective_before) and np.isfinite(rep.objective_after)
     assert rep.objective_after < rep.objective_before, rep.to_dict()
-    assert rep.work_s >= 1.0  # the work clock ran the whole budget (and a little over, never under)
+    assert rep.work_s > 0
+    if name == "unified":  # learns until the budget is spent (never stops short of it)
+        assert rep.work_s >= 1.0
+    if name in ("online_star", "online"):  # Bajcsy et al.'s one-shot update
+        assert rep.iterations == 1
     traj = m.plan(train.planning)
     line = straight_line(train.planning.start, train.planning.goal, train.planning.steps)
     np.testing.assert_allclose(traj.positions[[0, -1]], line.positions[[0, -1]], atol=1e-9)

@@ -134,3 +134,20 @@ def test_demo_with_a_custom_preference_uses_a_fresh_correction(tmp_path, capsys)
     assert table["preference"]["distance"] == 0.3 and table["preference"]["target"] == "inspector"
     assert table["perturbation"].startswith("fresh")
     assert table["after"]["train_scene"]["position_loss_m"] < table["before"]["train_scene"]["position_loss_m"]
+
+
+def test_joint_space_reconfiguration_reaches_the_target_within_limits():
+    from opa.runner import joint_path_to
+    from policies.ik import PandaIK
+    from policies.panda_model import REST_QPOS, VELOCITY_LIMITS
+
+    ik = PandaIK()
+    q_from = np.array(REST_QPOS)
+    q_from[6] = ik.upper[6] - 1e-3  # wrist at its limit, as when a Cartesian plan gets stuck
+    target = ik.fk(np.clip(REST_QPOS + np.array([0.3, 0.2, -0.2, 0.3, 0.1, -0.2, -2.0]), ik.lower, ik.upper))
+    path, ok = joint_path_to(ik, q_from, target, (ik.rest_qpos, q_from), dt=0.05)
+    assert ok
+    assert ik.fk(path[-1]).distance_to(target) < 1e-3
+    steps = np.abs(np.diff(np.vstack([q_from] + path), axis=0))
+    assert np.all(steps <= 0.6 * VELOCITY_LIMITS * 0.05 + 1e-9)
+    assert all(np.all(q >= ik.lower - 1e-9) and np.all(q <= ik.upper + 1e-9) for q in path)

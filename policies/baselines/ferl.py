@@ -6,8 +6,8 @@ carried object from where the missing feature is high to where it is low. A new 
 phi(s) = MLP(raw state) is trained so that along every trace earlier states score higher than later
 ones, and every trace's start higher than every trace's end (Bradley-Terry on ordered pairs). The
 learned feature, normalised to [0, 1] over the traces, joins the linear reward, whose weights are
-then learned by the Online update (feature matching to the corrected trajectories) and the robot
-replans. Budget split: 75 % feature learning, the rest weight learning (at least one replan).
+then learned by one Online update (to the corrected trajectories' mean features) and the robot
+replans. Budget: 75 % for feature learning; the weight update follows.
 Own objective: the trace-ordering loss of the feature network.
 """
 from __future__ import annotations
@@ -122,7 +122,7 @@ class FERL(AdaptationMethod):
         self.planner.remember(corrections)
         phi_h = np.mean([self._phi_of(phi, c.transformed(off)) for c in corrections], axis=0)
         self.theta, _, _, k = match_features(self.planner, scene, phi, phi_h, budget, self.weight_lr,
-                                             self.WORK_COST_S["plan_eval"])
+                                             self.WORK_COST_S["plan_eval"], max_updates=1)
         return AdaptReport.of("trace_ordering_loss", before, after, steps + k, budget)
 
     def plan(self, scene: PlanningScene) -> Trajectory:

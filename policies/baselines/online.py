@@ -3,10 +3,13 @@
 Reward r(xi) = -theta . Phi(xi) over hand-designed cost features Phi of the carried object's
 trajectory. Each update moves the weights by the difference between the features of the robot's
 current plan and of the human's corrected trajectory, theta += alpha (Phi(xi_R) - Phi(xi_H)),
-then the robot replans with the new reward. Bajcsy et al. make one such update per correction;
-given more time we repeat update-and-replan (`match_features`, step alpha / sqrt(k)) until the
-budget is spent and keep the weights whose plan's features came closest to the human's. Own
-objective: ||Phi(xi_R) - Phi(xi_H)||.
+then the robot replans with the new reward. Bajcsy et al. make one such update per correction,
+and so do we by default (`updates=1`): a longer budget is not used. `updates=None` repeats
+update-and-replan (`match_features`, step alpha / sqrt(k)) until the budget is spent — that
+matches the human's *average* features ever better, which made the min-distance / min-angle losses
+*worse* at 120 s in our runs (the human's corrected trajectory is close to the preference only
+briefly). Own objective: the feature gap of `match_features` (how much of what the human
+corrected the plan still has).
 
 * Online*: exactly the true features (distance error to the preference object, orientation error
   to its desired relative orientation).
@@ -68,12 +71,15 @@ class LinearRewardPlanner:
 
 def match_features(planner: LinearRewardPlanner, scene: PlanningScene, phi, phi_h: np.ndarray, budget: Budget,
                    learning_rate: float, eval_cost_s: float, max_updates: Optional[int] = None):
-    """Bajcsy et al.'s update, repeated (update, replan) until the budget is spent.
+    """Bajcsy et al.'s update (update, replan), `max_updates` times at most (None: until the budget
+    is spent).
 
     phi(carried_p, carried_R) -> cost features (torch); phi_h: the human's features. Update k:
     theta += learning_rate / sqrt(k) * (Phi(xi_R) - Phi(xi_H)), then replan (warm start). The
-    weights whose plan came closest to the human's features are kept. Returns (theta, mismatch
-    of the unadapted plan, best mismatch, updates made)."""
+    weights whose plan came closest to the human's features are kept. Returns (theta, gap before,
+    gap after, updates made), where gap = u . (Phi(plan) - Phi(xi_H)) with u the unit direction
+    Phi(xi_0) - Phi(xi_H) in which the correction lowered the features (xi_0: the unadapted plan):
+    how much more of the corrected features the plan still has than the human's trajectory."""
     off = scene.carried_offset
 
     def feats(traj: Trajectory) -> np.ndarray:
@@ -84,8 +90,9 @@ def match_features(planner: LinearRewardPlanner, scene: PlanningScene, phi, phi_
     xi = straight_line(scene.start, scene.goal, scene.steps)  # the unadapted plan (theta = 0)
     phi_r = feats(xi)
     theta = np.zeros(len(phi_r))
-    before = float(np.linalg.norm(phi_r - phi_h))
-    best, best_theta, k = np.inf, theta, 0
+    u = (phi_r - phi_h) / max(float(np.linalg.norm(phi_r - phi_h)), 1e-12)
+    before = float(u @ (phi_r - phi_h))
+    best, best_theta, best_phi, k = np.inf, theta, phi_r, 0
     while k == 0 or (not budget.exhausted() and (max_updates is None or k < max_updates)):
         k += 1  # at least one update: the one-shot rule of Bajcsy et al.
         theta = theta + learning_rate / np.sqrt(k) * (phi_r - phi_h)
@@ -95,8 +102,8 @@ def match_features(planner: LinearRewardPlanner, scene: PlanningScene, phi, phi_
         xi, phi_r = res.trajectory, feats(res.trajectory)
         mismatch = float(np.linalg.norm(phi_r - phi_h))
         if mismatch < best:
-            best, best_theta = mismatch, theta.copy()
-    return best_theta, before, best, k
+            best, best_theta, best_phi = mismatch, theta.copy(), phi_r
+    return best_theta, before, float(u @ (best_phi - phi_h)), k
 
 
 class _LinearOnline(AdaptationMethod):
@@ -104,12 +111,13 @@ class _LinearOnline(AdaptationMethod):
     # seconds per cost evaluation of the optimiser on the reference machine (docs/baselines.md)
     WORK_COST_S: ClassVar[Dict[str, float]] = {"plan_eval": 2.0e-3}
 
-    def __init__(self, seed: int = 0, preference=None, *, learning_rate: float = 60.0, smoothness: float = 0.2,
-                 max_iter: int = 60) -> None:
+    def __init__(self, seed: int = 0, preference=None, *, learning_rate: float = 60.0, updates: Optional[int] = 1,
+                 smoothness: float = 0.2, max_iter: int = 60) -> None:
         super().__init__(seed, preference)
         if preference is None:
             raise ValueError(f"method {self.name!r} is given hand-designed features of the preference: pass preference=")
         self.learning_rate = learning_rate
+        self.updates = updates
         self.theta: Optional[np.ndarray] = None
         self.planner = LinearRewardPlanner(smoothness, max_iter)
 
@@ -128,8 +136,8 @@ class _LinearOnline(AdaptationMethod):
         self.planner.remember([xi_h])
         phi_h = fs.of(xi_h.transformed(scene.carried_offset))
         self.theta, before, after, k = match_features(self.planner, scene, fs, phi_h, budget, self.learning_rate,
-                                                      self.WORK_COST_S["plan_eval"])
-        return AdaptReport.of("feature_mismatch", before, after, k, budget)
+                                                      self.WORK_COST_S["plan_eval"], self.updates)
+        return AdaptReport.of("correction_feature_gap", before, after, k, budget)
 
     def plan(self, scene: PlanningScene) -> Trajectory:
         if self.theta is None:
