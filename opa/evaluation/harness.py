@@ -2,9 +2,10 @@
 
 A cell builds a fresh method (seeded from run seed, trial and method name), adapts it in the
 training scene within the budget, plans in the training scene and every new scene, and scores each
-plan with `opa.evaluation.metrics` against ground truth. Cells run in worker processes
-(``workers``; each single-threaded), with a progress bar; each finished cell is written to the
-results file at once, so an interrupted run resumes where it stopped.
+plan with `opa.evaluation.metrics` against ground truth. Cells run in `workers` spawned worker
+processes (single-threaded BLAS and torch, so results are bit-identical for a seed), with a
+progress bar; each finished cell is written to the results file at once, so an interrupted run
+resumes where it stopped.
 """
 from __future__ import annotations
 
@@ -114,7 +115,7 @@ def prepare(config: EvalConfig, perturbations_path: Optional[Path] = None, log=p
     for sc in scenes:
         if sc.planning.graph.missing:
             log(f"  scene {sc.planning.name}: not perceived: {list(sc.planning.graph.missing)}")
-    source = config.perturbations if config.perturbations in ("kinematic",) or config.perturbations.endswith(".h5") \
+    source = config.perturbations if config.perturbations == "kinematic" or config.perturbations.endswith(".h5") \
         else resolve_source(config.perturbations, config.task, pref)
     if source == "kinematic":
         perts = kinematic_trials(scenes[0], config.trials, config.seed, config.task)
@@ -161,6 +162,7 @@ def resolve_config(config: EvalConfig) -> EvalConfig:
 def run(config: EvalConfig, json_path: Path, *, progress: bool = True, log=print,
         work: Optional[Workload] = None) -> ResultsFile:
     """Run every cell of `config` not yet in `json_path` (resuming), saving after each."""
+    in_process = work is not None  # a prepared workload (tests): run here; the CLI: worker processes
     if work is None:
         config = resolve_config(config)
     else:  # a prepared workload (tests, calibration) fixes the perturbation source
@@ -180,7 +182,7 @@ def run(config: EvalConfig, json_path: Path, *, progress: bool = True, log=print
     bar = tqdm(total=len(todo), desc="cells", unit="cell", disable=not progress, file=sys.stderr)
     t0 = time.perf_counter()
     try:
-        if config.workers == 1:
+        if in_process:
             _init_worker(work)
             for c in todo:
                 results.add(run_cell(*c, work=work))
@@ -190,7 +192,10 @@ def run(config: EvalConfig, json_path: Path, *, progress: bool = True, log=print
         else:
             import multiprocessing as mp
 
-            os.environ.setdefault("OMP_NUM_THREADS", "1")
+            # single-threaded BLAS in the workers (set before they start): the same summation order
+            # on every run, so a seed gives bit-identical numbers
+            for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+                os.environ[var] = "1"
             with ProcessPoolExecutor(max_workers=config.workers, mp_context=mp.get_context("spawn"),
                                      initializer=_init_worker, initargs=(work,)) as pool:
                 futures = {pool.submit(_run_cell_star, c): c for c in todo}

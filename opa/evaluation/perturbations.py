@@ -4,8 +4,9 @@ Sources (`--perturbations`):
 
 * a dataset file (``PATH.h5``, the perturbation-replay format of `opa.dataset`), or "auto": the
   shipped dataset of the task in ``opa_tasks/data/`` when there is one and its preference is the
-  evaluated one. Trial t uses episodes t*K .. t*K+K-1 (cyclically), K = the most any method needs
-  (10); a method that needs fewer takes the first ones.
+  evaluated one. Trial t uses episodes t, t+1, ..., t+K-1 (cyclically), K = the most any method
+  needs (10); a method that needs fewer takes the first ones (so with the 10 shipped episodes,
+  OPA and Online get episode t in trial t, FERL and Unified all ten).
 * "kinematic" (and "auto" without a matching dataset): the simulated human's path model
   (`opa_tasks.human.SimulatedHuman.plan_path`, with its default noise) from a point of the robot's
   straight start-goal motion (taken over at a seeded 15-45 % of the way) to the preferred pose
@@ -25,7 +26,8 @@ from opa_tasks.poses import Pose
 from opa_tasks.preference import Preference
 
 PER_TRIAL = 10  # FERL and Unified get ten corrections, OPA and Online one (the paper's protocol)
-DATA_DIR = Path(__file__).resolve().parents[2] / "opa_tasks" / "data"
+REPO = Path(__file__).resolve().parents[2]
+DATA_DIR = REPO / "opa_tasks" / "data"
 
 
 def shipped_dataset(task: str):
@@ -53,7 +55,8 @@ def resolve_source(source: str, task: str, preference: Preference) -> str:
 
         ds = load_dataset(path, task)
         prefs = [p.preference for p in ds.perturbations() if p.preference is not None]
-        return str(path) if prefs and all(_same_preference(p, preference) for p in prefs) else "kinematic"
+        ok = prefs and all(_same_preference(p, preference) for p in prefs)
+        return str(path.relative_to(REPO)) if ok else "kinematic"  # repo-relative: the same on every clone
     path = Path(source)
     if path.suffix != ".h5":
         raise ValueError(f"--perturbations must be 'auto', 'kinematic' or a dataset file PATH.h5, got {source!r}")
@@ -65,6 +68,8 @@ def resolve_source(source: str, task: str, preference: Preference) -> str:
 def dataset_trials(path: str, task: str, trials: int, preference: Preference) -> Dict[int, List[Perturbation]]:
     from opa.dataset import load_dataset
 
+    if not Path(path).is_file() and (REPO / path).is_file():
+        path = str(REPO / path)
     perts = load_dataset(path, task).perturbations()
     if not perts:
         raise ValueError(f"--perturbations: dataset {path} has no episodes")
@@ -72,7 +77,7 @@ def dataset_trials(path: str, task: str, trials: int, preference: Preference) ->
         if p.preference is not None and not _same_preference(p.preference, preference):
             raise ValueError(f"--perturbations: episode {i} of {path} was recorded for preference {p.preference.to_dict()}, "
                              f"not the evaluated {preference.to_dict()}; use --perturbations kinematic or record a dataset")
-    return {t: [perts[(t * PER_TRIAL + j) % len(perts)] for j in range(PER_TRIAL)] for t in range(trials)}
+    return {t: [perts[(t + j) % len(perts)] for j in range(PER_TRIAL)] for t in range(trials)}
 
 
 def kinematic_trials(train_scene, trials: int, seed: int, task: str) -> Dict[int, List[Perturbation]]:
