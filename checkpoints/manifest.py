@@ -140,6 +140,7 @@ def write_manifest(path: Path, entries: List[CheckpointEntry]) -> None:
             f.write("\n")
             f.flush()
             os.fsync(f.fileno())
+        os.chmod(tmp, 0o644)  # mkstemp creates 0600; the manifest is a shared, readable file
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)

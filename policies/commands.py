@@ -1,8 +1,8 @@
 """CLI of the policy package: `opa data generate`, `opa train`, `opa eval synthetic`, `opa bench policy`, `opa viz [policy]`.
 
 Defaults reproduce the shipped checkpoints:
-    opa data generate --dim 3 && opa train --dim 3      # -> checkpoints/opa_3d.pt (+ .train.json)
-    opa data generate --dim 2 && opa train --dim 2      # -> checkpoints/opa_2d.pt
+    opa data generate --dim 3 && opa train --dim 3      # -> runs/train/opa_3d.pt (+ .train.json), same weights as checkpoints/opa_3d.pt
+    opa data generate --dim 2 && opa train --dim 2      # -> runs/train/opa_2d.pt
 """
 from __future__ import annotations
 
@@ -49,7 +49,7 @@ def _train_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--dim", type=int, choices=(2, 3), default=3)
     p.add_argument("--pos-data", default="", help="position data directory (default runs/synthetic/{dim}d_pos)")
     p.add_argument("--rot-data", default="", help="rotation data directory (default runs/synthetic/{dim}d_rot)")
-    p.add_argument("--out", type=Path, default=None, help="checkpoint file (default checkpoints/opa_{dim}d.pt)")
+    p.add_argument("--out", type=Path, default=None, help="checkpoint file (default runs/train/opa_{dim}d.pt; the shipped checkpoints/ files are never overwritten by default)")
     p.add_argument("--pos-epochs", type=int, default=d.pos_epochs)
     p.add_argument("--rot-epochs", type=int, default=d.rot_epochs)
     p.add_argument("--batch-size", type=int, default=d.batch_size)
@@ -87,10 +87,10 @@ def _eval_run(args: argparse.Namespace) -> int:
     import torch
 
     from policies.eval_synthetic import evaluate
-    from policies.resolve import load_checkpoint
+    import checkpoints
 
     torch.set_num_threads(1)
-    policy = load_checkpoint(args.checkpoint)
+    policy = checkpoints.load(args.checkpoint)
     res = evaluate(policy, args.n, args.seed, args.budget, progress=not args.no_progress)
     b, a = res["before"], res["after"]
     print(f"{'':28s}{'before':>10s}{'after':>10s}")
@@ -115,11 +115,11 @@ def _bench_args(p: argparse.ArgumentParser) -> None:
 
 def _bench_run(args: argparse.Namespace) -> int:
     from policies.bench import run_bench
-    from policies.resolve import load_checkpoint
+    import checkpoints
 
     if args.repeats < 1 or args.scenes < 1:
         raise ValueError(f"--repeats and --scenes must be >= 1, got {args.repeats} and {args.scenes}")
-    res = run_bench(load_checkpoint(args.checkpoint), repeats=args.repeats, scenes=args.scenes)
+    res = run_bench(checkpoints.load(args.checkpoint), repeats=args.repeats, scenes=args.scenes)
     print("forward ms (median):", {k: round(v, 4) for k, v in res["forward_ms_median"].items()})
     print("agent step ms (median):", {k: round(v, 4) for k, v in res["agent_step_ms_median"].items()})
     print("adaptation s vs restarts (median wall):", {k: round(v, 4) for k, v in res["adapt_s_median_vs_restarts"].items()})
@@ -137,10 +137,10 @@ def _viz_args(p: argparse.ArgumentParser) -> None:
 
 
 def _viz_run(args: argparse.Namespace) -> int:
-    from policies.resolve import load_checkpoint
+    import checkpoints
     from policies.viz import write_all
 
-    for path in write_all(load_checkpoint(args.checkpoint), args.out, seed=args.seed):
+    for path in write_all(checkpoints.load(args.checkpoint), args.out, seed=args.seed):
         print(path)
     return 0
 

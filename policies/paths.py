@@ -10,4 +10,6 @@ def default_data_dir(dim: int, kind: str) -> Path:
 
 
 def default_checkpoint(dim: int) -> Path:
-    return Path("checkpoints") / f"opa_{dim}d.pt"
+    """Where `opa train` writes by default: never over the shipped, checksummed checkpoints/ files.
+    To ship a retrained policy: `--out checkpoints/opa_3d.pt`, then `opa checkpoints register`."""
+    return Path("runs") / "train" / f"opa_{dim}d.pt"

@@ -16,7 +16,7 @@ from policies import synthetic as syn
 from policies.adapt import adapt
 from policies.agent import OPAAgent
 from policies.model import ATTRACT, REPEL
-from policies.resolve import SHIPPED_DIR, load_checkpoint
+import checkpoints
 from policies.units import to_metres, to_units
 
 STEP = syn.DEFAULT_STEP
@@ -25,13 +25,13 @@ STEP = syn.DEFAULT_STEP
 @pytest.fixture(scope="module", params=[2, 3], ids=["2d", "3d"])
 def policy(request):
     torch.set_num_threads(1)
-    return load_checkpoint(str(SHIPPED_DIR / f"opa_{request.param}d.pt"))
+    return checkpoints.load(f"opa_{request.param}d")
 
 
 @pytest.fixture(scope="module")
 def policy3():
     torch.set_num_threads(1)
-    return load_checkpoint(str(SHIPPED_DIR / "opa_3d.pt"))
+    return checkpoints.load("opa_3d")
 
 
 def _pose(p_units, dim, rot=None):

@@ -6,7 +6,9 @@ import json
 import pytest
 
 from opa.cli import main
-from policies.resolve import SHIPPED_DIR
+from checkpoints import DEFAULT_MANIFEST
+
+SHIPPED_DIR = DEFAULT_MANIFEST.parent
 
 CK3 = str(SHIPPED_DIR / "opa_3d.pt")
 CK2 = str(SHIPPED_DIR / "opa_2d.pt")
