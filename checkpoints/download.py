@@ -60,6 +60,15 @@ class RetryPolicy:
     retries: int = 3  # extra attempts per URL after the first
     backoff_s: float = 1.0  # sleep backoff_s * 2**attempt between attempts
 
+    def __post_init__(self) -> None:
+        # timeout 0 makes sockets non-blocking and retries < 0 skips every attempt: both fail obscurely
+        if not self.timeout_s > 0:
+            raise ValueError(f"download timeout (--timeout) must be > 0 seconds, got {self.timeout_s!r}")
+        if not (isinstance(self.retries, int) and self.retries >= 0):
+            raise ValueError(f"download retries (--retries) must be an integer >= 0, got {self.retries!r}")
+        if not self.backoff_s >= 0:
+            raise ValueError(f"download backoff_s must be >= 0 seconds, got {self.backoff_s!r}")
+
 
 def sha256_file(path: Path) -> str:
     h = hashlib.sha256()

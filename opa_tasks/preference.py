@@ -29,7 +29,8 @@ class Preference:
     care_orientation: bool = True
 
     def __post_init__(self) -> None:
-        if not (isinstance(self.distance, (int, float)) and np.isfinite(self.distance) and self.distance >= 0):
+        ok = isinstance(self.distance, (int, float, np.integer, np.floating)) and not isinstance(self.distance, bool)
+        if not (ok and np.isfinite(self.distance) and self.distance >= 0):
             raise ValueError(f"preference 'distance' must be a finite number >= 0 (metres), got {self.distance!r}")
         try:
             q = _normalise_wxyz(self.relative_orientation_wxyz)

@@ -49,10 +49,12 @@ class CameraOverride:
 def sensor_overrides(width: Optional[int], height: Optional[int], cams: Sequence[CameraOverride]) -> dict:
     """ManiSkill `sensor_configs` kwarg: global width/height, per-camera pose."""
     cfg: dict = {}
-    if width is not None:
-        cfg["width"] = int(width)
-    if height is not None:
-        cfg["height"] = int(height)
+    for key, val in (("width", width), ("height", height)):
+        if val is None:
+            continue
+        if not 1 <= int(val) <= 8192:  # SAPIEN aborts with an obscure error on these
+            raise ValueError(f"--{key}: camera {key} must be in [1, 8192] px, got {val}")
+        cfg[key] = int(val)
     if cams:
         from mani_skill.utils import sapien_utils
 
@@ -65,7 +67,10 @@ def make_env(task: str, width=None, height=None, cams: Sequence[CameraOverride] 
     import gymnasium as gym
 
     import opa_tasks  # noqa: F401  (registers the tasks)
+    from opa_tasks.registration import TASKS
 
+    if task not in TASKS:  # gymnasium's NameNotFound would surface as a traceback
+        raise ValueError(f"--task: unknown task {task!r}; known tasks: {sorted(TASKS)}")
     try:
         env = gym.make(task, obs_mode="rgbd", render_backend="cpu", sensor_configs=sensor_overrides(width, height, cams))
     except AttributeError as exc:  # ManiSkill reads an unknown camera name as an unknown CameraConfig field

@@ -68,6 +68,9 @@ def render_debug(task: str, seed: int, out: str, width=None, height=None, cams=(
     from perception.evaluation import make_env, scene_options, occluding_postures, render_with_qpos
     from perception.tracker import Tracker
 
+    path = Path(out)
+    if path.suffix.lower() not in (".png", ".jpg", ".jpeg"):  # checked before the minute of rendering
+        raise ValueError(f"--out: {out!r} must end in .png, .jpg or .jpeg")
     env = make_env(task, width, height, cams)
     try:
         obs, _ = env.reset(seed=seed, options=scene_options(seed))
@@ -84,7 +87,7 @@ def render_debug(task: str, seed: int, out: str, width=None, height=None, cams=(
         env.close()
     h = max(t.shape[0] for t in tiles)
     tiles = [np.pad(t, ((0, h - t.shape[0]), (0, 0), (0, 0))) for t in tiles]
-    path = Path(out)
     path.parent.mkdir(parents=True, exist_ok=True)
-    cv2.imwrite(str(path), cv2.cvtColor(np.concatenate(tiles, axis=1), cv2.COLOR_RGB2BGR))
+    if not cv2.imwrite(str(path), cv2.cvtColor(np.concatenate(tiles, axis=1), cv2.COLOR_RGB2BGR)):
+        raise ValueError(f"--out: could not write {path}")
     return path

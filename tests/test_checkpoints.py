@@ -410,3 +410,10 @@ def test_register_writes_a_verifiable_entry(tmp_path):
     meta.write_text(json.dumps({"config": {}, "seed": 3}))
     with pytest.raises(ManifestError, match=r"w.train.json: missing key\(s\) metrics"):
         register(repo / "w.pt", "w", meta, manifest)
+
+
+@pytest.mark.parametrize("kw, field", [({"timeout_s": 0}, "--timeout"), ({"retries": -1}, "--retries"),
+                                       ({"backoff_s": -1.0}, "backoff_s")])
+def test_bad_retry_policy_names_the_option(kw, field):
+    with pytest.raises(ValueError, match=field):
+        RetryPolicy(**kw)

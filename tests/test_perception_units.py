@@ -98,3 +98,15 @@ def test_camera_override_parsing():
     assert c.name == "cam_left" and c.eye == (0.1, 0.2, 0.3)
     with pytest.raises(ValueError, match="NAME=ex,ey,ez,tx,ty,tz"):
         CameraOverride.parse("cam_left=1,2,3")
+
+
+def test_bad_task_and_camera_size_are_clear_errors():
+    from perception.evaluation import make_env, sensor_overrides
+
+    with pytest.raises(ValueError, match="--task: unknown task 'OPA-Nope-v1'.*OPA-CanInspection-v1"):
+        make_env("OPA-Nope-v1")
+    with pytest.raises(ValueError, match=r"--width.*\[1, 8192\].*got 0"):
+        sensor_overrides(0, None, ())
+    with pytest.raises(ValueError, match=r"--height.*got -10"):
+        sensor_overrides(None, -10, ())
+    assert sensor_overrides(320, 240, ()) == {"width": 320, "height": 240}

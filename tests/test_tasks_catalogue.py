@@ -90,7 +90,7 @@ def test_model_points_lie_on_the_surface(catalogue):
 
 
 def test_markers_lie_on_their_object(catalogue):
-    """Each marker's centre is on (within 2 mm of) the surface of some part of its object."""
+    """Each marker's centre is within 2 cm of a sampled surface point of its object (sample spacing is ~5-9 mm)."""
     for o in catalogue.objects:
         pts = catalogue.model_points(o.name, 20000, seed=0)
         for m in o.markers:
