@@ -46,8 +46,12 @@ def make_env(task: str, **kwargs):
 
 
 def record_dataset(task: str, n: int, seed: int, out, *, agent, overwrite: bool = False,
-                   perturb_window=(5, 25), progress: Optional[Callable[[int], None]] = None) -> PerturbationDataset:
-    """Record `n` perturbation episodes of `task` into `out` (.h5, plus .json)."""
+                   perturb_window=(5, 25), progress: Optional[Callable[[int], None]] = None,
+                   preference=None) -> PerturbationDataset:
+    """Record `n` perturbation episodes of `task` into `out` (.h5, plus .json).
+
+    preference: an `opa_tasks.preference.Preference` the human corrects towards instead of the
+    task's default (passed as a reset option, so the recorded reset kwargs replay it)."""
     from mani_skill.utils.wrappers import RecordEpisode
 
     from opa.runner import RunnerConfig, gripper_action, run_episode
@@ -60,6 +64,7 @@ def record_dataset(task: str, n: int, seed: int, out, *, agent, overwrite: bool 
     if n < 1:
         raise ValueError(f"--n must be >= 1, got {n}")
     refuse_overwrite(out, overwrite)
+    options = {"scene": "train"} if preference is None else {"scene": "train", "preference": preference.to_dict()}
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=".record-", dir=out.parent))
     try:
@@ -75,7 +80,7 @@ def record_dataset(task: str, n: int, seed: int, out, *, agent, overwrite: bool 
             rng = np.random.default_rng([seed, i])
             human = SimulatedHuman(seed=int(rng.integers(0, 2**31 - 1)), gripper=grip)
             res = run_episode(rec, agent, ik, RunnerConfig(perception=False),
-                              reset_kwargs=dict(seed=int(seed) + i, options={"scene": "train"}),
+                              reset_kwargs=dict(seed=int(seed) + i, options=dict(options)),
                               human=human, perturb_at=int(rng.integers(*perturb_window)), stop_after_perturbation=True)
             if res.perturbation is None:
                 raise RuntimeError(f"episode {i} reached the goal before the human stepped in; lower the perturbation step")

@@ -161,6 +161,10 @@ def run_demo(cfg: DemoConfig, agent=None) -> DemoResult:
         u.check_preference(pref)
     pref_opts = {} if pref is None else {"preference": pref.to_dict()}
     dataset = Path(cfg.dataset) if cfg.dataset else shipped_dataset(cfg.task)
+    if cfg.dataset:  # a user-given dataset is validated (task, perturbation group, workspace) before any episode runs
+        from opa.dataset import load_dataset
+
+        load_dataset(dataset, cfg.task)
     n_new = len(cfg.new_scene_seeds)
     bar = tqdm(total=2 * (n_new + 1) + 2, desc="opa demo", disable=not cfg.progress, unit="step")
     frames = _Frames(env, cfg.video)

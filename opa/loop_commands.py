@@ -65,6 +65,10 @@ def _demo_run(args) -> int:
         raise ValueError(f"--new-scenes must be >= 1, got {args.new_scenes}")
     if args.perception_every < 1:
         raise ValueError(f"--perception-every must be >= 1, got {args.perception_every}")
+    if not args.budget_s > 0:  # checked before any episode runs (adapt would refuse it only after the 'before' runs)
+        raise ValueError(f"--budget-s must be a number of seconds > 0, got {args.budget_s}")
+    if args.perturbation_index < 0:
+        raise ValueError(f"--perturbation-index must be >= 0, got {args.perturbation_index}")
     pref = None
     if args.preference is not None:
         env_cls = _env_class(load_task_module(args.task))
@@ -104,6 +108,8 @@ def _record_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", required=True, help="output .h5 (a .json is written next to it)")
     p.add_argument("--checkpoint", default=DEFAULT_CHECKPOINT, help="policy that runs before the human steps in (default %(default)s)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing file")
+    p.add_argument("--preference", default=None,
+                   help="hidden preference as JSON, the same as `opa demo --preference` (missing keys from the task default)")
 
 
 def _record_run(args) -> int:
@@ -112,11 +118,16 @@ def _record_run(args) -> int:
 
     from opa.dataset_record import record_dataset
     from opa.runner import load_agent
+    from opa_tasks.preference import Preference
+    from opa_tasks.registration import load_task_module
 
+    pref = None
+    if args.preference is not None:
+        pref = Preference.from_json(args.preference, base=_env_class(load_task_module(args.task)).DEFAULT_PREFERENCE)
     t0 = time.perf_counter()
     bar = tqdm(total=args.n, desc="recording", disable=not sys.stderr.isatty())
     ds = record_dataset(args.task, args.n, args.seed, args.out, agent=load_agent(args.checkpoint), overwrite=args.overwrite,
-                        progress=lambda i: bar.update(1))
+                        progress=lambda i: bar.update(1), preference=pref)
     bar.close()
     print(f"wrote {ds.h5_path} and {ds.json_path}: {len(ds.episodes)} episodes of {ds.env_id} in {time.perf_counter() - t0:.1f} s")
     return 0

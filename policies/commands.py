@@ -43,7 +43,7 @@ def _data_run(args: argparse.Namespace) -> int:
             out = default_data_dir(args.dim, kind)
         else:
             out = args.out / f"{args.dim}d_{kind}" if args.kind == "all" else args.out
-        meta = generate(args.dim, kind, args.n or DEFAULT_N[kind], seed, out, workers=args.workers,
+        meta = generate(args.dim, kind, DEFAULT_N[kind] if args.n is None else args.n, seed, out, workers=args.workers,
                         progress=not args.no_progress)
         print(f"{out}: {meta['n_train']} train / {meta['n_test']} test steps from {meta['n']} trajectories "
               f"(seed {seed}) in {meta['wall_time_s']:.1f} s")

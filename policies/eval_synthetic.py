@@ -117,10 +117,14 @@ def eval_scene(policy: OPAPolicy, seed: int, index: int, budget_s: float, adapt_
     after = agent.rollout(sc.start, sc.goal, sc.graph, n_steps)
     ka, da = _closest(after, sc, dim)
     margin = MARGIN * sc.reach
-    correct = (da < db - margin) if sc.kind == "attract" else (da > db + margin)
+
+    def moves_right_way(d: float) -> bool:  # versus the ignore initialisation, i.e. the `before` rollout
+        return bool(d < db - margin) if sc.kind == "attract" else bool(d > db + margin)
+
+    correct = moves_right_way(da)
     reached = to_units(np.linalg.norm(after[-1].p - sc.goal.p)) <= step + 1e-6
     return {"index": index, "kind": sc.kind, "min_dist_before": db / sc.reach, "min_dist_after": da / sc.reach,
-            "position_correct": bool(correct), "rot_err_before_deg": _angle_deg(before[kb], sc.desired, dim),
+            "position_correct_before": moves_right_way(db), "position_correct": correct, "rot_err_before_deg": _angle_deg(before[kb], sc.desired, dim),
             "rot_err_after_deg": _angle_deg(after[ka], sc.desired, dim), "adapt_time_s": res.wall_time_s, "adapt_cpu_s": res.cpu_time_s,
             "adapt_iters": res.iterations, "converged": res.converged, "goal_reached_after": bool(reached)}
 
@@ -128,7 +132,8 @@ def eval_scene(policy: OPAPolicy, seed: int, index: int, budget_s: float, adapt_
 def summarize(rows: List[Dict]) -> Dict:
     def block(suffix: str) -> Dict:
         err = np.array([r[f"rot_err_{suffix}_deg"] for r in rows])
-        pc = 0.0 if suffix == "before" else float(np.mean([r["position_correct"] for r in rows]))
+        key = "position_correct_before" if suffix == "before" else "position_correct"
+        pc = float(np.mean([r[key] for r in rows]))
         return {"position_correct_rate": pc, "rotation_error_deg_median": float(np.median(err)),
                 "rotation_error_deg_p90": float(np.percentile(err, 90)),
                 "min_distance_over_reach_median": float(np.median([r[f"min_dist_{suffix}"] for r in rows]))}

@@ -147,3 +147,24 @@ def test_cli_info_and_clear_error(recorded, tmp_path, capsys):
     trunc.write_bytes(trunc.read_bytes()[:1000])
     assert main(["dataset", "info", str(trunc)]) == 2
     assert "t.h5" in capsys.readouterr().err
+
+
+def test_record_with_a_custom_preference(tmp_path, capsys):
+    """`opa dataset record --preference` takes the same JSON as `opa demo`; the human corrects toward it."""
+    import torch
+
+    from opa.cli import main
+    from opa.dataset_record import record_dataset
+    from opa_tasks.preference import Preference
+    from policies.agent import OPAAgent
+    from policies.model import OPAPolicy, PolicyConfig
+
+    out = tmp_path / "pref.h5"
+    assert main(["dataset", "record", "--task", TASK, "--n", "1", "--out", str(out), "--preference", '{"distanse": 0.25}']) == 2
+    assert "distanse" in capsys.readouterr().err and not out.exists()
+    torch.manual_seed(0)
+    pref = Preference.from_json('{"distance": 0.25}', base=load_dataset(shipped_dataset(TASK), TASK).episodes[0].perturbation.preference)
+    record_dataset(TASK, 1, 5, out, agent=OPAAgent(OPAPolicy(PolicyConfig(), seed=0), step_m=0.01), preference=pref)
+    (ep,) = load_dataset(out, TASK).episodes
+    assert ep.perturbation.preference == pref and ep.perturbation.preference.distance == 0.25
+    assert ep.reset_kwargs["options"]["preference"]["distance"] == 0.25  # so a replay resets to the same preference

@@ -59,3 +59,6 @@ def test_bad_input_is_reported_with_exit_code_2(tmp_path, capsys):
     assert "2-D policy" in capsys.readouterr().err
     assert main(["eval", "synthetic", "--checkpoint", str(tmp_path / "nope.pt")]) == 2
     assert main(["eval", "synthetic", "--checkpoint", CK3, "--n", "0"]) == 2
+    # an explicit --n 0 is an error, not the default size
+    assert main(["data", "generate", "--n", "0", "--out", str(tmp_path / "data"), "--no-progress"]) == 2
+    assert not (tmp_path / "data").exists()
