@@ -6,8 +6,12 @@ cheap to import (no torch / sapien at module level): heavy imports go inside `ru
 from __future__ import annotations
 
 import argparse
+import json
+import os
+import tempfile
 from dataclasses import dataclass
-from typing import Callable, Optional
+from pathlib import Path
+from typing import Any, Callable, Optional, Union
 
 
 @dataclass(frozen=True)
@@ -20,3 +24,19 @@ class Command:
     add_args: Callable[[argparse.ArgumentParser], None]
     run: Callable[[argparse.Namespace], int]
     default: bool = False  # run this one when the group is given without a sub-command
+
+
+def write_json(path: Union[str, Path], data: Any) -> Path:
+    """Write a command's `--json` result atomically (temp file + rename): a crash never leaves half a file."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w") as f:
+            json.dump(data, f, indent=2)
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path

@@ -16,7 +16,6 @@ goal_reached_rate, min_distance_m}}}``.
 from __future__ import annotations
 
 import dataclasses
-import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -24,6 +23,7 @@ from typing import Dict, List, Optional, Sequence
 
 import numpy as np
 
+from opa.commands import write_json
 from opa.runner import EpisodeResult, RunnerConfig
 from opa_tasks.feedback import Perturbation
 from opa_tasks.poses import Pose
@@ -244,8 +244,7 @@ def run_demo(cfg: DemoConfig, agent=None) -> DemoResult:
     files["json"] = str(out / "demo.json")
     targets = [Path(files["json"])] + ([Path(cfg.json_path)] if cfg.json_path else [])
     for t in targets:
-        t.parent.mkdir(parents=True, exist_ok=True)
-        t.write_text(json.dumps(table, indent=2))
+        write_json(t, table)
     if cfg.json_path:
         files["json_copy"] = str(cfg.json_path)
     env.close()

@@ -11,7 +11,7 @@ import sys
 import time
 from pathlib import Path
 
-from opa.commands import Command
+from opa.commands import Command, write_json
 
 DEFAULT_TASK = "OPA-CanInspection-v1"
 DEFAULT_CHECKPOINT = "opa_3d"
@@ -29,12 +29,6 @@ def _task(value: str) -> str:
     if value not in TASKS:
         raise argparse.ArgumentTypeError(f"unknown task {value!r}; allowed: {sorted(TASKS)}")
     return value
-
-
-def _write_json(path, data) -> None:
-    p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    p.write_text(json.dumps(data, indent=2))
 
 
 # --- opa demo -------------------------------------------------------------------------------------
@@ -173,7 +167,7 @@ def _replay_run(args) -> int:
           f"perturbation pose path vs restored TCP {r.max_pose_error_m:.2e} m")
     print("  states reproduced" if r.ok else "  STATES NOT REPRODUCED")
     if args.json:
-        _write_json(args.json, r.to_dict())
+        write_json(args.json, r.to_dict())
     return 0 if r.ok else 1
 
 
@@ -195,7 +189,7 @@ def _bench_run(args) -> int:
               "env_step_ms_median", "plan_ms_median", "perception_ms_median"):
         print(f"{k:28} {res[k]:.3f}")
     if args.json:
-        _write_json(args.json, res)
+        write_json(args.json, res)
         print(f"wrote {args.json}")
     return 0
 

@@ -2,10 +2,9 @@
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
-from opa.commands import Command
+from opa.commands import Command, write_json
 
 
 def _task_ids(names):
@@ -78,9 +77,7 @@ def _bench_run(args: argparse.Namespace) -> int:
         if rates:
             print("  objects seen (fraction of seeds): " + ", ".join(f"{n} {v:.2f}" for n, v in rates.items()))
     if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(results, indent=2))
-        print(f"wrote {args.json}")
+        print(f"wrote {write_json(args.json, results)}")
     return 0
 
 

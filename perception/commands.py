@@ -2,20 +2,11 @@
 from __future__ import annotations
 
 import argparse
-import json
 import os
-from pathlib import Path
 
-from opa.commands import Command
+from opa.commands import Command, write_json
 
 DEFAULT_TASK = "OPA-CanInspection-v1"
-
-
-def _write_json(path: str, data: dict) -> None:
-    p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    p.write_text(json.dumps(data, indent=2, sort_keys=False))
-    print(f"wrote {p}")
 
 
 def _scene_args(p: argparse.ArgumentParser) -> None:
@@ -70,7 +61,7 @@ def _eval_run(args) -> int:
     out = evaluate(cfg)
     print(eval_table(out))
     if args.json:
-        _write_json(args.json, out)
+        print(f"wrote {write_json(args.json, out)}")
     return 0
 
 
@@ -91,7 +82,7 @@ def _bench_run(args) -> int:
     for k, v in out["stages_ms_median"].items():
         print(f"{k:>22s}: {v:8.2f} ms")
     if args.json:
-        _write_json(args.json, out)
+        print(f"wrote {write_json(args.json, out)}")
     return 0
 
 

@@ -7,19 +7,10 @@ Defaults reproduce the shipped checkpoints:
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
-from typing import Optional
 
-from opa.commands import Command
+from opa.commands import Command, write_json
 
-
-
-def _write_json(path: Optional[Path], result: dict) -> None:
-    """Write a command's JSON result, if --json was given."""
-    if path is not None:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(json.dumps(result, indent=2))
 
 def _data_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--dim", type=int, choices=(2, 3), default=3)
@@ -108,7 +99,8 @@ def _eval_run(args: argparse.Namespace) -> int:
     print(f"adaptation time median {res['adapt_time_s_median']:.3f} s wall (p90 {res['adapt_time_s_p90']:.3f} s), "
           f"{res['adapt_cpu_time_s_median']:.3f} s CPU, "
           f"converged {res['converged_rate']:.2f}, n={res['n']}, seed={args.seed}")
-    _write_json(args.json, res)
+    if args.json:
+        write_json(args.json, res)
     return 0
 
 
@@ -130,7 +122,8 @@ def _bench_run(args: argparse.Namespace) -> int:
     print("agent step ms (median):", {k: round(v, 4) for k, v in res["agent_step_ms_median"].items()})
     print("adaptation s vs restarts (median wall):", {k: round(v, 4) for k, v in res["adapt_s_median_vs_restarts"].items()})
     print("adaptation s vs restarts (median CPU):", {k: round(v, 4) for k, v in res["adapt_cpu_s_median_vs_restarts"].items()})
-    _write_json(args.json, res)
+    if args.json:
+        write_json(args.json, res)
     return 0
 
 

@@ -16,7 +16,7 @@ import zlib
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Dict, List, Optional, Sequence
+from typing import Dict, Optional
 
 import numpy as np
 
@@ -133,16 +133,16 @@ def prepare(config: EvalConfig, perturbations_path: Optional[Path] = None, log=p
 def _snapshot_checkpoint(name: str, log) -> str:
     """A private copy of the checkpoint file, so every cell of the run uses the same weights even
     if the file is replaced meanwhile; its sha256 goes to the log."""
-    import hashlib
     import shutil
     import tempfile
 
     import checkpoints
+    from checkpoints.download import sha256_file
 
-    src = Path(name) if Path(name).is_file() else Path(checkpoints.path(name))
+    src = checkpoints.resolve(name)
     dst = Path(tempfile.mkdtemp(prefix="opa-eval-")) / src.name
     shutil.copyfile(src, dst)
-    log(f"checkpoint {name}: {src} sha256 {hashlib.sha256(dst.read_bytes()).hexdigest()}")
+    log(f"checkpoint {name}: {src} sha256 {sha256_file(dst)}")
     return str(dst)
 
 
