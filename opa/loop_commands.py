@@ -24,11 +24,12 @@ def _single_thread() -> None:
 
 
 def _task(value: str) -> str:
-    from opa_tasks.registration import TASKS
+    from opa_tasks.registration import check_task
 
-    if value not in TASKS:
-        raise argparse.ArgumentTypeError(f"unknown task {value!r}; allowed: {sorted(TASKS)}")
-    return value
+    try:
+        return check_task(value)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 # --- opa demo -------------------------------------------------------------------------------------

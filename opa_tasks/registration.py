@@ -19,10 +19,15 @@ TASKS: Dict[str, Tuple[str, int]] = {
 }
 
 
-def load_task_module(task_id: str):
+def check_task(task_id: str) -> str:
+    """`task_id` if it is a registered OPA task, else a ValueError listing the known ones."""
     if task_id not in TASKS:
         raise ValueError(f"unknown task {task_id!r}; known tasks: {sorted(TASKS)}")
-    return importlib.import_module(TASKS[task_id][0])
+    return task_id
+
+
+def load_task_module(task_id: str):
+    return importlib.import_module(TASKS[check_task(task_id)][0])
 
 
 def _lazy_make(task_id: str, **kwargs):

@@ -67,10 +67,12 @@ def make_env(task: str, width=None, height=None, cams: Sequence[CameraOverride] 
     import gymnasium as gym
 
     import opa_tasks  # noqa: F401  (registers the tasks)
-    from opa_tasks.registration import TASKS
+    from opa_tasks.registration import check_task
 
-    if task not in TASKS:  # gymnasium's NameNotFound would surface as a traceback
-        raise ValueError(f"--task: unknown task {task!r}; known tasks: {sorted(TASKS)}")
+    try:  # gymnasium's NameNotFound would surface as a traceback
+        check_task(task)
+    except ValueError as exc:
+        raise ValueError(f"--task: {exc}") from None
     try:
         env = gym.make(task, obs_mode="rgbd", render_backend="cpu", sensor_configs=sensor_overrides(width, height, cams))
     except AttributeError as exc:  # ManiSkill reads an unknown camera name as an unknown CameraConfig field
