@@ -36,7 +36,7 @@ ROBOT_BASE = Pose(np.array([-0.615, 0.0, 0.0]), np.array([1.0, 0.0, 0.0, 0.0]))
 TCP_DOWN_Q = np.array([0.0, 1.0, 0.0, 0.0])
 SCENES = ("train", "new")
 _MANISKILL_KEYS = ("reconfigure", "env_idx", "reset_to_env_states")
-_OPA_KEYS = ("scene", "scene_seed", "preference", "randomize_preference")
+_OPA_KEYS = ("scene", "scene_seed", "layout", "preference", "randomize_preference")
 SEED_MAX = 2**31 - 1
 CAMERA_NAMES = ("cam_left", "cam_right", "cam_overhead")
 
@@ -105,6 +105,21 @@ class OPATaskEnv(BaseEnv):
 
     def _sample_preference(self, rng: np.random.Generator) -> Preference:
         raise NotImplementedError
+
+    # named fixed sets of new scenes (e.g. "paper": the authors' test scenes), see `scene_set`
+    SCENE_SETS: ClassVar[Tuple[str, ...]] = ()
+
+    def _scene_set_layouts(self, name: str) -> Sequence[SceneLayout]:
+        raise NotImplementedError
+
+    def scene_set(self, name: str) -> Tuple[SceneLayout, ...]:
+        """The layouts of a named, fixed scene set; reset into one with options={"scene": "new", "layout": layout}."""
+        if name not in self.SCENE_SETS:
+            raise ValueError(f"{self.CATALOGUE.task_id}: unknown scene set {name!r}; allowed: {list(self.SCENE_SETS)}")
+        layouts = tuple(self._scene_set_layouts(name))
+        for layout in layouts:
+            self._check_layout(layout)
+        return layouts
 
     def _build_scenery(self) -> None:
         """Static decoration that is not a catalogue object (floor, tables, walls)."""
@@ -190,6 +205,13 @@ class OPATaskEnv(BaseEnv):
             if isinstance(scene_seed, bool) or not isinstance(scene_seed, (int, np.integer)) or not 0 <= int(scene_seed) <= SEED_MAX:
                 raise ValueError(f"reset option 'scene_seed' must be an int in [0, {SEED_MAX}], got {scene_seed!r}")
             scene_seed = int(scene_seed)
+        layout = options.get("layout")
+        if layout is not None:
+            if scene != "new" or scene_seed is not None:
+                raise ValueError("reset option 'layout' is only allowed with 'scene': 'new' and no 'scene_seed' (it is the scene)")
+            if not isinstance(layout, SceneLayout):
+                raise ValueError(f"reset option 'layout' must be an opa_tasks.base.SceneLayout (e.g. from env.scene_set(name)), got {type(layout).__name__}")
+            self._check_layout(layout)
         randomize = options.get("randomize_preference", False)
         if not isinstance(randomize, (bool, np.bool_)):
             raise ValueError(f"reset option 'randomize_preference' must be true or false, got {randomize!r}")
@@ -202,7 +224,7 @@ class OPATaskEnv(BaseEnv):
             elif not isinstance(pref, Preference):
                 raise ValueError(f"reset option 'preference' must be a dict or an opa_tasks.preference.Preference, got {type(pref).__name__}")
             self.check_preference(pref)
-        return {"scene": scene, "scene_seed": scene_seed, "preference": pref, "randomize_preference": bool(randomize)}
+        return {"scene": scene, "scene_seed": scene_seed, "layout": layout, "preference": pref, "randomize_preference": bool(randomize)}
 
     def check_preference(self, pref: Preference) -> None:
         names = [n for n in self.catalogue.names() if n != self.carried_name]
@@ -220,7 +242,10 @@ class OPATaskEnv(BaseEnv):
     def _initialize_episode(self, env_idx: torch.Tensor, options: dict):
         opts = self._opts or self._parse_options({})
         rng = np.random.default_rng(int(self._episode_seed[0]))  # ManiSkill's per-episode seed
-        if opts["scene"] == "new":
+        if opts["layout"] is not None:
+            self.scene_seed = None
+            layout = opts["layout"]
+        elif opts["scene"] == "new":
             self.scene_seed = opts["scene_seed"] if opts["scene_seed"] is not None else int(rng.integers(0, SEED_MAX))
             layout = self._sample_layout(np.random.default_rng(self.scene_seed))
         else:
