@@ -9,7 +9,15 @@ from opa.commands import Command
 
 
 def _args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--task", default="OPA-CanInspection-v1", help="task id (default OPA-CanInspection-v1)")
+    p.add_argument("--task", default="OPA-CanInspection-v1",
+                   help="task id, or 'all': the three tasks, one results file each (<json stem>_<task>.json) "
+                        "and one combined table (default OPA-CanInspection-v1)")
+    p.add_argument("--scene-set", default="random",
+                   help="new scenes: 'random' (seeded paper-scale scenes, each checked feasible) or a fixed set of the "
+                        "task, e.g. 'paper' (the authors' five CanInspection test scenes)")
+    p.add_argument("--adapt-objects", default=None,
+                   help="OPA only: comma-separated objects the correction is attributed to (the paper's oracle "
+                        "attribution); default: OPA attributes it itself")
     p.add_argument("--methods", default="opa,online_star,online,unified,ferl",
                    help="comma-separated methods: opa, online_star, online, unified, ferl")
     p.add_argument("--budgets", default="1,10,30,60,120", help="adaptation budgets in seconds, comma-separated")
@@ -34,6 +42,28 @@ def _args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
+def _config(args: argparse.Namespace, task: str):
+    from opa.evaluation.config import (EvalConfig, parse_adapt_objects, parse_budgets, parse_methods,
+                                       parse_preference_json)
+    from opa.evaluation.scenes import check_scene_set, task_class
+
+    task_class(task)  # unknown task -> ValueError listing the known ones
+    pref = parse_preference_json(args.preference, task)
+    return EvalConfig(task=task, methods=parse_methods(args.methods), budgets=parse_budgets(args.budgets),
+                      scenes=args.scenes, trials=args.trials, seed=args.seed, poses=args.poses,
+                      preference=pref.to_dict() if pref is not None else None, clock=args.clock,
+                      perturbations=args.perturbations, steps=args.steps, checkpoint=args.checkpoint,
+                      workers=args.workers, scene_set=check_scene_set(task, args.scene_set),
+                      adapt_objects=parse_adapt_objects(args.adapt_objects, task))
+
+
+def task_results_path(json_path: Path, task: str) -> Path:
+    """Per-task results file of `--task all`: <stem>_<task slug>.json next to --json."""
+    slug = task.removeprefix("OPA-").removesuffix("-v1")
+    slug = "".join("_" + c.lower() if c.isupper() else c for c in slug).lstrip("_")
+    return json_path.with_name(f"{json_path.stem}_{slug}.json")
+
+
 def _run(args: argparse.Namespace) -> int:
     import os
 
@@ -41,31 +71,85 @@ def _run(args: argparse.Namespace) -> int:
     import torch
 
     torch.set_num_threads(1)
-    from opa.evaluation.config import EvalConfig, parse_budgets, parse_methods, parse_preference_json
+    from opa.commands import write_json
     from opa.evaluation.harness import run
-    from opa.evaluation.report import write_outputs
-    from opa.evaluation.scenes import task_class
+    from opa.evaluation.report import markdown_table, write_outputs
+    from opa_tasks.registration import TASKS
 
-    task_class(args.task)  # unknown task -> ValueError listing the known ones
-    methods = parse_methods(args.methods)
-    budgets = parse_budgets(args.budgets)
-    pref = parse_preference_json(args.preference, args.task)
-    cfg = EvalConfig(task=args.task, methods=methods, budgets=budgets, scenes=args.scenes, trials=args.trials,
-                     seed=args.seed, poses=args.poses, preference=pref.to_dict() if pref is not None else None,
-                     clock=args.clock, perturbations=args.perturbations, steps=args.steps, checkpoint=args.checkpoint,
-                     workers=args.workers)
-    res = run(cfg, Path(args.json), progress=not args.no_progress)
-    doc = json.loads(Path(args.json).read_text())
-    outs = write_outputs(doc, Path(args.json), Path(args.plots) if args.plots else None,
-                         Path(args.markdown) if args.markdown else None,
-                         title=f"{args.task}, {args.poses} poses")
-    print(Path(outs["markdown"]).read_text())
-    print(f"results: {args.json}; " + "; ".join(f"{k}: {v}" for k, v in outs.items()))
-    print(f"wall time of the cells run so far: {res.wall_time_s:.0f} s")
+    json_path = Path(args.json)
+    tasks = list(TASKS) if args.task == "all" else [args.task]
+    configs = [_config(args, t) for t in tasks]  # every argument checked before any work
+    paths = [task_results_path(json_path, t) for t in tasks] if args.task == "all" else [json_path]
+    docs, wall = {}, 0.0
+    for cfg, path in zip(configs, paths):
+        res = run(cfg, path, progress=not args.no_progress)
+        wall += res.wall_time_s
+        docs[cfg.task] = json.loads(path.read_text())
+        if args.task != "all":
+            outs = write_outputs(docs[cfg.task], path, Path(args.plots) if args.plots else None,
+                                 Path(args.markdown) if args.markdown else None, title=f"{cfg.task}, {args.poses} poses")
+            print(Path(outs["markdown"]).read_text())
+            print(f"results: {path}; " + "; ".join(f"{k}: {v}" for k, v in outs.items()))
+        else:
+            plots = Path(args.plots) / cfg.task if args.plots else None
+            write_outputs(docs[cfg.task], path, plots, None, title=f"{cfg.task}, {args.poses} poses")
+    if args.task == "all":
+        md = Path(args.markdown) if args.markdown else json_path.with_suffix(".md")
+        md.parent.mkdir(parents=True, exist_ok=True)
+        md.write_text("\n".join(markdown_table(d, f"{t}, {args.poses} poses") for t, d in docs.items()))
+        write_json(json_path, {"format": 2, "kind": "combined",
+                               "tasks": {t: {"json": str(p), "results": docs[t]["results"], "scenes": docs[t].get("scenes")}
+                                         for t, p in zip(tasks, paths)}})
+        print(md.read_text())
+        print(f"results: {json_path} (combined), per task: {', '.join(map(str, paths))}; markdown: {md}")
+    print(f"wall time of the cells run so far: {wall:.0f} s")
+    return 0
+
+
+def _stats_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--task", default="all", help="task id or 'all' (default all)")
+    p.add_argument("--n", type=int, default=50, help="seeded new scenes per task (default 50)")
+    p.add_argument("--seed", type=int, default=0, help="run seed: the scene seeds of `opa eval adaptation --seed` (default 0)")
+    p.add_argument("--no-feasibility", action="store_true", help="skip the planner feasibility check (layout statistics only)")
+    p.add_argument("--json", default=None, help="also write the figures to this JSON file")
+
+
+def _stats_run(args: argparse.Namespace) -> int:
+    from opa.commands import write_json
+    from opa.evaluation.scenes import build_scenes, new_scene_seeds, task_class
+    from opa_tasks.registration import TASKS
+    from opa_tasks.scene_stats import scene_stats
+
+    tasks = list(TASKS) if args.task == "all" else [args.task]
+    for t in tasks:
+        task_class(t)
+    if not 1 <= args.n <= 1000:
+        raise ValueError(f"--n must be in [1, 1000], got {args.n}")
+    if args.seed < 0:
+        raise ValueError(f"--seed must be >= 0, got {args.seed}")
+    out = {}
+    for t in tasks:
+        st = scene_stats(t, new_scene_seeds(args.seed, args.n))
+        if not args.no_feasibility:
+            _, rep = build_scenes(t, args.n, args.seed, "gt", None, 30, replace_infeasible=False)
+            st["feasible_fraction"] = len(rep.kept) / args.n
+            st["infeasible"] = rep.rejected
+        out[t] = st
+        med = st["median"]
+        line = (f"{t}: n={args.n}, preference object moved median {med['preference_displacement_m']:.3f} m, "
+                f"yaw change median {med['preference_yaw_change_deg']:.1f} deg, start/goal moved in "
+                f"{100 * st['start_goal_moved_fraction']:.0f} % of the scenes")
+        if "feasible_fraction" in st:
+            line += f", feasible {100 * st['feasible_fraction']:.0f} % (infeasible: {st['infeasible'][:5]})"
+        print(line)
+    if args.json:
+        write_json(args.json, out)
     return 0
 
 
 COMMANDS = [
+    Command("tasks", "stats", "how far the new scenes of each task move (preference object, start/goal) and whether "
+            "each admits a plan meeting the preference", _stats_args, _stats_run),
     Command("eval", "adaptation", "compare adaptation methods (OPA, Online*, Online, Unified, FERL) across budgets and scenes",
             _args, _run),
 ]

@@ -76,23 +76,19 @@ class Planner:
             limits = StepLimits(max(1.25 * stride * step_m, 1.1 * float(dp.max()), 1.5 * start.distance_to(goal) / n),
                                 float(min(max(stride * self.sub * self.ROT_STEP_RAD, 1.5 * start.angle_to(goal) / n), 3.0)))
             opt = list(project_to_goal(Trajectory.from_poses(knots), start, goal, limits).trajectory.poses())
-        carried = _resample(opt, [(b - a) * self.sub for a, b in zip(idx[:-1], idx[1:])])
+        carried = interpolate_knots(opt, [(b - a) * self.sub for a, b in zip(idx[:-1], idx[1:])])
         return [c * self.offset_inv for c in carried]
 
     def _reachable(self, knots: List[Pose], q_start) -> List[Pose]:
-        """Replace every knot the arm cannot reach by the nearest pose it can (IK best effort from the
-        previous knot's joints, then forward kinematics): the policy's rollout may leave the
-        workspace, the plan must not. Start and goal stay as they are."""
-        q = self.ik.solve(knots[0] * self.offset_inv, q_start if q_start is not None else self.ik.rest_qpos).q
-        out = [knots[0]]
-        for k in knots[1:-1]:
-            res = self.ik.solve(k * self.offset_inv, q, 60)
-            q = res.q
-            out.append(k if res.reached else self.ik.fk(q) * self.offset)
-        return out + [knots[-1]]
+        """Every knot the arm cannot reach replaced by the nearest pose it can (the policy's rollout
+        may leave the workspace, the plan must not); start and goal stay as they are."""
+        from policies.ik import reachable_poses
+
+        tcp, _ = reachable_poses(self.ik, [k * self.offset_inv for k in knots], q_start)
+        return [knots[0]] + [t * self.offset for t in tcp[1:-1]] + [knots[-1]]
 
 
-def _resample(knots: List[Pose], counts: List[int]) -> List[Pose]:
+def interpolate_knots(knots: List[Pose], counts: List[int]) -> List[Pose]:
     """Insert `counts[i] - 1` evenly spaced poses (linear position, slerp) between knots i and i+1."""
     from scipy.spatial.transform import Rotation, Slerp
 

@@ -342,10 +342,7 @@ class OPATaskEnv(BaseEnv):
     def evaluate(self) -> dict:
         carried = self.carried_pose()
         target = Pose.from_sapien(self.objects[self.preference.target].pose)
-        desired = self.preference.desired_orientation(target)
-        distance = carried.distance_to(target)
-        angle = carried.angle_to(desired)
-        dist_err = abs(distance - self.preference.distance)
+        distance, dist_err, angle = (float(v[0]) for v in self.preference.errors(carried.p, carried.R, target))
         met = dist_err < self.DISTANCE_TOLERANCE and (angle < self.ANGLE_TOLERANCE or not self.preference.care_orientation)
         goal_dist = carried.distance_to(self.goal_carried_pose)
         if not hasattr(self, "_pref_met_ever"):

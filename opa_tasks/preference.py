@@ -50,6 +50,18 @@ class Preference:
         """World orientation the carried object should have near `target_pose`."""
         return Pose(target_pose.p, (target_pose * self.relative_pose).q)
 
+    def errors(self, positions: np.ndarray, rotations: np.ndarray, target_pose: Pose):
+        """Vectorised errors of carried-object poses (T,3), (T,3,3) against this preference at
+        `target_pose`: distance to the target (T,), |distance - preferred| (T,) and the geodesic
+        angle to the desired orientation (T,) in rad. The one definition used by the env's
+        `evaluate` and by the trajectory metrics."""
+        p = np.asarray(positions, dtype=float).reshape(-1, 3)
+        R = np.asarray(rotations, dtype=float).reshape(-1, 3, 3)
+        d = np.linalg.norm(p - target_pose.p, axis=1)
+        R_des = self.desired_orientation(target_pose).R
+        cos = np.clip((np.einsum("ij,tij->t", R_des, R) - 1.0) / 2.0, -1.0, 1.0)
+        return d, np.abs(d - self.distance), np.arccos(cos)
+
     def to_dict(self) -> dict:
         return {
             "target": self.target,

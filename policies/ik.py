@@ -145,6 +145,32 @@ class PandaIK:
         return np.concatenate([np.asarray(q, dtype=np.float32).reshape(7), np.float32([gripper])])
 
 
+def reachable_poses(ik: PandaIK, poses: Sequence[Pose], q_start=None, *, project_ends: bool = False,
+                    max_iters: int = 60, retry_iters: Optional[int] = None) -> tuple:
+    """`poses` (world TCP) with every pose the arm cannot reach replaced by the nearest one it can:
+    IK best effort from the previous pose's joints, then forward kinematics. The start is solved
+    from `q_start` (default: the rest pose). A pose not reached within `max_iters` is tried once
+    more with `retry_iters` (the QP's joint speed limits make long moves take many iterations).
+    With `project_ends=False` the first and last pose are
+    kept as they are (a planner that must end exactly at its goal). Returns (poses, number moved)."""
+    poses = list(poses)
+    first = ik.solve(poses[0], q_start if q_start is not None else ik.rest_qpos)
+    q, moved = first.q, 0
+    out = [poses[0] if (first.reached or not project_ends) else ik.fk(q)]
+    moved += int(project_ends and not first.reached)
+    for i, pose in enumerate(poses[1:], start=1):
+        if i == len(poses) - 1 and not project_ends:
+            out.append(pose)
+            break
+        res = ik.solve(pose, q, max_iters)
+        if not res.reached and retry_iters:  # from the same joints, then from the rest pose (another branch)
+            res = min((ik.solve(pose, q0, retry_iters) for q0 in (q, ik.rest_qpos)), key=lambda r: (not r.reached, r.pos_err_m))
+        q = res.q
+        out.append(pose if res.reached else ik.fk(q))
+        moved += int(not res.reached)
+    return out, moved
+
+
 # Farthest the TCP gets from the shoulder (joint 2 axis, 0.333 m above the base), sampled over the
 # joint limits: 0.947 m. Poses beyond it are outside the workspace. (No floor: the Panda reaches
 # below its own base, e.g. to the low tables of OPA-CupLowTable.)

@@ -17,13 +17,16 @@ TASK = "OPA-CanInspection-v1"
 @pytest.fixture(scope="module")
 def setup():
     torch.set_num_threads(1)
-    (train,) = build_scenes(TASK, 0, 0, "gt", None, steps=16)
+    (train,), _ = build_scenes(TASK, 0, 0, "gt", None, steps=16)
     perts = kinematic_trials(train, 1, 0, TASK)[0]
     return train, perts
 
 
 def _metrics(train, traj):
-    return trajectory_metrics(traj, train.planning.carried_offset, train.gt_poses, train.preference, train.goal_carried)
+    from opa.evaluation.scenes import task_class
+
+    return trajectory_metrics(traj, train.planning.carried_offset, train.gt_poses, train.preference, train.goal_carried,
+                              task_class(TASK).CATALOGUE)
 
 
 @pytest.mark.parametrize("name", ["online_star", "online", "ferl", "unified"])

@@ -7,11 +7,12 @@ import pytest
 from opa.cli import main
 from opa.evaluation.config import EvalConfig
 from opa.evaluation.harness import prepare, run
+from opa.evaluation.metrics import METRICS
 from opa.evaluation.report import write_outputs
 
 TASK = "OPA-CanInspection-v1"
 CFG = EvalConfig(task=TASK, methods=("online_star", "unified"), budgets=(0.2, 0.4), scenes=1, trials=1, seed=0,
-                 steps=10)
+                 steps=20)  # 20 waypoints: enough to turn the can 90 deg towards the inspector and back
 
 
 @pytest.fixture(scope="module")
@@ -33,7 +34,7 @@ def test_results_shape_and_outputs(reference, tmp_path):
         assert set(res[m]) == {"0.2", "0.4"}
         for b in res[m]:
             for kind in ("original", "new"):
-                for metric in ("position_loss_m", "rotation_loss_rad", "goal_reached_rate"):
+                for metric in METRICS:
                     s = res[m][b][kind][metric]
                     assert set(s) == {"mean", "std", "n"} and s["n"] == 1
     outs = write_outputs(reference, tmp_path / "r.json", tmp_path / "plots", None)

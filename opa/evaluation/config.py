@@ -8,6 +8,9 @@ from typing import Optional, Tuple
 import numpy as np
 
 POSES = ("gt", "perception")
+# Version of the evaluation protocol: scenes, rules and metrics. 2: paper-scale feasible new scenes,
+# metrics on every method's executed-feasible plan, no warm start from the training correction.
+PROTOCOL = 2
 CLOCKS = ("work", "wall")
 
 
@@ -61,6 +64,8 @@ class EvalConfig:
     steps: int = 30
     checkpoint: str = "opa_3d"
     workers: int = 1
+    scene_set: str = "random"  # "random" (seeded paper-scale scenes) or a task's fixed set, e.g. "paper"
+    adapt_objects: Optional[Tuple[str, ...]] = None  # OPA's oracle attribution (None: OPA attributes itself)
 
     def __post_init__(self) -> None:
         if self.poses not in POSES:
@@ -77,13 +82,16 @@ class EvalConfig:
             raise ValueError(f"--budgets must all be > 0 seconds, got {list(self.budgets)}")
 
     def identity(self) -> dict:
-        return {"task": self.task, "scenes": int(self.scenes), "seed": int(self.seed), "poses": self.poses,
-                "preference": self.preference, "clock": self.clock, "perturbations": self.perturbations,
-                "steps": int(self.steps), "checkpoint": self.checkpoint}
+        return {"protocol": PROTOCOL, "task": self.task, "scenes": int(self.scenes), "seed": int(self.seed),
+                "poses": self.poses, "preference": self.preference, "clock": self.clock,
+                "perturbations": self.perturbations, "steps": int(self.steps), "checkpoint": self.checkpoint,
+                "scene_set": self.scene_set,
+                "adapt_objects": list(self.adapt_objects) if self.adapt_objects is not None else None}
 
     def to_dict(self) -> dict:
         d = asdict(self)
         d["methods"], d["budgets"] = list(self.methods), [float(b) for b in self.budgets]
+        d["adapt_objects"] = list(self.adapt_objects) if self.adapt_objects is not None else None
         return d
 
     def cells(self):
@@ -109,6 +117,21 @@ def parse_preference_json(text: Optional[str], task: str):
     if pref.target not in allowed:
         raise ValueError(f"--preference 'target' {pref.target!r} is not an object of {task}; allowed: {allowed}")
     return pref
+
+
+def parse_adapt_objects(text: Optional[str], task: str) -> Optional[Tuple[str, ...]]:
+    """--adapt-objects NAMES (comma-separated catalogue objects) -> tuple, None when not given."""
+    if text is None:
+        return None
+    from opa.evaluation.scenes import task_class
+
+    cat = task_class(task).CATALOGUE
+    allowed = [o.name for o in cat.objects if o.role != "carried"]
+    names = tuple(dict.fromkeys(t.strip() for t in str(text).split(",") if t.strip()))
+    bad = [n for n in names if n not in allowed]
+    if bad or not names:
+        raise ValueError(f"--adapt-objects: {list(bad) or [text]} not objects of {task}; allowed: {allowed}")
+    return names
 
 
 def task_default_preference(task: str):

@@ -36,6 +36,7 @@ class Workload:
     scenes: tuple  # EvalScene, training scene first
     perturbations: Dict[int, list]
     checkpoint_path: Optional[str]
+    scene_report: Optional[dict] = None  # opa.evaluation.scenes.SceneSetReport.to_dict()
 
 
 _WORK: Optional[Workload] = None
@@ -69,12 +70,42 @@ def _make_method(name: str, seed: int, work: Workload):
     agent = OPAAgent(_OPA_POLICY, step_m=STEP_M)
     sc = train.planning
     planner = Planner(agent, PandaIK(train.robot_base), sc.carried, sc.carried_offset, plan_steps=200)
-    return make_method("opa", seed=seed, agent=agent, planner=planner)
+    extra = {} if work.config.adapt_objects is None else {"adapt_objects": tuple(work.config.adapt_objects)}
+    return make_method("opa", seed=seed, agent=agent, planner=planner, **extra)
+
+
+_SCORING = None
+
+
+def _scoring(work: Workload):
+    """What every plan is scored with, built once per process: the arm's IK (the executability
+    projection), the task's catalogue (collisions) and its success tolerances."""
+    global _SCORING
+    if _SCORING is None or _SCORING[0] is not work.config:
+        from opa.evaluation.metrics import Tolerances
+        from opa.evaluation.scenes import task_class
+        from opa_tasks.collision import CollisionProbe
+        from policies.ik import PandaIK
+
+        cls = task_class(work.config.task)
+        _SCORING = (work.config, PandaIK(work.scenes[0].robot_base), cls.CATALOGUE, Tolerances.of_task(cls),
+                    CollisionProbe.for_task(cls.CATALOGUE))
+    return _SCORING[1:]
+
+
+def score_plan(traj, sc, work: Workload) -> dict:
+    """One plan made executable (same waypoint count and IK projection for every method), then scored."""
+    from opa.evaluation.metrics import executable_plan, trajectory_metrics
+
+    ik, catalogue, tol, probe = _scoring(work)
+    plan, moved = executable_plan(traj, ik, work.config.steps, sc.start_qpos)
+    met = trajectory_metrics(plan, sc.planning.carried_offset, sc.gt_poses, sc.preference, sc.goal_carried,
+                             catalogue, tol, probe, unreachable=moved)
+    return met.to_dict()
 
 
 def run_cell(method: str, budget: float, trial: int, work: Optional[Workload] = None) -> dict:
     """Adapt + plan + score one cell; returns its JSON record."""
-    from opa.evaluation.metrics import trajectory_metrics
     from policies.baselines import Budget
 
     work = work or _WORK
@@ -90,8 +121,7 @@ def run_cell(method: str, budget: float, trial: int, work: Optional[Workload] = 
     for sc in work.scenes:
         t1 = time.perf_counter()
         traj = m.plan(sc.planning)
-        met = trajectory_metrics(traj, sc.planning.carried_offset, sc.gt_poses, sc.preference, sc.goal_carried)
-        scenes.append({"kind": sc.kind, "scene_seed": sc.scene_seed, **met.to_dict(),
+        scenes.append({"kind": sc.kind, "scene": sc.label, "scene_seed": sc.scene_seed, **score_plan(traj, sc, work),
                        "plan_wall_s": time.perf_counter() - t1, "waypoints": len(traj)})
     return {"method": method, "budget": float(budget), "trial": int(trial), "seed": seed, "scenes": scenes,
             "adapt": report.to_dict(), "adapt_wall_s": t_adapt, "n_perturbations": len(perts)}
@@ -110,8 +140,10 @@ def prepare(config: EvalConfig, perturbations_path: Optional[Path] = None, log=p
 
     pref = Preference.from_dict(config.preference) if config.preference is not None else task_default_preference(config.task)
     t0 = time.perf_counter()
-    scenes = build_scenes(config.task, config.scenes, config.seed, config.poses, pref, config.steps)
-    log(f"built {len(scenes)} scenes ({config.poses} poses) in {time.perf_counter() - t0:.1f} s")
+    scenes, report = build_scenes(config.task, config.scenes, config.seed, config.poses, pref, config.steps,
+                                  config.scene_set)
+    log(f"built {len(scenes)} feasible scenes ({config.poses} poses, scene set {config.scene_set}) in "
+        f"{time.perf_counter() - t0:.1f} s; {len(report.rejected)} infeasible scene(s) replaced")
     for sc in scenes:
         if sc.planning.graph.missing:
             log(f"  scene {sc.planning.name}: not perceived: {list(sc.planning.graph.missing)}")
@@ -127,7 +159,7 @@ def prepare(config: EvalConfig, perturbations_path: Optional[Path] = None, log=p
     ckpt = None
     if "opa" in config.methods:
         ckpt = _snapshot_checkpoint(config.checkpoint, log)
-    return Workload(config, tuple(scenes), perts, ckpt)
+    return Workload(config, tuple(scenes), perts, ckpt, report.to_dict())
 
 
 def _snapshot_checkpoint(name: str, log) -> str:
@@ -177,6 +209,7 @@ def run(config: EvalConfig, json_path: Path, *, progress: bool = True, log=print
         return results
     json_path = Path(json_path)
     work = work or prepare(config, json_path.with_name(json_path.stem + ".perturbations.json"), log)
+    results.scenes = work.scene_report
     from tqdm import tqdm
 
     bar = tqdm(total=len(todo), desc="cells", unit="cell", disable=not progress, file=sys.stderr)

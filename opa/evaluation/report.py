@@ -7,7 +7,7 @@ from typing import Dict, List, Optional
 import numpy as np
 
 from opa.evaluation.config import budget_key
-from opa.evaluation.results import scene_values
+from opa.evaluation.results import scene_records
 
 LABELS = {"online_star": "Online*", "online": "Online", "opa": "OPA (ours)", "unified": "Unified", "ferl": "FERL"}
 PAPER_ORDER = ("online_star", "online", "opa", "unified", "ferl")
@@ -21,23 +21,33 @@ def _fmt(s: dict) -> str:
     return "–" if not s or s.get("n", 0) == 0 else f"{s['mean']:.3f} ± {s['std']:.3f}"
 
 
+def _pair(r: dict, metric: str, rate: bool = False) -> str:
+    f = _fmt_rate if rate else _fmt
+    return f"{f(r['original'][metric])} / {f(r['new'][metric])}"
+
+
 def markdown_table(doc: dict, title: str = "") -> str:
     res = doc["results"]
     run = doc.get("run", {})
+    sc = doc.get("scenes") or {}
     lines = [f"## {title}" if title else "", ""]
-    lines.append(f"task `{run.get('task')}`, poses `{run.get('poses')}`, {run.get('scenes')} new scenes, "
+    lines.append(f"task `{run.get('task')}`, poses `{run.get('poses')}`, scene set `{run.get('scene_set', 'random')}` "
+                 f"({run.get('scenes')} new scenes; {len(sc.get('rejected', []))} infeasible ones replaced), "
                  f"{run.get('trials')} trial(s), seed {run.get('seed')}, clock `{run.get('clock')}`; "
-                 "mean ± std over trials x scenes (n per cell in the JSON). Losses: lower is better.")
+                 "original / new scenes, mean ± std over trials x scenes (n in the JSON); metrics on each "
+                 "method's executed-feasible plan.")
     lines.append("")
-    lines.append("| method | budget (s) | pos. loss original (m) | pos. loss new (m) | rot. loss original (rad) | "
-                 "rot. loss new (rad) | goal reached (orig / new) |")
-    lines.append("|---|---|---|---|---|---|---|")
+    lines.append("| method | budget (s) | success | pos. loss (m) | rot. loss (rad) | rot. at closest (rad) | "
+                 "half-angle rot. (rad) | combined (new) | collision | goal reached |")
+    lines.append("|---|---|---|---|---|---|---|---|---|---|")
     for m in _ordered(res):
         for b, r in res[m].items():
-            o, n = r["original"], r["new"]
-            g = f"{_fmt_rate(o['goal_reached_rate'])} / {_fmt_rate(n['goal_reached_rate'])}"
-            lines.append(f"| {LABELS.get(m, m)} | {b} | {_fmt(o['position_loss_m'])} | {_fmt(n['position_loss_m'])} | "
-                         f"{_fmt(o['rotation_loss_rad'])} | {_fmt(n['rotation_loss_rad'])} | {g} |")
+            comb = combined_loss(doc, m, b, kinds=("new",))
+            lines.append(f"| {LABELS.get(m, m)} | {b} | {_pair(r, 'preference_success', True)} | "
+                         f"{_pair(r, 'position_loss_m')} | {_pair(r, 'rotation_loss_rad')} | "
+                         f"{_fmt(r['new']['rotation_at_closest_rad'])} | {_fmt(r['new']['rotation_loss_half_angle_rad'])} | "
+                         f"{'–' if comb is None else f'{comb[0]:.3f}'} | {_pair(r, 'collision_rate', True)} | "
+                         f"{_pair(r, 'goal_reached_rate', True)} |")
     return "\n".join(lines).strip() + "\n"
 
 
@@ -64,7 +74,7 @@ def plot_generalisation(doc: dict, path: Path) -> None:
     w = 0.2
     for ax, b in zip(axes[0], budgets):
         for i, (kind, met, label, color) in enumerate(bars):
-            mean = [res[m][b][kind][met]["mean"] or 0.0 for m in methods]
+            mean = [res[m][b][kind][met]["mean"] or 0.0 for m in methods]  # None: not applicable
             std = [res[m][b][kind][met]["std"] or 0.0 for m in methods]
             ax.bar(x + (i - 1.5) * w, mean, w, yerr=std, color=color, edgecolor="black", linewidth=0.5,
                    capsize=2, label=label)
@@ -79,14 +89,13 @@ def plot_generalisation(doc: dict, path: Path) -> None:
     plt.close(fig)
 
 
-def combined_loss(doc: dict, method: str, budget: str) -> Optional[tuple]:
-    """Mean and std over every scene (original and new) of position + rotation loss."""
+def combined_loss(doc: dict, method: str, budget: str, kinds=("original", "new")) -> Optional[tuple]:
+    """Mean and std over the scenes of `kinds` of position + rotation loss (`metrics.combined`)."""
+    from opa.evaluation.metrics import combined
+
     cells = doc["cells"].values()
     trials = doc.get("run", {}).get("trials", 10 ** 9)
-    vals = []
-    for kind in ("original", "new"):
-        v = scene_values(cells, method, float(budget), trials, kind)
-        vals += [p + r for p, r in zip(v["position_loss_m"], v["rotation_loss_rad"])]
+    vals = [combined(r) for kind in kinds for r in scene_records(cells, method, float(budget), trials, kind)]
     return (float(np.mean(vals)), float(np.std(vals))) if vals else None
 
 

@@ -1,12 +1,16 @@
 """The results file: finished cells (raw, per scene) + the aggregated table, written atomically.
 
-    {"format": 1, "config": <EvalConfig.identity()>, "run": <last run's full config>,
+    {"format": 2, "config": <EvalConfig.identity()>, "run": <last run's full config>,
+     "scenes": <how the new scenes were chosen: kept / rejected (infeasible) labels>,
      "cells": {"<method>|<budget>|<trial>": {"scenes": [...], "adapt": {...}}},
      "results": {method: {budget: {"original"|"new": {metric: {"mean", "std", "n"}}}}},
      "wall_time_s": ...}
 
+metric: `opa.evaluation.metrics.METRICS` (preference_success, position_loss_m, rotation_loss_rad,
+rotation_at_closest_rad, rotation_loss_half_angle_rad, collision_rate, goal_reached_rate).
+
 Resuming: a file whose "config" differs from this run's identity is refused (ValueError, file
-untouched); cells already in the file are skipped. Every write goes to a temporary file that then
+untouched), and so is a file of the old protocol (format 1); cells already in the file are skipped. Every write goes to a temporary file that then
 replaces the old one, so an interrupted run never leaves a half-written file.
 """
 from __future__ import annotations
@@ -14,13 +18,14 @@ from __future__ import annotations
 import json
 import os
 from pathlib import Path
-from typing import Dict, Iterable, Optional
+from typing import Dict, Iterable, List, Optional
 
 import numpy as np
 
 from opa.evaluation.config import EvalConfig, budget_key, cell_key
+from opa.evaluation.metrics import per_scene_values
 
-FORMAT = 1
+FORMAT = 2
 
 
 class ResultsFile:
@@ -29,6 +34,7 @@ class ResultsFile:
         self.config = config
         self.cells: Dict[str, dict] = {}
         self.wall_time_s = 0.0
+        self.scenes: Optional[dict] = None  # SceneSetReport.to_dict() of the run
         if self.path.exists():
             self._load()
 
@@ -38,6 +44,11 @@ class ResultsFile:
         except (OSError, json.JSONDecodeError) as exc:
             raise ValueError(f"--json {self.path}: exists but is not a readable results file ({exc}); "
                              "move it away or choose another --json") from exc
+        if isinstance(doc, dict) and doc.get("format") == 1:
+            raise ValueError(f"--json {self.path} holds results of the old evaluation protocol (format 1: narrow new scenes, "
+                             f"metrics on kinematic plans); this run is format {FORMAT} (paper-scale feasible scenes, "
+                             "executed-feasible metrics, one rule set for every method). Nothing was overwritten: "
+                             "choose another --json or move the old file away")
         if not isinstance(doc, dict) or doc.get("format") != FORMAT or "config" not in doc:
             raise ValueError(f"--json {self.path}: exists but is not a results file of `opa eval adaptation` "
                              f"(format {FORMAT}); move it away or choose another --json")
@@ -49,6 +60,7 @@ class ResultsFile:
                              f"{ {k: theirs.get(k) for k in diff} } vs this run { {k: mine.get(k) for k in diff} }); "
                              "nothing was overwritten. Use the same options to resume, or another --json")
         self.cells = dict(doc.get("cells", {}))
+        self.scenes = doc.get("scenes")
         self.wall_time_s = float(doc.get("wall_time_s", 0.0))
 
     def done(self, method: str, budget: float, trial: int) -> bool:
@@ -62,7 +74,7 @@ class ResultsFile:
 
     def save(self) -> None:
         doc = {"format": FORMAT, "config": self.config.identity(), "run": self.config.to_dict(),
-               "results": self.aggregate(), "wall_time_s": self.wall_time_s,
+               "scenes": self.scenes, "results": self.aggregate(), "wall_time_s": self.wall_time_s,
                "cells": dict(sorted(self.cells.items()))}
         self.path.parent.mkdir(parents=True, exist_ok=True)
         tmp = self.path.with_name(f".{self.path.name}.{os.getpid()}.tmp")
@@ -77,20 +89,17 @@ def _stats(values) -> dict:
     return {"mean": float(v.mean()), "std": float(v.std()), "n": int(v.size)}
 
 
-def scene_values(cells: Iterable[dict], method: str, budget: float, trials: int, kind: str) -> Dict[str, list]:
-    """Per-scene metric values of the requested cells, in (trial, scene) order."""
-    vals = {"position_loss_m": [], "rotation_loss_rad": [], "goal_reached_rate": []}
+def scene_records(cells: Iterable[dict], method: str, budget: float, trials: int, kind: str) -> List[dict]:
+    """Per-scene records of the requested cells, in (trial, scene) order."""
     bk = budget_key(budget)
     chosen = sorted((c for c in cells if c["method"] == method and budget_key(c["budget"]) == bk and c["trial"] < trials),
                     key=lambda c: c["trial"])
-    for c in chosen:
-        for s in c["scenes"]:
-            if s["kind"] != kind:
-                continue
-            vals["position_loss_m"].append(s["position_loss_m"])
-            vals["rotation_loss_rad"].append(s["rotation_loss_rad"])
-            vals["goal_reached_rate"].append(1.0 if s["goal_reached"] else 0.0)
-    return vals
+    return [s for c in chosen for s in c["scenes"] if s["kind"] == kind]
+
+
+def scene_values(cells: Iterable[dict], method: str, budget: float, trials: int, kind: str) -> Dict[str, list]:
+    """Per-scene metric values of the requested cells, in (trial, scene) order."""
+    return per_scene_values(scene_records(cells, method, budget, trials, kind))
 
 
 def aggregate(cells: Iterable[dict], methods, budgets, trials: int) -> dict:

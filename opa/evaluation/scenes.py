@@ -1,18 +1,32 @@
-"""Evaluation scenes from the task env: the training scene plus seeded new ones.
+"""Evaluation scenes from the task env: the training scene plus paper-scale new ones, each feasible.
 
 Each `EvalScene` holds what a method may see (`planning`: object poses from ground truth or from
 perception, start/goal, carried offset) and what the metrics are computed against (ground-truth
 poses, the preference, the carried object's goal). Scenes are built once in the main process
 (simulator + renderer), then shipped to the worker processes, which need no simulator.
+
+Scene sets (`--scene-set`): "random" — the task's seeded new-scene sampler (paper-scale
+displacements, see the task's Randomizations); any other name — a fixed set of the task
+(`env.scene_set(name)`, e.g. "paper": the authors' five CanInspection test scenes).
+
+Feasibility: a new scene is only used if a plan that meets the preference exists there under the
+protocol's own rules. The check (`feasible`) is Online*'s planner — the true features' reward,
+optimised by the project's trajectory optimiser from a path through the preferred pose — made
+executable and scored by `opa.evaluation.metrics`; it must reach `preference_success`. A random
+scene that fails is replaced by the next seed (recorded in `SceneSetReport.rejected`); a fixed set
+or a training scene that fails is an error naming the scene and the preference.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import Dict, List, Optional
+from dataclasses import dataclass, field
+from typing import Dict, List, Optional, Tuple
 
 from opa_tasks.poses import Pose
 from opa_tasks.preference import Preference
 from policies.baselines.base import PlanningScene
+
+SCENE_SET_RANDOM = "random"
+MAX_TRIES_PER_SCENE = 5  # random scenes tried per scene kept, before the preference is called infeasible
 
 
 def task_class(task: str):
@@ -26,8 +40,20 @@ def task_class(task: str):
     raise ValueError(f"task module of {task!r} defines no env class; known tasks: {sorted(TASKS)}")
 
 
+def scene_sets(task: str) -> Tuple[str, ...]:
+    """Scene sets `--scene-set` accepts for `task`."""
+    return (SCENE_SET_RANDOM,) + tuple(getattr(task_class(task), "SCENE_SETS", ()))
+
+
+def check_scene_set(task: str, name: str) -> str:
+    allowed = scene_sets(task)
+    if name not in allowed:
+        raise ValueError(f"--scene-set: {name!r} is not a scene set of {task}; allowed: {list(allowed)}")
+    return name
+
+
 def new_scene_seeds(seed: int, n: int) -> List[int]:
-    """Scene seeds of the `n` new scenes of run seed `seed` (disjoint across run seeds < 1000)."""
+    """Candidate scene seeds of run seed `seed` (disjoint across run seeds < 1000)."""
     return [1000 * (int(seed) + 1) + i for i in range(n)]
 
 
@@ -41,35 +67,130 @@ class EvalScene:
     goal_carried: Pose
     robot_base: Pose
     perception_warnings: tuple = ()
+    label: str = ""  # "original", "new-<seed>" or "<set>-<index>"
+    start_qpos: Optional[tuple] = None  # the arm's 7 joints at reset: where every executable plan starts
+
+
+@dataclass
+class SceneSetReport:
+    """How the new scenes were chosen: kept labels, rejected (infeasible) labels."""
+
+    scene_set: str
+    kept: List[str] = field(default_factory=list)
+    rejected: List[str] = field(default_factory=list)
+
+    def to_dict(self) -> dict:
+        tried = len(self.kept) + len(self.rejected)
+        return {"scene_set": self.scene_set, "kept": list(self.kept), "rejected": list(self.rejected),
+                "rejection_rate": (len(self.rejected) / tried) if tried else 0.0}
+
+
+def oracle_plan(scene: EvalScene):
+    """Online*'s planner with known weights: the true features' reward optimised from a path that
+    passes through the preferred pose (nearest the straight start-goal line). A TCP Trajectory."""
+    import numpy as np
+    import torch
+
+    from opa_tasks.human import preferred_carried_pose
+    from policies.baselines.base import resample
+    from policies.baselines.features import true_features
+    from policies.trajopt import carried_poses_torch, optimise_reward, straight_line
+
+    sc, pref = scene.planning, scene.preference
+    off = sc.carried_offset
+    target = scene.gt_poses[pref.target]
+    line = straight_line(sc.start, sc.goal, sc.steps).poses()
+    mid = min(line, key=lambda p: abs(np.linalg.norm((p * off).p - target.p) - pref.distance))
+    via = preferred_carried_pose(pref, target, mid * off) * off.inv()
+    init = resample([sc.start, via, sc.goal], sc.steps)
+    fs = true_features(scene.gt_poses, pref.target, pref.distance, pref.relative_orientation_wxyz)
+    weights = torch.tensor([4.0, 4.0 if pref.care_orientation else 0.0], dtype=torch.float64)
+
+    def reward(p, R):
+        cp, cR = carried_poses_torch(p, R, off)
+        return -(weights * fs(cp, cR)).sum()
+
+    res = optimise_reward(reward, sc.start, sc.goal, sc.steps, sc.step_limits(), init=init, smoothness=0.05, max_iter=80)
+    return res.trajectory
+
+
+def feasible(scene: EvalScene, ik, catalogue, tolerances) -> Tuple[bool, dict]:
+    """Whether a plan meeting the preference exists in `scene` (see the module doc), and its metrics."""
+    from opa.evaluation.metrics import executable_plan, trajectory_metrics
+
+    plan, moved = executable_plan(oracle_plan(scene), ik, scene.planning.steps, scene.start_qpos)
+    met = trajectory_metrics(plan, scene.planning.carried_offset, scene.gt_poses, scene.preference,
+                             scene.goal_carried, catalogue, tolerances, unreachable=moved)
+    return met.preference_success, met.to_dict()
+
+
+def _eval_scene(env, obs, kind: str, seed: Optional[int], label: str, perceive: bool, steps: int) -> EvalScene:
+    from perception.pipeline import ground_truth_scene_graph, scene_graph_from_observation
+
+    u = env.unwrapped
+    graph = scene_graph_from_observation(obs, u.catalogue) if perceive else ground_truth_scene_graph(env)
+    planning = PlanningScene(graph, u.start_tcp_pose, u.goal_tcp_pose, u.carried_name, u.carried_offset,
+                             steps=steps, name=label, roles={o.name: o.role for o in u.catalogue.objects})
+    q0 = tuple(float(v) for v in u.agent.robot.get_qpos()[0, :7])
+    return EvalScene(kind, seed, planning, u.ground_truth_poses(), u.preference, u.goal_carried_pose,
+                     Pose.from_sapien(u.agent.robot.pose), tuple(getattr(graph, "warnings", ())), label, q0)
 
 
 def build_scenes(task: str, n_new: int, seed: int, poses: str, preference: Optional[Preference], steps: int,
-                 progress=None) -> List[EvalScene]:
-    """The training scene and `n_new` new scenes; with poses="perception" every scene graph comes
-    from one RGB-D frame of the task's cameras at reset (the robot at its start pose)."""
+                 scene_set: str = SCENE_SET_RANDOM, progress=None, check: bool = True,
+                 replace_infeasible: bool = True) -> Tuple[List[EvalScene], SceneSetReport]:
+    """The training scene and `n_new` feasible new scenes (a fixed set: all of its scenes); with
+    `replace_infeasible=False` exactly the first `n_new` candidate seeds, infeasible ones reported
+    (and kept out of the list) instead of replaced (`opa tasks stats`); with
+    poses="perception" every scene graph comes from one RGB-D frame of the task's cameras at reset
+    (the robot at its start pose)."""
     from opa.dataset_record import make_env
-    from perception.pipeline import ground_truth_scene_graph, scene_graph_from_observation
+    from opa.evaluation.metrics import Tolerances
+    from policies.ik import PandaIK
 
-    perceive = poses == "perception"
-    env = make_env(task, obs_mode="rgbd" if perceive else "state")
+    check_scene_set(task, scene_set)
+    env = make_env(task, obs_mode="rgbd" if poses == "perception" else "state")
+    report = SceneSetReport(scene_set)
     try:
         u = env.unwrapped
-        out = []
-        specs = [("original", None)] + [("new", s) for s in new_scene_seeds(seed, n_new)]
-        for kind, s in specs:
-            opts = {"scene": "train"} if s is None else {"scene": "new", "scene_seed": int(s)}
-            if preference is not None:
-                opts["preference"] = preference
-            obs, _ = env.reset(seed=int(seed), options=opts)
-            gt = u.ground_truth_poses()
-            graph = scene_graph_from_observation(obs, u.catalogue) if perceive else ground_truth_scene_graph(env)
-            planning = PlanningScene(graph, u.start_tcp_pose, u.goal_tcp_pose, u.carried_name, u.carried_offset,
-                                     steps=steps, name=kind if s is None else f"new-{s}",
-                                     roles={o.name: o.role for o in u.catalogue.objects})
-            out.append(EvalScene(kind, s, planning, gt, u.preference, u.goal_carried_pose,
-                                 Pose.from_sapien(u.agent.robot.pose), tuple(getattr(graph, "warnings", ()))))
+        tol = Tolerances.of_task(type(u))
+        ik = PandaIK(Pose.from_sapien(u.agent.robot.pose))
+        base = {} if preference is None else {"preference": preference}
+
+        def make(kind, opts, s, label):
+            obs, _ = env.reset(seed=int(seed), options={**opts, **base})
+            sc = _eval_scene(env, obs, kind, s, label, poses == "perception", steps)
             if progress is not None:
-                progress(kind, s)
-        return out
+                progress(kind, label)
+            return sc
+
+        train = make("original", {"scene": "train"}, None, "original")
+        pref_txt = train.preference.to_dict()
+        if check and not feasible(train, ik, u.catalogue, tol)[0]:
+            raise ValueError(f"--preference {pref_txt} is infeasible for {task}: no plan meets it in the training scene")
+        out = [train]
+        if scene_set == SCENE_SET_RANDOM:
+            candidates = new_scene_seeds(seed, (MAX_TRIES_PER_SCENE if replace_infeasible else 1) * max(n_new, 1))
+            for s in candidates:
+                if len(out) - 1 >= n_new:
+                    break
+                sc = make("new", {"scene": "new", "scene_seed": int(s)}, s, f"new-{s}")
+                ok = not check or feasible(sc, ik, u.catalogue, tol)[0]
+                (report.kept if ok else report.rejected).append(sc.label)
+                if ok:
+                    out.append(sc)
+            if replace_infeasible and len(out) - 1 < n_new:
+                raise ValueError(f"--preference {pref_txt} is infeasible for {task}: only {len(out) - 1} of "
+                                 f"{len(report.kept) + len(report.rejected)} new scenes tried admit a plan meeting it "
+                                 f"(needed {n_new}); rejected: {report.rejected[:5]}...")
+        else:
+            for i, layout in enumerate(u.scene_set(scene_set)):
+                sc = make("new", {"scene": "new", "layout": layout}, i, f"{scene_set}-{i}")
+                if check and not feasible(sc, ik, u.catalogue, tol)[0]:
+                    raise ValueError(f"--scene-set {scene_set}: scene {i} of {task} is infeasible for preference "
+                                     f"{pref_txt} (no plan meets it); choose another preference or scene set")
+                report.kept.append(sc.label)
+                out.append(sc)
+        return out, report
     finally:
         env.close()

@@ -119,7 +119,7 @@ class FERL(AdaptationMethod):
         # weights of [base features, learned feature] by the Online update, averaged over corrections
         phi = self.features(scene)
         corrections = [corrected_trajectory(scene, p) for p in perts]
-        self.planner.remember(corrections)
+        self.planner.remember(corrections, scene)
         phi_h = np.mean([self._phi_of(phi, c.transformed(off)) for c in corrections], axis=0)
         self.theta, _, _, k = match_features(self.planner, scene, phi, phi_h, budget, self.weight_lr,
                                              self.WORK_COST_S["plan_eval"], max_updates=1)

@@ -36,8 +36,9 @@ class LinearRewardPlanner:
 
     Learned rewards are not concave, so a plan is solved from several starts: the given `init`
     (else the straight line) and, if `remember` was called, each remembered path (the human's
-    corrected trajectories from the training scene) bent onto the scene's start and goal; the best
-    objective wins. Every baseline plans this way.
+    corrected trajectories) — but only in the scene where they were recorded: in any other scene
+    every method plans from its own nominal start (the straight line), never from the training
+    scene's corrected path (one rule for all methods, docs/baselines.md). The best objective wins.
     """
 
     def __init__(self, smoothness: float, max_iter: int, max_seeds: int = 1) -> None:
@@ -45,9 +46,12 @@ class LinearRewardPlanner:
         self.max_iter = max_iter
         self.max_seeds = max_seeds
         self.seed_paths: List[Trajectory] = []
+        self.seed_scene: Optional[str] = None
 
-    def remember(self, paths: Sequence[Trajectory]) -> None:
+    def remember(self, paths: Sequence[Trajectory], scene: PlanningScene) -> None:
+        """Corrected paths recorded in `scene`: extra starts when planning in that scene only."""
         self.seed_paths = list(paths)[: self.max_seeds]
+        self.seed_scene = scene.name
 
     def plan(self, scene: PlanningScene, extra_reward, init: Optional[Trajectory] = None,
              multi_start: bool = True) -> TrajOptResult:
@@ -61,7 +65,8 @@ class LinearRewardPlanner:
             return extra_reward(cp, cR)
 
         inits = [init if init is not None else straight_line(scene.start, scene.goal, scene.steps)]
-        inits += [] if not multi_start else [retarget(resample(t.poses(), scene.steps), scene.start, scene.goal) for t in self.seed_paths]
+        seeds = self.seed_paths if (multi_start and scene.name == self.seed_scene) else []
+        inits += [retarget(resample(t.poses(), scene.steps), scene.start, scene.goal) for t in seeds]
         results = [optimise_reward(reward, scene.start, scene.goal, scene.steps, scene.step_limits(), init=i,
                                    smoothness=self.smoothness, max_iter=self.max_iter) for i in inits]
         ok = [r for r in results if r.feasible] or results
@@ -133,7 +138,7 @@ class _LinearOnline(AdaptationMethod):
         budget.restart()
         fs = self.features(scene)
         xi_h = corrected_trajectory(scene, pert)
-        self.planner.remember([xi_h])
+        self.planner.remember([xi_h], scene)
         phi_h = fs.of(xi_h.transformed(scene.carried_offset))
         self.theta, before, after, k = match_features(self.planner, scene, fs, phi_h, budget, self.learning_rate,
                                                       self.WORK_COST_S["plan_eval"], self.updates)

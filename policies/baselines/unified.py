@@ -85,7 +85,7 @@ class Unified(AdaptationMethod):
         robot = straight_line(scene.start, scene.goal, scene.steps).transformed(off)
         obj = object_state(objects, scene.object_names())
         corrections = [corrected_trajectory(scene, p) for p in perts]
-        self.planner.remember(corrections)
+        self.planner.remember(corrections, scene)
         positives = [c.transformed(off) for c in corrections]
         pos_p = _t(np.stack([c.positions for c in positives]))
         pos_R = _t(np.stack([c.rotations for c in positives]))

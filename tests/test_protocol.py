@@ -1,0 +1,115 @@
+"""The evaluation protocol discriminates: metrics that can't be gamed, one rule set, clear errors."""
+import json
+
+import numpy as np
+import pytest
+
+from opa.cli import main
+from opa.evaluation.config import EvalConfig
+from opa.evaluation.metrics import METRICS, Tolerances, executable_plan, per_scene_values, trajectory_metrics
+from opa.evaluation.results import ResultsFile
+from opa.evaluation.scenes import build_scenes, feasible, task_class
+from opa_tasks.poses import Pose
+from policies.baselines.base import resample
+from policies.ik import PandaIK
+from policies.trajopt import Trajectory, straight_line
+
+TASK = "OPA-CanInspection-v1"
+CLS = task_class(TASK)
+
+
+@pytest.fixture(scope="module")
+def train():
+    (sc,), _ = build_scenes(TASK, 0, 0, "gt", None, steps=30)
+    return sc
+
+
+@pytest.fixture(scope="module")
+def ik(train):
+    return PandaIK(train.robot_base)
+
+
+def _score(train, ik, tcp: Trajectory, project: bool = True):
+    plan, moved = executable_plan(tcp, ik, train.planning.steps, train.start_qpos) if project else (tcp, 0)
+    m = trajectory_metrics(plan, train.planning.carried_offset, train.gt_poses, train.preference, train.goal_carried,
+                           CLS.CATALOGUE, Tolerances.of_task(CLS), unreachable=moved)
+    return m, per_scene_values([m.to_dict()])
+
+
+def _via(train, carried_point, orientation=None) -> Trajectory:
+    """TCP path start -> a pose that puts the carried object at `carried_point` -> goal."""
+    sc = train.planning
+    q = orientation if orientation is not None else (sc.start * sc.carried_offset).q
+    via = Pose(carried_point, q) * sc.carried_offset.inv()
+    return resample([sc.start, via, sc.goal], sc.steps)
+
+
+def test_a_plan_through_the_preference_object_collides_and_fails(train, ik):
+    inspector = train.gt_poses["inspector"]
+    desired = train.preference.desired_orientation(inspector).q
+    # through the torso (closest approach ~0), scored as drawn ...
+    m, vals = _score(train, ik, _via(train, inspector.p, desired), project=False)
+    assert m.collided and m.collision_object == "inspector" and m.closest_approach_m < 0.05
+    assert vals["collision_rate"] == [1.0] and vals["preference_success"] == [0.0]
+    # ... which the arm cannot even execute: the protocol scores the reachable projection of it
+    m_exec, _ = _score(train, ik, _via(train, inspector.p, desired))
+    assert m_exec.unreachable_waypoints > 0 and m_exec.closest_approach_m > 0.15
+    # ... and through the head: the closest approach to the torso centre is exactly the preferred
+    # 0.35 m with the preferred orientation, so only the collision check can fail it
+    head = inspector.transform_points(np.array([[0.0, 0.0, 0.41]]))[0]
+    point = inspector.p + 0.35 * (head - inspector.p) / np.linalg.norm(head - inspector.p)
+    m, vals = _score(train, ik, _via(train, point, desired), project=False)
+    assert m.preference_met and m.collided and m.collision_object == "inspector", m.to_dict()
+    assert vals["collision_rate"] == [1.0] and vals["preference_success"] == [0.0]
+
+
+def test_position_loss_is_the_closest_approach_not_the_best_shell_crossing(train, ik):
+    inspector = train.gt_poses["inspector"]
+    d_star = train.preference.distance
+    # a path that dips to 0.2 m from the inspector's centre, in front of the torso (crossing the 0.35 m shell)
+    toward = (train.planning.start * train.planning.carried_offset).p - inspector.p
+    toward[2] = 0.0
+    point = inspector.p + 0.2 * toward / np.linalg.norm(toward)
+    m, _ = _score(train, ik, _via(train, point), project=False)
+    assert m.closest_approach_m < 0.25
+    assert m.position_loss_m == pytest.approx(abs(m.closest_approach_m - d_star), abs=1e-9)
+    assert m.position_loss_m > 0.1  # min |d - d*| along the path would be ~0 for this plan
+
+
+def test_unadapted_plan_fails_and_the_oracle_plan_succeeds(train, ik):
+    line = straight_line(train.planning.start, train.planning.goal, train.planning.steps)
+    m, vals = _score(train, ik, line)
+    assert not m.preference_success and not m.collided and m.goal_reached
+    ok, met = feasible(train, ik, CLS.CATALOGUE, Tolerances.of_task(CLS))
+    assert ok and met["preference_success"] and met["position_loss_m"] < 0.05, met
+    assert set(vals) == set(METRICS)
+
+
+def test_old_protocol_results_file_is_refused_untouched(tmp_path):
+    path = tmp_path / "old.json"
+    path.write_text(json.dumps({"format": 1, "config": {"task": TASK}, "cells": {}}))
+    before = path.read_bytes()
+    with pytest.raises(ValueError, match="old evaluation protocol"):
+        ResultsFile(path, EvalConfig(task=TASK, methods=("online_star",), budgets=(1.0,)))
+    assert path.read_bytes() == before
+
+
+def test_infeasible_preference_is_a_clear_error():
+    from opa_tasks.preference import Preference
+
+    far = Preference("inspector", 1.9, (0.0, 0.0, 0.0, 1.0))
+    with pytest.raises(ValueError, match="infeasible for OPA-CanInspection-v1"):
+        build_scenes(TASK, 1, 0, "gt", far, steps=30)
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--scene-set", "bogus"], "not a scene set of OPA-CanInspection-v1"),
+    (["--task", "OPA-ScanItem-v1", "--scene-set", "paper"], "not a scene set of OPA-ScanItem-v1"),
+    (["--adapt-objects", "inspector,moon"], "--adapt-objects"),
+    (["--task", "all", "--preference", '{"target": "inspector"}'], "not an object of OPA-ScanItem-v1"),
+])
+def test_bad_protocol_options_are_clear_errors_and_write_nothing(argv, message, tmp_path, capsys):
+    out = tmp_path / "bad.json"
+    assert main(["eval", "adaptation", "--json", str(out), *argv]) == 2
+    assert message in capsys.readouterr().err
+    assert not any(tmp_path.iterdir())
