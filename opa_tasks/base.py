@@ -75,6 +75,87 @@ def is_clear(xy: np.ndarray, radius: float, taken, margin: float = 0.02) -> bool
     return all(np.linalg.norm(np.asarray(xy) - np.asarray(o)) > radius + r + margin for o, r in taken)
 
 
+def clearance(spec, pose: Pose, points) -> np.ndarray:
+    """Distance (m) from each world point (N, 3) to the nearest primitive of `spec` posed at `pose` (0 inside).
+
+    Boxes and spheres are exact; a cylinder counts as its bounding box (conservative). Used by the
+    scene samplers to keep carried-object poses and corridors off static bodies.
+    """
+    pts = np.atleast_2d(np.asarray(points, dtype=float))
+    best = np.full(len(pts), np.inf)
+    for part in spec.all_parts():
+        local = (pose * part.pose).inv().transform_points(pts)
+        half = np.asarray(part.size) / 2
+        if part.shape == "sphere":
+            d = np.maximum(np.linalg.norm(local, axis=1) - half[0], 0.0)
+        else:
+            d = np.linalg.norm(np.maximum(np.abs(local) - half, 0.0), axis=1)
+        best = np.minimum(best, d)
+    return best
+
+
+def segment_points(a, b, step: float = 0.02) -> np.ndarray:
+    """Points (N, 3) every `step` m along the straight segment a -> b, both ends included."""
+    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    n = max(int(np.ceil(np.linalg.norm(b - a) / step)), 1)
+    return a + np.linspace(0.0, 1.0, n + 1)[:, None] * (b - a)
+
+
+def segment_distance_2d(xy, a, b) -> float:
+    """Distance (m) in the xy plane from point `xy` to the segment a -> b."""
+    xy, a, b = (np.asarray(v, dtype=float)[:2] for v in (xy, a, b))
+    ab = b - a
+    t = np.clip(np.dot(xy - a, ab) / max(np.dot(ab, ab), 1e-12), 0.0, 1.0)
+    return float(np.linalg.norm(xy - (a + t * ab)))
+
+
+def rects_overlap(c1, yaw1: float, half1, c2, yaw2: float, half2, margin: float = 0.0) -> bool:
+    """True if two yawed rectangles (centre xy, yaw, half extents) overlap, each grown by `margin` (SAT test)."""
+    c1, c2 = np.asarray(c1, dtype=float)[:2], np.asarray(c2, dtype=float)[:2]
+    h1, h2 = np.asarray(half1, dtype=float) + margin, np.asarray(half2, dtype=float) + margin
+    ax1 = np.array([[np.cos(yaw1), np.sin(yaw1)], [-np.sin(yaw1), np.cos(yaw1)]])
+    ax2 = np.array([[np.cos(yaw2), np.sin(yaw2)], [-np.sin(yaw2), np.cos(yaw2)]])
+    d = c2 - c1
+    for axis in np.vstack([ax1, ax2]):
+        r1 = np.abs(ax1 @ axis) @ h1
+        r2 = np.abs(ax2 @ axis) @ h2
+        if abs(d @ axis) > r1 + r2:
+            return False
+    return True
+
+
+def displaced_xy(rng: np.random.Generator, centre, r_min: float, r_max: float) -> np.ndarray:
+    """`centre` (xy) moved by a distance uniform in [r_min, r_max] in a direction uniform in [-pi, pi)."""
+    r, a = rng.uniform(r_min, r_max), rng.uniform(-np.pi, np.pi)
+    return np.asarray(centre, dtype=float)[:2] + r * np.array([np.cos(a), np.sin(a)])
+
+
+def yaw_of(pose: Pose) -> float:
+    """Heading (rad) of the pose's x axis projected on the world xy plane."""
+    x = pose.R[:, 0]
+    return float(np.arctan2(x[1], x[0]))
+
+
+MAX_LAYOUT_TRIES = 200
+
+
+def draw_until(rng: np.random.Generator, draw, tries: int = 100):
+    """First non-None `draw(rng)` in `tries` draws, else None: cheap sub-draws of a layout rejected on their own."""
+    for _ in range(tries):
+        out = draw(rng)
+        if out is not None:
+            return out
+    return None
+
+
+def moves_start_goal(scene_seed: Optional[int], rng: np.random.Generator) -> bool:
+    """Whether a new scene moves the start and goal too: yes for every even `scene_seed`, so exactly half
+    of any run of consecutive seeds (a p = 0.5 draw from `rng` when there is no seed)."""
+    if isinstance(scene_seed, (int, np.integer)):
+        return int(scene_seed) % 2 == 0
+    return bool(rng.random() < 0.5)
+
+
 def look_at(eye: Sequence[float], target: Sequence[float]):
     return sapien_utils.look_at(eye=list(eye), target=list(target))
 
@@ -108,6 +189,7 @@ class OPATaskEnv(BaseEnv):
 
     # named fixed sets of new scenes (e.g. "paper": the authors' test scenes), see `scene_set`
     SCENE_SETS: ClassVar[Tuple[str, ...]] = ()
+    layout_tries: int = 0  # draws the last sampled new scene took (rejection sampling; 0 before any)
 
     def _scene_set_layouts(self, name: str) -> Sequence[SceneLayout]:
         raise NotImplementedError
@@ -120,6 +202,40 @@ class OPATaskEnv(BaseEnv):
         for layout in layouts:
             self._check_layout(layout)
         return layouts
+
+    def _reachable(self, tcp_world: Pose) -> bool:
+        """True if the Panda's IK reaches `tcp_world` (the same solver that places the arm at reset)."""
+        # cheap pre-test: the arm reaches 0.855 m from its shoulder to the wrist, plus 0.21 m of flange and hand
+        if np.linalg.norm(tcp_world.p - (ROBOT_BASE.p + [0.0, 0.0, 0.333])) > 1.07:
+            return False
+        try:
+            self._ik(tcp_world)
+        except ValueError:
+            return False
+        return True
+
+    def preferred_poses(self, layout: SceneLayout, preference: Optional[Preference] = None) -> Tuple[Pose, Pose]:
+        """(carried pose, TCP pose) of the preferred pose in `layout`: the carried object at the preferred
+        distance from the target, on the side nearest the straight start -> goal carry, in the preferred
+        relative orientation (`opa_tasks.human.preferred_carried_pose`)."""
+        from opa_tasks.human import preferred_carried_pose
+
+        pref = preference or self.DEFAULT_PREFERENCE
+        target = layout.object_poses[pref.target]
+        a, b = (layout.start_tcp * self.CARRIED_OFFSET), (layout.goal_tcp * self.CARRIED_OFFSET)
+        ab = b.p - a.p
+        t = np.clip(np.dot(target.p - a.p, ab) / max(np.dot(ab, ab), 1e-12), 0.0, 1.0)
+        carried = preferred_carried_pose(pref, target, Pose(a.p + t * ab, a.q))
+        return carried, carried * self.CARRIED_OFFSET.inv()
+
+    def _rejection_sample(self, rng: np.random.Generator, draw, max_tries: int = MAX_LAYOUT_TRIES) -> SceneLayout:
+        """First `draw(rng)` that returns a layout (None = rejected); records the count in `self.layout_tries`."""
+        for tries in range(1, max_tries + 1):
+            layout = draw(rng)
+            if layout is not None:
+                self.layout_tries = tries
+                return layout
+        raise ValueError(f"{self.CATALOGUE.task_id}: no admissible new scene in {max_tries} tries (scene_seed {self.scene_seed})")
 
     def _build_scenery(self) -> None:
         """Static decoration that is not a catalogue object (floor, tables, walls)."""

@@ -3,7 +3,27 @@ from __future__ import annotations
 
 import numpy as np
 
-from opa_tasks.base import TCP_DOWN_Q, OPATaskEnv, SceneLayout, at, footprint, is_clear, tcp_down, yaw_pose
+from typing import Optional
+
+from opa_tasks.base import (
+    ROBOT_BASE,
+    TCP_DOWN_Q,
+    OPATaskEnv,
+    SceneLayout,
+    at,
+    clearance,
+    displaced_xy,
+    draw_until,
+    footprint,
+    is_clear,
+    moves_start_goal,
+    rects_overlap,
+    segment_distance_2d,
+    segment_points,
+    tcp_down,
+    yaw_of,
+    yaw_pose,
+)
 from opa_tasks.building import build_scenery, floor_parts, table_parts, wall_parts
 from opa_tasks.catalogue import (
     ObjectSpec,
@@ -98,14 +118,60 @@ CARRY_Z = 0.22  # TCP height of the nominal carry
 LABEL_YAW = -np.pi / 2  # nominal carry: the can's label (+x) faces -y, away from the inspector
 
 # nominal (training-scene) resting positions of the distractors: (x, y, yaw)
+# (three were moved towards the robot when the bench's far edge came in from x = 0.28 to 0.10)
 DISTRACTOR_XY = {
     "toolbox": (-0.37, -0.55, 0.2),
-    "parts_bin": (0.12, -0.62, 0.0),
-    "bottle": (0.12, 0.56, 0.0),
+    "parts_bin": (-0.02, -0.62, 0.0),
+    "bottle": (0.03, 0.58, 0.0),
     "tape_roll": (-0.34, 0.52, 0.0),
-    "gauge_block": (0.14, 0.06, 0.4),
+    "gauge_block": (-0.22, 0.08, 0.4),
 }
-BENCH_X = (-0.8, 0.28)  # workbench extent in x (its y extent is +-0.8)
+# workbench extent in x: its far edge is close enough to the carry that the inspector, who stands
+# beyond it, can come within the arm's reach (the preferred pose is 0.35 m from their torso)
+BENCH_X = (-0.8, 0.10)
+BENCH_Y = 0.8  # and half its extent in y
+
+# --- new scenes (see the class docstring) ---
+INSPECTOR_XY = (0.42, 0.0)  # training pose of the inspector's torso centre
+PREF_MOVE = (0.2, 0.6)  # m, range of the inspector's displacement from its training pose
+MAX_LEAN = np.deg2rad(20.0)  # forward / backward lean of the whole body, about the feet
+LEGS_HALF = (0.09, 0.17)  # half extents of the legs box in the inspector frame
+FEET_BELOW = TORSO_Z + TABLE_HEIGHT  # torso centre to the soles, along the body axis
+CARRY_BOX = ((-0.45, 0.0), (-0.65, 0.65), (0.15, 0.40))  # x, y, z ranges of a moved start / goal TCP
+MIN_MOVE = 0.3  # a moved start / goal is at least this far from its training pose
+MIN_CARRY = 0.35  # m, start and goal at least this far apart (xy)
+ARM_CLEAR = (0.3, 0.8)  # start / goal within this xy distance range of the robot base (not over it, not past reach)
+BASE_CLEAR = 0.2  # m, footprint of the robot's base column (distractors keep off it)
+CAN_CLEAR = 0.5 * float(np.hypot(CAN_D, CAN_H)) + 0.01  # can centre to any static body, along every carry line
+DISTRACTOR_TRIES = 30
+
+
+def inspector_pose(x: float, y: float, yaw: float, lean: float = 0.0) -> Pose:
+    """Torso-centre pose of an inspector facing `yaw` (rad), leaning `lean` (rad, + = forward) with the soles on the floor.
+
+    The torso centre is at (x, y); the body pivots about the soles, so its height drops with the lean.
+    """
+    rot = yaw_pose(0, 0, 0, yaw) * Pose(np.zeros(3), np.array([np.cos(lean / 2), 0.0, np.sin(lean / 2), 0.0]))
+    return Pose(np.array([x, y, FEET_BELOW * np.cos(lean) - TABLE_HEIGHT]), rot.q)
+
+
+def _carry_pair(rng, train: SceneLayout):
+    """A moved (start, goal) TCP pair, or None if the two are too close or either breaks a rule."""
+    start, goal = _carry_pose(rng, train.start_tcp), _carry_pose(rng, train.goal_tcp)
+    if start is None or goal is None or np.linalg.norm(start.p[:2] - goal.p[:2]) < MIN_CARRY:
+        return None
+    return start, goal
+
+
+def _carry_pose(rng, train: Pose) -> Optional[Pose]:
+    """A start / goal TCP drawn uniformly in CARRY_BOX, >= MIN_MOVE from `train`, any can yaw; None if it breaks a rule."""
+    (x0, x1), (y0, y1), (z0, z1) = CARRY_BOX
+    p = np.array([rng.uniform(x0, x1), rng.uniform(y0, y1), rng.uniform(z0, z1)])
+    yaw = rng.uniform(-np.pi, np.pi)
+    r = np.linalg.norm(p[:2] - ROBOT_BASE.p[:2])
+    if np.linalg.norm(p - train.p) < MIN_MOVE or not ARM_CLEAR[0] <= r <= ARM_CLEAR[1]:
+        return None
+    return tcp_down(*p, yaw)
 
 
 @register_task(TASK_ID)
@@ -120,12 +186,26 @@ class CanInspectionEnv(OPATaskEnv):
     label facing them (relative orientation = 180 deg about the inspector's z).
 
     **Randomizations:** (``options={"scene": "new", "scene_seed": s}``; ``"train"`` is fixed)
-    - start TCP x in [-0.12, 0.04], y in [-0.38, -0.25], z in [0.16, 0.28], label yaw -pi/2 +- 0.5
-    - goal TCP x in [-0.12, 0.04], y in [0.25, 0.38], z in [0.16, 0.28], same yaw range;
-      the pick-up / drop-off zones lie under the start / goal
-    - inspector x in [0.38, 0.46], y in [-0.20, 0.20], facing yaw pi +- 0.4
-    - each distractor within +-0.04 m of its nominal spot (no overlaps), yaw uniform in [-pi, pi]
+    - inspector: torso centre moved from its training spot (0.42, 0) by a distance uniform in
+      [0.2, 0.6] m in a direction uniform in [-pi, pi), facing yaw pi + U(-pi, pi), leaning
+      U(-20, 20) deg forward / backward (pivoting about the soles, which stay on the floor); kept only
+      where the legs cross the bench top outside the bench (the inspector stands beyond its far edge
+      x = 0.10 and may lean over it)
+    - start and goal: for every even ``scene_seed`` (half of any run of consecutive seeds), each
+      TCP uniform in x [-0.45, 0.0], y [-0.65, 0.65], z [0.15, 0.40] (pointing down, can yaw
+      U(-pi, pi)), at least 0.3 m from its training pose, 0.3-0.8 m (xy) from the robot base, the two
+      at least 0.35 m apart; odd seeds keep the training start and goal. The pick-up / drop-off
+      zones lie under them
+    - distractors: each at a uniformly drawn free spot of the bench, yaw U(-pi, pi): off the robot's
+      base column, the zones, the other distractors, the straight carry lines start -> goal,
+      start -> preferred pose -> goal (can radius + 2 cm) and the space under the inspector
+    - a draw is rejected and redrawn (at most 200, then ``ValueError`` naming the task and seed;
+      ``layout_tries`` = draws used) if the start, the goal or the default preference's preferred
+      TCP pose is out of IK reach, if the can on any of those straight lines comes within 8.5 cm of
+      the inspector's body (its centre to a part), or the hand at the preferred pose within 5 cm
     - ``randomize_preference``: distance in [0.28, 0.45] m, label yaw pi +- 0.6 in the inspector frame
+    - ``scene_set("paper")``: the authors' five exp1 test scenes mapped onto this bench (see
+      ``PAPER_SCENES``)
 
     **Success Conditions:**
     - the can ends within 5 cm of its goal position above the drop-off zone (``goal_reached``), and
@@ -163,24 +243,71 @@ class CanInspectionEnv(OPATaskEnv):
         )
 
     def _sample_layout(self, rng) -> SceneLayout:
-        u = rng.uniform
-        start = tcp_down(u(-0.12, 0.04), u(-0.38, -0.25), u(0.16, 0.28), LABEL_YAW + u(-0.5, 0.5))
-        goal = tcp_down(u(-0.12, 0.04), u(0.25, 0.38), u(0.16, 0.28), LABEL_YAW + u(-0.5, 0.5))
-        inspector = yaw_pose(u(0.38, 0.46), u(-0.2, 0.2), TORSO_Z, np.pi + u(-0.4, 0.4))
-        # distractors: rejection-sample around their spots so none overlaps a zone, the can or another
-        taken = [(start.p[:2], footprint(CATALOGUE.get("pickup_zone"))), (goal.p[:2], footprint(CATALOGUE.get("dropoff_zone")))]
-        distractors = {}
-        for name, (x0, y0, _) in DISTRACTOR_XY.items():
-            r = footprint(CATALOGUE.get(name))
-            for _ in range(50):
-                xy = np.array([x0 + u(-0.04, 0.04), y0 + u(-0.04, 0.04)])
-                if is_clear(xy, r, taken):
-                    break
+        return self._rejection_sample(rng, self._draw_layout)
+
+    def _draw_layout(self, rng) -> Optional[SceneLayout]:
+        """One draw of a new scene; None when it breaks a rule (the caller draws again)."""
+        train = self._train_layout()
+        if moves_start_goal(self.scene_seed, rng):
+            pair = draw_until(rng, lambda r: _carry_pair(r, train))
+            if pair is None:
+                return None
+            start, goal = pair
+        else:
+            start, goal = train.start_tcp, train.goal_tcp
+        inspector = draw_until(rng, self._draw_inspector)
+        if inspector is None:
+            return None
+        layout = self._make_layout(start, goal, inspector, DISTRACTOR_XY)  # distractors placed below
+        can_pref, tcp_pref = self.preferred_poses(layout)
+        spec = CATALOGUE.get("inspector")
+        a, b = start * CARRIED_OFFSET, goal * CARRIED_OFFSET
+        path = np.vstack([segment_points(a.p, b.p), segment_points(a.p, can_pref.p), segment_points(can_pref.p, b.p)])
+        hand = tcp_pref.p - 0.07 * tcp_pref.R[:, 2]  # the hand sits behind the TCP, along its -z
+        if clearance(spec, inspector, path).min() < CAN_CLEAR or clearance(spec, inspector, hand).min() < 0.05:
+            return None
+        if not (self._reachable(start) and self._reachable(goal) and self._reachable(tcp_pref)):
+            return None
+        distractors = self._place_distractors(rng, [a.p, b.p, can_pref.p], inspector)
+        return None if distractors is None else self._make_layout(start, goal, inspector, distractors)
+
+    def _draw_inspector(self, rng) -> Optional[Pose]:
+        """The inspector moved PREF_MOVE from its training pose, any facing, leaning; None if the legs would cross the bench."""
+        xy = displaced_xy(rng, INSPECTOR_XY, *PREF_MOVE)
+        inspector = inspector_pose(xy[0], xy[1], np.pi + rng.uniform(-np.pi, np.pi), rng.uniform(-MAX_LEAN, MAX_LEAN))
+        return inspector if self._inspector_ok(inspector) else None
+
+    def _inspector_ok(self, inspector: Pose) -> bool:
+        """The legs stand off the bench (they cross its top outside it) and the inspector stays on the floor by it."""
+        axis = inspector.R[:, 2]
+        s = inspector.p[2] / axis[2]  # along the body axis down to the bench top (z = 0)
+        legs_xy = inspector.p[:2] - s * axis[:2]
+        bench = ((BENCH_X[0] + BENCH_X[1]) / 2, 0.0), 0.0, ((BENCH_X[1] - BENCH_X[0]) / 2, BENCH_Y)
+        return not rects_overlap(legs_xy, yaw_of(inspector), LEGS_HALF, *bench, margin=0.03)
+
+    def _place_distractors(self, rng, corridor, inspector):
+        """Every distractor at a uniformly drawn free spot of the bench (any yaw), or None if one finds none."""
+        a, b, pref = (np.asarray(p) for p in corridor)
+        spec = CATALOGUE.get("inspector")
+        taken = [(np.array(ROBOT_BASE.p[:2]), BASE_CLEAR), (a[:2], footprint(CATALOGUE.get("pickup_zone"))),
+                 (b[:2], footprint(CATALOGUE.get("dropoff_zone")))]
+        out = {}
+        for name in DISTRACTOR_XY:
+            r, h = footprint(CATALOGUE.get(name)), CATALOGUE.get(name).size[2]
+            for _ in range(DISTRACTOR_TRIES):
+                xy = np.array([rng.uniform(BENCH_X[0] + r, BENCH_X[1] - r), rng.uniform(-BENCH_Y + r, BENCH_Y - r)])
+                keep_off = r + CAN_D / 2 + 0.02  # a distractor never stands on the carry's straight lines
+                if not is_clear(xy, r, taken) or min(segment_distance_2d(xy, p, q) for p, q in ((a, b), (a, pref), (pref, b))) < keep_off:
+                    continue
+                column = np.array([[xy[0], xy[1], 0.0], [xy[0], xy[1], h]])
+                if clearance(spec, inspector, segment_points(*column, step=0.03)).min() < r + 0.02:
+                    continue  # not under the leaning torso
+                break
             else:
-                xy = np.array([x0, y0])  # the nominal spot is clear of every zone position
+                return None
             taken.append((xy, r))
-            distractors[name] = (float(xy[0]), float(xy[1]), u(-np.pi, np.pi))
-        return self._make_layout(start, goal, inspector, distractors)
+            out[name] = (float(xy[0]), float(xy[1]), float(rng.uniform(-np.pi, np.pi)))
+        return out
 
     def _sample_preference(self, rng) -> Preference:
         yaw = np.pi + rng.uniform(-0.6, 0.6)

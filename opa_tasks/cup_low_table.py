@@ -3,7 +3,21 @@ from __future__ import annotations
 
 import numpy as np
 
-from opa_tasks.base import OPATaskEnv, SceneLayout, at, tcp_down, yaw_pose
+from typing import Optional
+
+from opa_tasks.base import (
+    ROBOT_BASE,
+    OPATaskEnv,
+    SceneLayout,
+    at,
+    clearance,
+    displaced_xy,
+    draw_until,
+    rects_overlap,
+    segment_points,
+    tcp_down,
+    yaw_pose,
+)
 from opa_tasks.building import build_scenery, floor_parts, table_parts, wall_parts
 from opa_tasks.catalogue import ObjectSpec, ShapePart, TaskCatalogue, register_catalogue, ring_markers, top_marker
 from opa_tasks.poses import Pose
@@ -19,6 +33,41 @@ TABLES = ("start_table", "middle_table", "end_table")
 TABLE_Y = (-0.40, 0.0, 0.40)
 TABLE_X = -0.02
 CARRY_Z = 0.15  # TCP height of the nominal (high) carry
+
+# --- new scenes (see the class docstring) ---
+MIDDLE_MOVE = (0.2, 0.6)  # m, range of the middle table's displacement from its training spot
+TABLE_BOX = ((-0.75, 0.15), (-0.75, 0.75))  # x, y ranges of a moved start / end table centre
+TABLE_REACH = (0.4, 0.8)  # every table centre within this xy distance range of the robot base
+CARRY_ZS = (0.05, 0.25)  # TCP height range of a moved start / goal (above the start / end table)
+PEDESTAL_HALF = (0.15, 0.15)
+MIN_MOVE = 0.3  # a moved start / goal is at least this far from its training pose
+MIN_CARRY = 0.4  # m, start and goal at least this far apart (xy)
+BASE_CLEAR = 0.25  # m, every straight carry line keeps this xy distance from the robot's base axis
+CUP_CLEAR = 0.5 * float(np.hypot(CUP_D, CUP_H)) + 0.005  # cup centre to any table, along every carry line
+
+
+def _draw_tables(rng, train: SceneLayout):
+    """Moved tables (start / end under a moved start / goal, the middle one displaced), or None if a rule breaks."""
+    u = rng.uniform
+    (x0, x1), (y0, y1) = TABLE_BOX
+    middle = displaced_xy(rng, (TABLE_X, TABLE_Y[1]), *MIDDLE_MOVE)
+    tables = [(u(x0, x1), u(y0, y1), u(-np.pi, np.pi)), (middle[0], middle[1], u(-np.pi, np.pi)), (u(x0, x1), u(y0, y1), u(-np.pi, np.pi))]
+    start_z, start_yaw, goal_z, goal_yaw = u(*CARRY_ZS), u(-np.pi, np.pi), u(*CARRY_ZS), u(-np.pi, np.pi)
+    start, goal = np.array([*tables[0][:2], start_z]), np.array([*tables[2][:2], goal_z])
+    if np.linalg.norm(start - train.start_tcp.p) < MIN_MOVE or np.linalg.norm(goal - train.goal_tcp.p) < MIN_MOVE:
+        return None
+    if np.linalg.norm(start[:2] - goal[:2]) < MIN_CARRY:
+        return None
+    half = (TOP[0] / 2, TOP[1] / 2)
+    for i, (x, y, yaw) in enumerate(tables):
+        if not TABLE_REACH[0] <= np.hypot(x - ROBOT_BASE.p[0], y - ROBOT_BASE.p[1]) <= TABLE_REACH[1]:
+            return None
+        if rects_overlap((x, y), yaw, half, ROBOT_BASE.p[:2], 0.0, PEDESTAL_HALF, margin=0.02):
+            return None
+        for (x2, y2, yaw2) in tables[:i]:
+            if rects_overlap((x, y), yaw, half, (x2, y2), yaw2, half, margin=0.02):
+                return None
+    return tables, start_z, start_yaw, goal_z, goal_yaw
 
 
 def _low_table(name: str, first_id: int, color) -> ObjectSpec:
@@ -63,8 +112,21 @@ class CupLowTableEnv(OPATaskEnv):
     the preference (``care_orientation=False``; the nominal carry is already upright).
 
     **Randomizations:** (``options={"scene": "new", "scene_seed": s}``; ``"train"`` is fixed)
-    - each table x in [-0.06, 0.04], y within +-0.04 m of its nominal row position, yaw +-0.3
-    - start TCP above the start table at z in [0.08, 0.22], goal TCP above the end table at z in [0.08, 0.22], yaw +-0.5
+    - middle table (the default target): moved from its training spot (-0.02, 0) by a distance
+      uniform in [0.2, 0.6] m in a direction uniform in [-pi, pi), yaw U(-pi, pi) (a square top:
+      turns by k * 90 deg look alike), no tilt
+    - start and goal move in *every* new scene (the three 0.34 m tables fill the arm's reachable
+      arc: the middle table cannot move 0.2 m with the other two in place): the start / end table
+      centres uniform in x [-0.75, 0.15], y [-0.75, 0.75], yaw U(-pi, pi); the start / goal TCP above
+      their centres at z [0.05, 0.25], cup yaw U(-pi, pi), each at least 0.3 m from its training
+      pose, the two at least 0.4 m apart (xy)
+    - every table centre 0.4-0.8 m (xy) from the robot base, the tops 2 cm clear of each other and
+      of the robot's pedestal
+    - a draw is rejected and redrawn (at most 200, then ``ValueError`` naming the task and seed;
+      ``layout_tries`` = draws used) if the start, the goal or the default preference's preferred
+      TCP pose is out of IK reach, if the cup on a straight line start -> goal, start -> preferred
+      pose -> goal comes within 6.5 cm (its centre) of a table or within 0.25 m (xy) of the robot's
+      base axis
     - ``randomize_preference``: target one of the three tables, distance in [0.08, 0.2] m
 
     **Success Conditions:**
@@ -95,9 +157,27 @@ class CupLowTableEnv(OPATaskEnv):
         return self._make_layout([(TABLE_X, y, 0.0) for y in TABLE_Y], CARRY_Z, 0.0, CARRY_Z, 0.0)
 
     def _sample_layout(self, rng) -> SceneLayout:
-        u = rng.uniform
-        tables = [(u(-0.06, 0.04), y + u(-0.04, 0.04), u(-0.3, 0.3)) for y in TABLE_Y]
-        return self._make_layout(tables, u(0.08, 0.22), u(-0.5, 0.5), u(0.08, 0.22), u(-0.5, 0.5))
+        return self._rejection_sample(rng, self._draw_layout)
+
+    def _draw_layout(self, rng) -> Optional[SceneLayout]:
+        """One draw of a new scene; None when it breaks a rule (the caller draws again)."""
+        train = self._train_layout()
+        placed = draw_until(rng, lambda r: _draw_tables(r, train))
+        if placed is None:
+            return None
+        tables, start_z, start_yaw, goal_z, goal_yaw = placed
+        layout = self._make_layout(tables, start_z, start_yaw, goal_z, goal_yaw)
+        cup_pref, tcp_pref = self.preferred_poses(layout)
+        a, b = (layout.start_tcp * CARRIED_OFFSET).p, (layout.goal_tcp * CARRIED_OFFSET).p
+        path = np.vstack([segment_points(a, b), segment_points(a, cup_pref.p), segment_points(cup_pref.p, b)])
+        if np.linalg.norm(path[:, :2] - ROBOT_BASE.p[:2], axis=1).min() < BASE_CLEAR:
+            return None  # the carry would pass through the robot's own pedestal
+        for name in TABLES:
+            if clearance(CATALOGUE.get(name), layout.object_poses[name], path).min() < CUP_CLEAR:
+                return None
+        if not all(self._reachable(t) for t in (layout.start_tcp, layout.goal_tcp, tcp_pref)):
+            return None
+        return layout
 
     def _sample_preference(self, rng) -> Preference:
         return Preference(str(rng.choice(TABLES)), float(rng.uniform(0.08, 0.2)), (1.0, 0.0, 0.0, 0.0), care_orientation=False)

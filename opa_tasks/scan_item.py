@@ -3,7 +3,22 @@ from __future__ import annotations
 
 import numpy as np
 
-from opa_tasks.base import OPATaskEnv, SceneLayout, at, tcp_down, yaw_pose
+from typing import Optional
+
+from opa_tasks.base import (
+    ROBOT_BASE,
+    OPATaskEnv,
+    SceneLayout,
+    at,
+    clearance,
+    displaced_xy,
+    draw_until,
+    moves_start_goal,
+    rects_overlap,
+    segment_points,
+    tcp_down,
+    yaw_pose,
+)
 from opa_tasks.building import build_scenery, floor_parts, table_parts, wall_parts
 from opa_tasks.catalogue import ObjectSpec, ShapePart, TaskCatalogue, face_marker, register_catalogue, ring_markers, top_marker
 from opa_tasks.poses import Pose
@@ -107,6 +122,72 @@ CATALOGUE = make_catalogue()
 CARRIED_OFFSET = Pose.from_rotation(np.array([[0.0, 0.0, 1.0], [0.0, -1.0, 0.0], [1.0, 0.0, 0.0]]), [0.0, 0.0, 0.03])
 CARRY_Z = 0.22
 
+# --- new scenes (see the class docstring) ---
+BENCH = ((-0.8, 0.4), (-0.7, 0.7))  # workbench top, x and y extents
+SCANNER_MOVE = (0.2, 0.6)  # m, range of the scanner's displacement from its training pose (0, 0)
+FOOT = ((POST_X, 0.0), (0.07, 0.13))  # gantry foot on the bench: centre in the scanner frame, half extents
+PRINTER_RECT = ((0.03, 0.0), (0.18, 0.15))  # printer base + frame seen from above: centre in its frame, half extents
+BIN_RECT = ((0.0, 0.0), (BIN[0] / 2, BIN[1] / 2))
+PEDESTAL = ((-0.615, 0.0), (0.12, 0.12))  # the robot's base column, seen from above
+FIXTURE_BOX = ((-0.45, 0.25), (-0.6, 0.6))  # x, y ranges of a moved printer / bin centre
+START_Z, GOAL_Z = (0.20, 0.34), (0.24, 0.36)  # TCP heights of a moved start (item above the bed) / goal (above the bin walls)
+PRINTER_YAW = 0.6  # rad: a moved printer faces away from the robot within this, so its frame never stands in the arm's way
+MIN_MOVE = 0.3  # a moved start / goal is at least this far from its training pose
+MIN_CARRY = 0.4  # m, start and goal at least this far apart (xy)
+ARM_CLEAR = (0.3, 0.8)  # start / goal within this xy distance range of the robot base
+ITEM_CLEAR = 0.035  # item centre to any static body along every carry line (its half thickness + 5 mm)
+
+
+def _rect(pose, local):
+    """World (centre xy, yaw, half extents) of a rectangle given in an object's frame."""
+    (cx, cy), half = local
+    c = pose * at(cx, cy, 0.0)
+    return c.p[:2], float(np.arctan2(pose.R[1, 0], pose.R[0, 0])), half
+
+
+def _on_bench(rect, margin: float = 0.0) -> bool:
+    (x0, x1), (y0, y1) = BENCH
+    c, yaw, (hx, hy) = rect
+    ex = abs(np.cos(yaw)) * hx + abs(np.sin(yaw)) * hy
+    ey = abs(np.sin(yaw)) * hx + abs(np.cos(yaw)) * hy
+    return x0 + ex + margin <= c[0] <= x1 - ex - margin and y0 + ey + margin <= c[1] <= y1 - ey - margin
+
+
+def _draw_fixtures(rng, train: SceneLayout):
+    """Moved printer and bin with the start / goal over them (any item yaw), or None if a rule breaks."""
+    u = rng.uniform
+    (x0, x1), (y0, y1) = FIXTURE_BOX
+    pxy = np.array([u(x0, x1), u(y0, y1)])
+    away = np.arctan2(pxy[1] - ROBOT_BASE.p[1], pxy[0] - ROBOT_BASE.p[0])
+    printer = yaw_pose(pxy[0], pxy[1], PRINTER_BASE[2] / 2, away + u(-PRINTER_YAW, PRINTER_YAW))
+    bin_ = yaw_pose(u(x0, x1), u(y0, y1), 0.006, u(-np.pi, np.pi))
+    start_z, start_yaw, goal_z, goal_yaw = u(*START_Z), u(-np.pi, np.pi), u(*GOAL_Z), u(-np.pi, np.pi)
+    bed = (printer * at(BED_X, 0.0, 0.0)).p
+    start, goal = np.array([bed[0], bed[1], start_z]), np.array([bin_.p[0], bin_.p[1], goal_z])
+    if np.linalg.norm(start - train.start_tcp.p) < MIN_MOVE or np.linalg.norm(goal - train.goal_tcp.p) < MIN_MOVE:
+        return None
+    if np.linalg.norm(start[:2] - goal[:2]) < MIN_CARRY:
+        return None
+    if not all(ARM_CLEAR[0] <= np.linalg.norm(p[:2] - ROBOT_BASE.p[:2]) <= ARM_CLEAR[1] for p in (start, goal)):
+        return None
+    pr, br = _rect(printer, PRINTER_RECT), _rect(bin_, BIN_RECT)
+    if not (_on_bench(pr) and _on_bench(br)) or rects_overlap(*pr, *br, margin=0.03):
+        return None
+    return printer, bin_, start_z, start_yaw, goal_z, goal_yaw
+
+
+def _draw_scanner(rng, printer: Pose, bin_: Pose) -> Optional[Pose]:
+    """The scanner moved SCANNER_MOVE from its training pose, any yaw, its gantry foot on the bench and clear of the fixtures."""
+    xy = displaced_xy(rng, (0.0, 0.0), *SCANNER_MOVE)
+    scanner = yaw_pose(xy[0], xy[1], SCANNER_Z, rng.uniform(-np.pi, np.pi))
+    foot = _rect(scanner, FOOT)
+    if not _on_bench(foot):
+        return None
+    for other in (_rect(printer, PRINTER_RECT), _rect(bin_, BIN_RECT), (np.array(PEDESTAL[0]), 0.0, PEDESTAL[1])):
+        if rects_overlap(*foot, *other, margin=0.03):
+            return None
+    return scanner
+
 
 @register_task(TASK_ID)
 class ScanItemEnv(OPATaskEnv):
@@ -119,9 +200,22 @@ class ScanItemEnv(OPATaskEnv):
     the item's long axis along the scanner's up axis).
 
     **Randomizations:** (``options={"scene": "new", "scene_seed": s}``; ``"train"`` is fixed)
-    - printer x in [-0.08, 0.08], y in [-0.44, -0.34], yaw +-0.3; start TCP above its bed, z in [0.20, 0.26], yaw +-0.4
-    - scanner (with its gantry) x in [-0.06, 0.06], y in [-0.08, 0.08], yaw +-0.3
-    - bin x in [-0.10, 0.04], y in [0.34, 0.42], yaw +-0.3; goal TCP above it, z in [0.22, 0.28], yaw +-0.4
+    - scanner (with its gantry): moved from its training spot (0, 0) by a distance uniform in
+      [0.2, 0.6] m in a direction uniform in [-pi, pi), yaw U(-pi, pi) (the post turns with it), height
+      fixed (the post stands on the bench; no tilt: a gantry stands upright); kept only where the
+      gantry foot is on the bench and 3 cm clear of the printer, the bin and the robot's base
+    - start and goal: for every even ``scene_seed`` (half of any run of consecutive seeds), the
+      printer and the bin each at a centre uniform in x [-0.45, 0.25], y [-0.6, 0.6] (on the bench, 3 cm
+      apart); the printer faces away from the robot within +-0.6 rad (its frame never stands in the
+      arm's way), the bin any yaw; the start TCP is over the print bed at z [0.20, 0.34], the goal
+      over the bin at z [0.24, 0.36], item yaw U(-pi, pi) about the TCP z each, each at least 0.3 m
+      from its training pose and 0.3-0.8 m (xy) from the robot base, the two at least 0.4 m apart;
+      odd seeds keep the training printer, bin, start and goal
+    - a draw is rejected and redrawn (at most 200, then ``ValueError`` naming the task and seed;
+      ``layout_tries`` = draws used) if the start, the goal or the default preference's preferred
+      TCP pose is out of IK reach, if the item on a straight line start -> goal, start -> preferred
+      pose -> goal comes within 3.5 cm of the gantry, at the start / goal / preferred pose within
+      3.5 cm of the printer or bin, or the hand at the preferred pose within 5 cm of the gantry
     - ``randomize_preference``: distance in [0.2, 0.32] m, upright with a yaw in [-pi/2, pi/2] about the scanner's z
 
     **Success Conditions:**
@@ -155,13 +249,39 @@ class ScanItemEnv(OPATaskEnv):
         )
 
     def _sample_layout(self, rng) -> SceneLayout:
-        u = rng.uniform
-        return self._make_layout(
-            yaw_pose(u(-0.08, 0.08), u(-0.44, -0.34), PRINTER_BASE[2] / 2, u(-0.3, 0.3)),
-            yaw_pose(u(-0.06, 0.06), u(-0.08, 0.08), SCANNER_Z, u(-0.3, 0.3)),
-            yaw_pose(u(-0.10, 0.04), u(0.34, 0.42), 0.006, u(-0.3, 0.3)),
-            u(0.20, 0.26), u(-0.4, 0.4), u(0.22, 0.28), u(-0.4, 0.4),
-        )
+        return self._rejection_sample(rng, self._draw_layout)
+
+    def _draw_layout(self, rng) -> Optional[SceneLayout]:
+        """One draw of a new scene; None when it breaks a rule (the caller draws again)."""
+        train = self._train_layout()
+        if moves_start_goal(self.scene_seed, rng):
+            fixtures = draw_until(rng, lambda r: _draw_fixtures(r, train))
+            if fixtures is None:
+                return None
+            printer, bin_, start_z, start_yaw, goal_z, goal_yaw = fixtures
+        else:
+            printer, bin_ = train.object_poses["printer"], train.object_poses["bin"]
+            start_z, start_yaw, goal_z, goal_yaw = train.start_tcp.p[2], 0.0, train.goal_tcp.p[2], 0.0
+        scanner = draw_until(rng, lambda r: _draw_scanner(r, printer, bin_))
+        if scanner is None:
+            return None
+        layout = self._make_layout(printer, scanner, bin_, start_z, start_yaw, goal_z, goal_yaw)
+        item_pref, tcp_pref = self.preferred_poses(layout)
+        a, b = (layout.start_tcp * CARRIED_OFFSET).p, (layout.goal_tcp * CARRIED_OFFSET).p
+        path = np.vstack([segment_points(a, b), segment_points(a, item_pref.p), segment_points(item_pref.p, b)])
+        hand = tcp_pref.p - 0.07 * tcp_pref.R[:, 2]  # the hand sits behind the TCP, along its -z
+        # the gantry must leave every straight carry line free; the printer and the bin only the item's own
+        # poses (both are low: lifting over them is the simple detour, and the training carry itself grazes the bin)
+        if clearance(CATALOGUE.get("scanner"), scanner, path).min() < ITEM_CLEAR:
+            return None
+        for name in ("printer", "bin"):
+            if clearance(CATALOGUE.get(name), layout.object_poses[name], np.vstack([a, b, item_pref.p])).min() < ITEM_CLEAR:
+                return None
+        if clearance(CATALOGUE.get("scanner"), scanner, hand).min() < 0.05:
+            return None
+        if not all(self._reachable(t) for t in (layout.start_tcp, layout.goal_tcp, tcp_pref)):
+            return None
+        return layout
 
     def _sample_preference(self, rng) -> Preference:
         yaw = rng.uniform(-np.pi / 2, np.pi / 2)
