@@ -146,6 +146,41 @@ CAN_CLEAR = 0.5 * float(np.hypot(CAN_D, CAN_H)) + 0.01  # can centre to any stat
 DISTRACTOR_TRIES = 30
 
 
+# The authors' five exp1 test scenes (Alvinosaur/opa_comparison, src/exp1/globals.py @ 1c0ab3d, index 1-5;
+# poses in their Panda base frame), mapped onto this bench: each scene's change *relative to their
+# training scene* (index 0) is mirrored in y (their carry runs +y -> -y, ours -y -> +y) and applied to
+# our training scene, then adjusted as little as needed to be reachable and collision-free here:
+# - inspector: their horizontal displacement is applied to the torso centre (their height change is
+#   dropped: our inspector stands on the floor); their orientation change is split into a turn about
+#   the vertical (kept as the facing change) and a tilt, whose forward part becomes the lean, clipped
+#   to +-20 deg (the sideways part is dropped); then the torso moves to the nearest admissible spot
+#   (1 cm grid) where the legs clear the bench and the start / goal / preferred pose rules hold.
+# - start / goal (scenes 3-5 move them): displacements applied, clamped into CARRY_BOX and pushed
+#   out to 0.3 m from the robot base; the can stays upright and takes the turn about the vertical of
+#   their start orientation change (their grasps are arbitrary rotations, ours is a top grasp).
+# - distractors (they have none): our training spots; one blocking a carry line moves to the
+#   nearest free spot.
+# Rows: start TCP xyz, goal TCP xyz, can label yaw (deg), inspector torso xy, facing yaw (deg),
+# lean (deg), distractors moved from DISTRACTOR_XY. Raw mapped values and adjustments in docs/tasks.md.
+PAPER_SCENES = (
+    # 1: inspector +0.30 y, turned +21.9 deg, lean +48.9 -> +20
+    ((0.0, -0.32, 0.22), (0.0, 0.32, 0.22), -90.0, (0.42, 0.30), -158.1, 20.0, {}),
+    # 2: inspector -0.10 y, turned -16.5 deg, lean -8.3
+    ((0.0, -0.32, 0.22), (0.0, 0.32, 0.22), -90.0, (0.42, -0.10), 163.5, -8.3, {}),
+    # 3: start (0.40, 0.43, 0.40) -> x clamped to 0; goal (-0.30, -0.155, 0.82) -> z clamped to 0.40;
+    #    inspector (0.32, 0.20) -> shifted +0.05 x, turned +99.9 deg, lean +84.9 -> +20
+    ((0.0, 0.43, 0.40), (-0.30, -0.155, 0.40), 30.8, (0.37, 0.20), -80.1, 20.0,
+     {"bottle": (0.03, 0.63, 0.0), "gauge_block": (-0.30, 0.11, 0.4)}),
+    # 4: start / goal as 3; inspector (-0.18, 0.10) -> shifted +0.34 x, turned -7.8 deg, lean +117.6 -> +20
+    ((0.0, 0.43, 0.40), (-0.30, -0.155, 0.40), 118.1, (0.16, 0.10), 172.2, 20.0,
+     {"bottle": (0.03, 0.63, 0.0), "gauge_block": (-0.33, 0.11, 0.4)}),
+    # 5: start (-0.80, -0.17, 0.50) -> clamped to x -0.45, z 0.40, then out to 0.3 m from the base;
+    #    goal (-0.10, -0.155, -0.28) -> z clamped to 0.15; inspector (0.02, -0.05) -> shifted
+    #    (+0.36, +0.16), turned -77.9 deg, lean -23.8 -> -20
+    ((-0.406, -0.215, 0.40), (-0.10, -0.155, 0.15), 94.7, (0.38, 0.11), 102.1, -20.0, {}),
+)
+
+
 def inspector_pose(x: float, y: float, yaw: float, lean: float = 0.0) -> Pose:
     """Torso-centre pose of an inspector facing `yaw` (rad), leaning `lean` (rad, + = forward) with the soles on the floor.
 
@@ -258,18 +293,25 @@ class CanInspectionEnv(OPATaskEnv):
         inspector = draw_until(rng, self._draw_inspector)
         if inspector is None:
             return None
-        layout = self._make_layout(start, goal, inspector, DISTRACTOR_XY)  # distractors placed below
-        can_pref, tcp_pref = self.preferred_poses(layout)
+        corridor = self._carry_ok(start, goal, inspector)
+        if corridor is None:
+            return None
+        distractors = self._place_distractors(rng, corridor, inspector)
+        return None if distractors is None else self._make_layout(start, goal, inspector, distractors)
+
+    def _carry_ok(self, start: Pose, goal: Pose, inspector: Pose):
+        """The can's (start, goal, preferred) positions if start, goal and the preferred TCP pose are reachable and
+        the straight lines start -> goal, start -> preferred -> goal (and the hand there) clear the inspector; else None."""
+        can_pref, tcp_pref = self.preferred_poses(self._make_layout(start, goal, inspector, DISTRACTOR_XY))
         spec = CATALOGUE.get("inspector")
-        a, b = start * CARRIED_OFFSET, goal * CARRIED_OFFSET
-        path = np.vstack([segment_points(a.p, b.p), segment_points(a.p, can_pref.p), segment_points(can_pref.p, b.p)])
+        a, b = (start * CARRIED_OFFSET).p, (goal * CARRIED_OFFSET).p
+        path = np.vstack([segment_points(a, b), segment_points(a, can_pref.p), segment_points(can_pref.p, b)])
         hand = tcp_pref.p - 0.07 * tcp_pref.R[:, 2]  # the hand sits behind the TCP, along its -z
         if clearance(spec, inspector, path).min() < CAN_CLEAR or clearance(spec, inspector, hand).min() < 0.05:
             return None
         if not (self._reachable(start) and self._reachable(goal) and self._reachable(tcp_pref)):
             return None
-        distractors = self._place_distractors(rng, [a.p, b.p, can_pref.p], inspector)
-        return None if distractors is None else self._make_layout(start, goal, inspector, distractors)
+        return a, b, can_pref.p
 
     def _draw_inspector(self, rng) -> Optional[Pose]:
         """The inspector moved PREF_MOVE from its training pose, any facing, leaning; None if the legs would cross the bench."""
@@ -285,29 +327,48 @@ class CanInspectionEnv(OPATaskEnv):
         bench = ((BENCH_X[0] + BENCH_X[1]) / 2, 0.0), 0.0, ((BENCH_X[1] - BENCH_X[0]) / 2, BENCH_Y)
         return not rects_overlap(legs_xy, yaw_of(inspector), LEGS_HALF, *bench, margin=0.03)
 
+    def _distractor_taken(self, corridor):
+        """Footprints a distractor keeps off: the robot's base column and the two zones."""
+        a, b, _ = corridor
+        return [(np.array(ROBOT_BASE.p[:2]), BASE_CLEAR), (np.asarray(a)[:2], footprint(CATALOGUE.get("pickup_zone"))),
+                (np.asarray(b)[:2], footprint(CATALOGUE.get("dropoff_zone")))]
+
+    def _distractor_ok(self, name: str, xy, taken, corridor, inspector: Pose) -> bool:
+        """A distractor at `xy` is on the bench, clear of `taken`, off the straight carry lines and not under the inspector."""
+        spec = CATALOGUE.get(name)
+        r, h = footprint(spec), spec.size[2]
+        if not (BENCH_X[0] + r <= xy[0] <= BENCH_X[1] - r and abs(xy[1]) <= BENCH_Y - r) or not is_clear(xy, r, taken):
+            return False
+        a, b, pref = corridor
+        if min(segment_distance_2d(xy, p, q) for p, q in ((a, b), (a, pref), (pref, b))) < r + CAN_D / 2 + 0.02:
+            return False
+        column = segment_points([xy[0], xy[1], 0.0], [xy[0], xy[1], h], step=0.03)
+        return clearance(CATALOGUE.get("inspector"), inspector, column).min() >= r + 0.02
+
     def _place_distractors(self, rng, corridor, inspector):
         """Every distractor at a uniformly drawn free spot of the bench (any yaw), or None if one finds none."""
-        a, b, pref = (np.asarray(p) for p in corridor)
-        spec = CATALOGUE.get("inspector")
-        taken = [(np.array(ROBOT_BASE.p[:2]), BASE_CLEAR), (a[:2], footprint(CATALOGUE.get("pickup_zone"))),
-                 (b[:2], footprint(CATALOGUE.get("dropoff_zone")))]
-        out = {}
+        taken, out = self._distractor_taken(corridor), {}
         for name in DISTRACTOR_XY:
-            r, h = footprint(CATALOGUE.get(name)), CATALOGUE.get(name).size[2]
+            r = footprint(CATALOGUE.get(name))
             for _ in range(DISTRACTOR_TRIES):
                 xy = np.array([rng.uniform(BENCH_X[0] + r, BENCH_X[1] - r), rng.uniform(-BENCH_Y + r, BENCH_Y - r)])
-                keep_off = r + CAN_D / 2 + 0.02  # a distractor never stands on the carry's straight lines
-                if not is_clear(xy, r, taken) or min(segment_distance_2d(xy, p, q) for p, q in ((a, b), (a, pref), (pref, b))) < keep_off:
-                    continue
-                column = np.array([[xy[0], xy[1], 0.0], [xy[0], xy[1], h]])
-                if clearance(spec, inspector, segment_points(*column, step=0.03)).min() < r + 0.02:
-                    continue  # not under the leaning torso
-                break
+                if self._distractor_ok(name, xy, taken, corridor, inspector):
+                    break
             else:
                 return None
             taken.append((xy, r))
             out[name] = (float(xy[0]), float(xy[1]), float(rng.uniform(-np.pi, np.pi)))
         return out
+
+    SCENE_SETS = ("paper",)
+
+    def _scene_set_layouts(self, name: str):
+        layouts = []
+        for start, goal, label, xy, facing, lean, moved in PAPER_SCENES:
+            yaw = np.deg2rad(label)
+            inspector = inspector_pose(xy[0], xy[1], np.deg2rad(facing), np.deg2rad(lean))
+            layouts.append(self._make_layout(tcp_down(*start, yaw), tcp_down(*goal, yaw), inspector, {**DISTRACTOR_XY, **moved}))
+        return layouts
 
     def _sample_preference(self, rng) -> Preference:
         yaw = np.pi + rng.uniform(-0.6, 0.6)

@@ -1,0 +1,73 @@
+"""New scenes are paper-scale, reachable and collision-free; the CanInspection "paper" scene set resets."""
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import opa_tasks  # noqa: F401  (registers the tasks)
+from opa_tasks.scene_stats import min_gap, scene_stats
+
+TASKS = ("OPA-CanInspection-v1", "OPA-ScanItem-v1", "OPA-CupLowTable-v1")
+N_SCENES = 20
+
+
+@pytest.mark.parametrize("task", TASKS)
+def test_new_scenes_move_far_and_stay_feasible(task):
+    s = scene_stats(task, N_SCENES, seed=1000)
+    assert s["median_preference_displacement_m"] >= 0.2, s["preference_displacement_m"]
+    assert s["median_preference_yaw_change_deg"] >= 45.0, s["preference_yaw_change_deg"]
+    assert s["fraction_start_goal_moved"] >= 0.5, s["start_goal_moved"]
+    assert s["all_reachable"], [seed for seed, ok in zip(s["scene_seed"], s["reachable"]) if not ok]
+    assert s["all_overlap_free"], dict(zip(s["scene_seed"], s["min_gap_m"]))
+    assert min(s["preference_displacement_m"]) >= 0.2 - 1e-6  # the sampler's own range
+    assert max(s["tries"]) <= 200 and min(s["tries"]) >= 1
+
+
+def test_rejection_sampling_is_bounded_with_a_clear_error(make_task_env, monkeypatch):
+    env = make_task_env("OPA-ScanItem-v1", "state")
+    try:
+        monkeypatch.setattr(type(env.unwrapped), "_draw_layout", lambda self, rng: None)
+        with pytest.raises(ValueError, match=r"OPA-ScanItem-v1.*200 tries.*scene_seed 5"):
+            env.reset(seed=0, options={"scene": "new", "scene_seed": 5})
+    finally:
+        env.close()
+
+
+def test_paper_scene_set_resets(make_task_env):
+    env = make_task_env("OPA-CanInspection-v1", "state")
+    u = env.unwrapped
+    try:
+        env.reset(seed=0)
+        train = u.ground_truth_poses()["inspector"]
+        layouts = u.scene_set("paper")
+        assert len(layouts) == 5
+        moved = []
+        for layout in layouts:
+            env.reset(seed=0, options={"scene": "new", "layout": layout})
+            poses = u.ground_truth_poses()
+            for name, pose in layout.object_poses.items():
+                assert poses[name].distance_to(pose) < 1e-4, name
+            _, tcp_pref = u.preferred_poses(layout)
+            assert all(u._reachable(t) for t in (layout.start_tcp, layout.goal_tcp, tcp_pref))
+            assert min_gap(env) > 0.0
+            moved.append(poses["inspector"].distance_to(train))
+        assert min(moved) > 0.05 and max(moved) > 0.25
+        with pytest.raises(ValueError, match="unknown scene set"):
+            u.scene_set("moon")
+    finally:
+        env.close()
+
+
+def test_new_scene_sampling_is_deterministic_per_seed(make_task_env):
+    env = make_task_env("OPA-CupLowTable-v1", "state")
+    u = env.unwrapped
+    try:
+        env.reset(seed=3, options={"scene": "new", "scene_seed": 42})
+        a, tries = u.ground_truth_poses(), u.layout_tries
+        env.reset(seed=4, options={"scene": "new", "scene_seed": 42})
+        b = u.ground_truth_poses()
+        assert u.layout_tries == tries
+        assert all(np.allclose(a[n].to_list(), b[n].to_list()) for n in a)
+    finally:
+        env.close()
