@@ -129,16 +129,16 @@ def _stats_run(args: argparse.Namespace) -> int:
         raise ValueError(f"--seed must be >= 0, got {args.seed}")
     out = {}
     for t in tasks:
-        st = scene_stats(t, new_scene_seeds(args.seed, args.n))
+        st = scene_stats(t, args.n, new_scene_seeds(args.seed, 1)[0])  # the candidate seeds of `eval adaptation`
         if not args.no_feasibility:
             _, rep = build_scenes(t, args.n, args.seed, "gt", None, 30, replace_infeasible=False)
             st["feasible_fraction"] = len(rep.kept) / args.n
             st["infeasible"] = rep.rejected
         out[t] = st
-        med = st["median"]
-        line = (f"{t}: n={args.n}, preference object moved median {med['preference_displacement_m']:.3f} m, "
-                f"yaw change median {med['preference_yaw_change_deg']:.1f} deg, start/goal moved in "
-                f"{100 * st['start_goal_moved_fraction']:.0f} % of the scenes")
+        line = (f"{t}: n={args.n}, {st['preference_target']} moved median {st['median_preference_displacement_m']:.3f} m, "
+                f"yaw change median {st['median_preference_yaw_change_deg']:.1f} deg, start and goal moved in "
+                f"{100 * st['fraction_start_goal_moved']:.0f} % of the scenes, sampler draws mean {st['mean_tries']:.1f}, "
+                f"all reachable {st['all_reachable']}, overlap-free {st['all_overlap_free']}")
         if "feasible_fraction" in st:
             line += f", feasible {100 * st['feasible_fraction']:.0f} % (infeasible: {st['infeasible'][:5]})"
         print(line)

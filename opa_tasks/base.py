@@ -78,20 +78,11 @@ def is_clear(xy: np.ndarray, radius: float, taken, margin: float = 0.02) -> bool
 def clearance(spec, pose: Pose, points) -> np.ndarray:
     """Distance (m) from each world point (N, 3) to the nearest primitive of `spec` posed at `pose` (0 inside).
 
-    Boxes and spheres are exact; a cylinder counts as its bounding box (conservative). Used by the
-    scene samplers to keep carried-object poses and corridors off static bodies.
-    """
-    pts = np.atleast_2d(np.asarray(points, dtype=float))
-    best = np.full(len(pts), np.inf)
-    for part in spec.all_parts():
-        local = (pose * part.pose).inv().transform_points(pts)
-        half = np.asarray(part.size) / 2
-        if part.shape == "sphere":
-            d = np.maximum(np.linalg.norm(local, axis=1) - half[0], 0.0)
-        else:
-            d = np.linalg.norm(np.maximum(np.abs(local) - half, 0.0), axis=1)
-        best = np.minimum(best, d)
-    return best
+    The signed distance of `opa_tasks.collision` clipped at 0 (one geometry for the scene samplers
+    and the metrics' collision check)."""
+    from opa_tasks.collision import signed_distance
+
+    return np.maximum(signed_distance(np.atleast_2d(np.asarray(points, dtype=float)), spec, pose), 0.0)
 
 
 def segment_points(a, b, step: float = 0.02) -> np.ndarray:

@@ -113,3 +113,22 @@ def test_bad_protocol_options_are_clear_errors_and_write_nothing(argv, message, 
     assert main(["eval", "adaptation", "--json", str(out), *argv]) == 2
     assert message in capsys.readouterr().err
     assert not any(tmp_path.iterdir())
+
+
+def test_task_all_runs_every_task_and_writes_one_combined_table(tmp_path, capsys):
+    from opa.eval_commands import task_results_path
+    from opa_tasks.registration import TASKS
+
+    out = tmp_path / "all.json"
+    argv = ["eval", "adaptation", "--task", "all", "--methods", "online_star", "--budgets", "0.1", "--scenes", "1",
+            "--trials", "1", "--steps", "20", "--no-progress", "--json", str(out)]
+    assert main(argv) == 0
+    combined = json.loads(out.read_text())
+    assert set(combined["tasks"]) == set(TASKS)
+    table = (tmp_path / "all.md").read_text()
+    for task in TASKS:
+        doc = json.loads(task_results_path(out, task).read_text())
+        assert doc["config"]["task"] == task and doc["config"]["protocol"] == 2
+        assert set(doc["results"]["online_star"]["0.1"]["new"]) == set(METRICS)
+        assert f"## {task}, gt poses" in table
+        assert combined["tasks"][task]["results"] == doc["results"]

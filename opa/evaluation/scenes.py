@@ -10,9 +10,9 @@ displacements, see the task's Randomizations); any other name — a fixed set of
 (`env.scene_set(name)`, e.g. "paper": the authors' five CanInspection test scenes).
 
 Feasibility: a new scene is only used if a plan that meets the preference exists there under the
-protocol's own rules. The check (`feasible`) is Online*'s planner — the true features' reward,
-optimised by the project's trajectory optimiser from a path through the preferred pose — made
-executable and scored by `opa.evaluation.metrics`; it must reach `preference_success`. A random
+protocol's own rules. The check (`feasible`) tries plans through the preferred pose (approached
+from several sides, as drawn and optimised with Online*'s true-feature reward), each made
+executable and scored by `opa.evaluation.metrics`; one must reach `preference_success`. A random
 scene that fails is replaced by the next seed (recorded in `SceneSetReport.rejected`); a fixed set
 or a training scene that fails is an error naming the scene and the preference.
 """
@@ -85,24 +85,30 @@ class SceneSetReport:
                 "rejection_rate": (len(self.rejected) / tried) if tried else 0.0}
 
 
-def oracle_plan(scene: EvalScene):
-    """Online*'s planner with known weights: the true features' reward optimised from a path that
-    passes through the preferred pose (nearest the straight start-goal line). A TCP Trajectory."""
+def oracle_plans(scene: EvalScene):
+    """Candidate plans that meet the preference by construction (TCP Trajectories, cheapest first):
+    start -> the preferred pose -> goal, with the preferred pose on the side of the target facing
+    the straight start-goal line, the start, the goal, the robot's shoulder or straight above; each
+    as drawn, then optimised with Online*'s reward (the true features, known weights)."""
     import numpy as np
     import torch
 
     from opa_tasks.human import preferred_carried_pose
     from policies.baselines.base import resample
     from policies.baselines.features import true_features
+    from policies.ik import PANDA_SHOULDER_HEIGHT_M
     from policies.trajopt import carried_poses_torch, optimise_reward, straight_line
 
     sc, pref = scene.planning, scene.preference
     off = sc.carried_offset
     target = scene.gt_poses[pref.target]
-    line = straight_line(sc.start, sc.goal, sc.steps).poses()
-    mid = min(line, key=lambda p: abs(np.linalg.norm((p * off).p - target.p) - pref.distance))
-    via = preferred_carried_pose(pref, target, mid * off) * off.inv()
-    init = resample([sc.start, via, sc.goal], sc.steps)
+    line = [p * off for p in straight_line(sc.start, sc.goal, sc.steps).poses()]
+    nearest = min(line, key=lambda p: abs(np.linalg.norm(p.p - target.p) - pref.distance))
+    shoulder = scene.robot_base.transform_points(np.array([[0.0, 0.0, PANDA_SHOULDER_HEIGHT_M]]))[0]
+    refs = [nearest.p, line[0].p, line[-1].p, shoulder, target.p + np.array([0.0, 0.0, 1.0])]
+    vias = [preferred_carried_pose(pref, target, Pose(r, nearest.q)) * off.inv() for r in refs]
+    drawn = [resample([sc.start, v, sc.goal], sc.steps) for v in vias]
+    yield from drawn
     fs = true_features(scene.gt_poses, pref.target, pref.distance, pref.relative_orientation_wxyz)
     weights = torch.tensor([4.0, 4.0 if pref.care_orientation else 0.0], dtype=torch.float64)
 
@@ -110,17 +116,24 @@ def oracle_plan(scene: EvalScene):
         cp, cR = carried_poses_torch(p, R, off)
         return -(weights * fs(cp, cR)).sum()
 
-    res = optimise_reward(reward, sc.start, sc.goal, sc.steps, sc.step_limits(), init=init, smoothness=0.05, max_iter=80)
-    return res.trajectory
+    for init in drawn:
+        yield optimise_reward(reward, sc.start, sc.goal, sc.steps, sc.step_limits(), init=init, smoothness=0.05,
+                              max_iter=80).trajectory
 
 
 def feasible(scene: EvalScene, ik, catalogue, tolerances) -> Tuple[bool, dict]:
-    """Whether a plan meeting the preference exists in `scene` (see the module doc), and its metrics."""
+    """Whether a plan meeting the preference exists in `scene` (see the module doc): the first of
+    `oracle_plans` whose executable version reaches `preference_success`, and its metrics (else the
+    metrics of the last candidate)."""
     from opa.evaluation.metrics import executable_plan, trajectory_metrics
 
-    plan, moved = executable_plan(oracle_plan(scene), ik, scene.planning.steps, scene.start_qpos)
-    met = trajectory_metrics(plan, scene.planning.carried_offset, scene.gt_poses, scene.preference,
-                             scene.goal_carried, catalogue, tolerances, unreachable=moved)
+    met = None
+    for plan in oracle_plans(scene):
+        plan, moved = executable_plan(plan, ik, scene.planning.steps, scene.start_qpos)
+        met = trajectory_metrics(plan, scene.planning.carried_offset, scene.gt_poses, scene.preference,
+                                 scene.goal_carried, catalogue, tolerances, unreachable=moved)
+        if met.preference_success:
+            break
     return met.preference_success, met.to_dict()
 
 
