@@ -23,7 +23,7 @@ import torch
 from mani_skill.agents.robots import Panda
 from mani_skill.envs.sapien_env import BaseEnv
 from mani_skill.sensors.camera import CameraConfig
-from mani_skill.utils import sapien_utils
+from mani_skill.utils import common, sapien_utils
 from mani_skill.utils.structs.types import SimConfig
 
 from opa_tasks.building import build_object
@@ -38,6 +38,8 @@ SCENES = ("train", "new")
 _MANISKILL_KEYS = ("reconfigure", "env_idx", "reset_to_env_states")
 _OPA_KEYS = ("scene", "scene_seed", "preference", "randomize_preference")
 SEED_MAX = 2**31 - 1
+TASK_STATE_KEY = "opa_task"  # the task's part of get_state_dict (see OPATaskEnv.get_state_dict)
+TASK_STATE_VERSION = 1
 CAMERA_NAMES = ("cam_left", "cam_right", "cam_overhead")
 
 
@@ -73,6 +75,23 @@ def footprint(spec) -> float:
 def is_clear(xy: np.ndarray, radius: float, taken, margin: float = 0.02) -> bool:
     """True if a footprint at `xy` overlaps none of `taken` ([(xy, radius), ...])."""
     return all(np.linalg.norm(np.asarray(xy) - np.asarray(o)) > radius + r + margin for o, r in taken)
+
+
+def _exact_pose(v: np.ndarray) -> Pose:
+    """Pose from a stored [x y z qw qx qy qz] without re-normalising (a restored goal stays bit-exact)."""
+    pose = object.__new__(Pose)
+    object.__setattr__(pose, "p", np.array(v[:3], dtype=float))
+    object.__setattr__(pose, "q", np.array(v[3:7], dtype=float))
+    return pose
+
+
+def vec_of(mapping: Mapping[str, Any], key: str) -> np.ndarray:
+    v = mapping[key]
+    v = v.cpu().numpy() if hasattr(v, "cpu") else np.asarray(v)
+    v = np.asarray(v, dtype=np.float64).reshape(-1)
+    if v.size != 7:
+        raise ValueError(f"env state '{TASK_STATE_KEY}/layout/{key}' must hold 7 values (x y z qw qx qy qz), got shape {np.shape(mapping[key])}")
+    return v
 
 
 def look_at(eye: Sequence[float], target: Sequence[float]):
@@ -219,9 +238,14 @@ class OPATaskEnv(BaseEnv):
     # --- episode initialisation ---------------------------------------------------------------
     def _initialize_episode(self, env_idx: torch.Tensor, options: dict):
         opts = self._opts or self._parse_options({})
-        rng = np.random.default_rng(int(self._episode_seed[0]))  # ManiSkill's per-episode seed
+        # ManiSkill's episode RNG stream: re-seeded by a seeded reset (and by every reset under
+        # enhanced determinism), left running by an unseeded one, so unseeded resets draw fresh
+        # scenes / preferences that are still deterministic after the last seeded reset.
+        stream = self._batched_episode_rng[0]
+        drawn_scene_seed, pref_seed = (int(v) for v in stream.randint(0, SEED_MAX, size=2))
+        rng = np.random.default_rng(pref_seed)
         if opts["scene"] == "new":
-            self.scene_seed = opts["scene_seed"] if opts["scene_seed"] is not None else int(rng.integers(0, SEED_MAX))
+            self.scene_seed = opts["scene_seed"] if opts["scene_seed"] is not None else drawn_scene_seed
             layout = self._sample_layout(np.random.default_rng(self.scene_seed))
         else:
             self.scene_seed = None
@@ -312,6 +336,125 @@ class OPATaskEnv(BaseEnv):
 
     def camera_names(self) -> Tuple[str, ...]:
         return tuple(self._sensors.keys())
+
+    # --- env state (ManiSkill's get_state_dict / set_state_dict, reset_to_env_states) ---------
+    def get_state_dict(self):
+        """ManiSkill's sim state plus the episode's task state under ``"opa_task"``.
+
+        ManiSkill's own state leaves out static actors (it assumes a scene rebuilds itself the same
+        way every time) and knows nothing of the task; an OPA scene moves its static fixtures per
+        episode and carries a goal, a preference and a metric with memory. So the task state holds
+        (all (1, D) tensors, see `TASK_STATE_VERSION`):
+        ``version`` (1,1); ``scene_seed`` (1,2) = [seed // 65536, seed % 65536], [-1, -1] for the
+        training scene; ``start_tcp`` / ``goal_tcp`` (1,7) x y z qw qx qy qz; ``preference`` (1,7)
+        = [target index in the catalogue, distance, relative orientation wxyz, care_orientation];
+        ``preference_met_ever`` (1,1); ``layout/<object>`` (1,7) reset pose of every non-carried
+        catalogue object (static ones included). Poses are float64 so a restored goal is bit-exact.
+        """
+        state = super().get_state_dict()
+        state[TASK_STATE_KEY] = self._task_state()
+        return state
+
+    def _task_state(self) -> Dict[str, Any]:
+        f64 = lambda v: torch.as_tensor(np.asarray(v, dtype=np.float64).reshape(1, -1))  # noqa: E731
+        seed = -1 if self.scene_seed is None else int(self.scene_seed)
+        pref = self.preference
+        met = getattr(self, "_pref_met_ever", torch.zeros(1, dtype=torch.bool))
+        return {
+            "version": f64([TASK_STATE_VERSION]),
+            "scene_seed": f64([-1, -1] if seed < 0 else [seed // 65536, seed % 65536]),
+            "start_tcp": f64(self._layout.start_tcp.to_list()),
+            "goal_tcp": f64(self._layout.goal_tcp.to_list()),
+            "preference": f64([self.catalogue.names().index(pref.target), pref.distance,
+                               *pref.relative_orientation_wxyz, float(pref.care_orientation)]),
+            "preference_met_ever": f64([float(bool(met[0]))]),
+            # catalogue order, whatever order a task file builds its layout in: the flat vector of
+            # `get_state` depends on it
+            "layout": {name: f64(self._layout.object_poses[name].to_list()) for name in self._placed_names()},
+        }
+
+    def _placed_names(self):
+        return [n for n in self.catalogue.names() if n != self.carried_name]
+
+    def set_state_dict(self, state: dict, env_idx: torch.Tensor = None):
+        """Restore a state of `get_state_dict` (also from another scene: static fixtures, goal,
+        preference and metric state come with it). A state without ``"opa_task"`` (datasets
+        recorded before task-state version 1) restores the simulation only and keeps the current
+        scene, which is right when the env was reset with the episode's own reset kwargs first."""
+        if not isinstance(state, Mapping):
+            raise ValueError(f"set_state_dict expects a dict (from get_state_dict), got {type(state).__name__}")
+        task = state.get(TASK_STATE_KEY)
+        if task is not None:
+            self._restore_task_state(task)
+        super().set_state_dict({k: v for k, v in state.items() if k != TASK_STATE_KEY}, env_idx)
+
+    def _restore_task_state(self, task: Mapping[str, Any]) -> None:
+        def vec(key, n):
+            if key not in task:
+                raise ValueError(f"env state '{TASK_STATE_KEY}/{key}' missing (task-state version {TASK_STATE_VERSION} has "
+                                 f"{sorted(self._task_state())})")
+            v = task[key]
+            v = v.cpu().numpy() if hasattr(v, "cpu") else np.asarray(v)
+            v = np.asarray(v, dtype=np.float64).reshape(-1)
+            if v.size != n:
+                raise ValueError(f"env state '{TASK_STATE_KEY}/{key}' must hold {n} values for one env, got shape {np.shape(task[key])}")
+            return v
+
+        version = int(round(vec("version", 1)[0]))
+        if version != TASK_STATE_VERSION:
+            raise ValueError(f"env state '{TASK_STATE_KEY}/version' is {version}; this opa_tasks reads task-state "
+                             f"version {TASK_STATE_VERSION} (states without '{TASK_STATE_KEY}' restore the simulation only)")
+        layout_in = task.get("layout")
+        expected = self._placed_names()
+        if not isinstance(layout_in, Mapping) or sorted(layout_in) != sorted(expected):
+            got = sorted(layout_in) if isinstance(layout_in, Mapping) else layout_in
+            raise ValueError(f"env state '{TASK_STATE_KEY}/layout' must place exactly {sorted(expected)} ({self.catalogue.task_id}), got {got}")
+        poses = {name: _exact_pose(vec_of(layout_in, name)) for name in expected}
+        names = self.catalogue.names()
+        p = vec("preference", 7)
+        ti = int(round(p[0]))
+        if not 0 <= ti < len(names) or names[ti] == self.carried_name:
+            raise ValueError(f"env state '{TASK_STATE_KEY}/preference' target index {ti} is not a non-carried object of {self.catalogue.task_id}")
+        pref = Preference(names[ti], float(p[1]), tuple(p[2:6]), care_orientation=bool(p[6] > 0.5))
+        hi, lo = vec("scene_seed", 2)
+        self.scene_seed = None if hi < 0 else int(hi) * 65536 + int(lo)
+        self._layout = SceneLayout(poses, _exact_pose(vec("start_tcp", 7)), _exact_pose(vec("goal_tcp", 7)))
+        self.preference = pref
+        self._pref_met_ever = torch.tensor([bool(vec("preference_met_ever", 1)[0] > 0.5)])
+        for name, pose in poses.items():  # static fixtures are not in ManiSkill's sim state: move them here
+            if self.catalogue.get(name).static:
+                self.objects[name].set_pose(pose.to_sapien())
+
+    def set_state(self, state, env_idx: torch.Tensor = None):
+        """Flat-vector form of `set_state_dict`: ManiSkill's layout (actors, articulations) followed,
+        when present, by the flattened task state (as `get_state` writes it). ManiSkill's flattening
+        casts to float32, so poses and the preference distance come back to float32 precision here;
+        the dict form is bit-exact (scene seeds are split in two 16-bit halves and stay exact)."""
+        state = torch.as_tensor(state) if not isinstance(state, torch.Tensor) else state
+        if state.ndim == 1:
+            state = state[None]
+        sim = sum(int(v.shape[-1]) for v in self._init_raw_state["actors"].values())
+        sim += sum(int(v.shape[-1]) for v in self._init_raw_state["articulations"].values())
+        template = self._task_state()
+        n_task = int(common.flatten_state_dict(template, use_torch=True).shape[-1])
+        if state.shape[-1] not in (sim, sim + n_task):
+            raise ValueError(f"flat env state has {state.shape[-1]} values; expected {sim} (simulation) or {sim + n_task} (with the task state)")
+        super().set_state(state[:, :sim], env_idx)
+        if state.shape[-1] == sim + n_task:
+            flat, task, i = state[0, sim:].double().cpu().numpy(), {}, 0
+
+            def fill(tmpl, out):
+                nonlocal i
+                for k, v in tmpl.items():
+                    if isinstance(v, dict):
+                        out[k] = fill(v, {})
+                    else:
+                        n = int(v.shape[-1])
+                        out[k] = flat[i:i + n][None]
+                        i += n
+                return out
+
+            self._restore_task_state(fill(template, task))
 
     # --- metrics ------------------------------------------------------------------------------
     def evaluate(self) -> dict:
