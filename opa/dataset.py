@@ -3,7 +3,7 @@
 Layout (ManiSkill's own trajectory format, written by `mani_skill.utils.wrappers.RecordEpisode`, so
 ManiSkill's replay tool and `ManiSkillTrajectoryDataset` read it unchanged):
 
-    F.h5   traj_<i>/{obs, actions, terminated, truncated, success, env_states/..., rewards}
+    F.h5   traj_<i>/{obs, actions, terminated, truncated, success, fail, env_states/..., rewards}
            traj_<i>/perturbation/   <- added by us
                poses        (T, 7) float64, TCP poses x y z qw qx qy qz (world frame), one per step
                attrs: start_step, end_step (control steps of the episode), task (env id),
@@ -31,7 +31,11 @@ from opa_tasks.poses import Pose
 from opa_tasks.preference import Preference
 
 PERTURBATION_GROUP = "perturbation"
-FORMAT_VERSION = 1
+# 1: episodes end when the human lets go, success False throughout, env states without the task state.
+# 2: episodes carry on to the goal, per-step success (the task's condition) and fail labels, env
+#    states with the task state ("opa_task": layout, goal, preference, preference met so far).
+FORMAT_VERSION = 2
+READABLE_FORMAT_VERSIONS = (1, 2)
 
 
 @dataclass(frozen=True)
@@ -85,6 +89,13 @@ def json_path_for(h5_path: Path) -> Path:
 
 
 # --- writing ----------------------------------------------------------------------------------
+def write_fail_labels(group) -> None:
+    """Per-step `fail` (ManiSkill's trajectory format): False throughout, the OPA tasks define no
+    failure condition. Same length as the `success` RecordEpisode wrote."""
+    if "fail" not in group:
+        group.create_dataset("fail", data=np.zeros(len(group["success"]), dtype=bool))
+
+
 def write_perturbation(group, pert: Perturbation, robot_base_pose: Pose) -> None:
     """Add the `perturbation` group to an open h5py trajectory group."""
     g = group.create_group(PERTURBATION_GROUP)
@@ -135,6 +146,9 @@ def _read_perturbation(h5_path: Path, traj: str, g, env_id: str) -> Tuple[Pertur
         raise ValueError(f"{where}: missing field {exc.args[0]!r}") from exc
     except OSError as exc:
         raise ValueError(f"{where}: unreadable (corrupted or truncated?): {exc}") from exc
+    version = int(g.attrs.get("format_version", 1))
+    if version not in READABLE_FORMAT_VERSIONS:
+        raise ValueError(f"{where}.format_version is {version}; this opa reads format versions {list(READABLE_FORMAT_VERSIONS)}")
     if poses.ndim != 2 or poses.shape[1] != 7:
         raise ValueError(f"{where}/poses: expected shape (T, 7) [x y z qw qx qy qz], got {poses.shape}")
     task = str(attrs["task"])

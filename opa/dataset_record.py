@@ -2,9 +2,12 @@
 
 Recording: each episode resets the task's training scene, runs the pretrained OPA policy in the
 closed loop (ground-truth scene graph) and, at a random early step, the simulated human drags the
-end effector to the hidden preference; the episode ends when the human lets go. ManiSkill's
-`RecordEpisode` writes actions, observations and env states; the `perturbation` group is added
-afterwards. Everything is written into a temporary folder next to the output and moved into place
+end effector to the hidden preference; when the human lets go the policy carries on to the goal.
+ManiSkill's `RecordEpisode` writes actions, observations, env states (with the task state:
+layout, goal, preference, "preference met so far") and the per-step `success` label, which is the
+task's own success condition (goal reached and preference met at some step); `fail` is written
+False at every step because the OPA tasks define no failure condition (docs/loop.md). The
+`perturbation` group is added afterwards. Everything is written into a temporary folder next to the output and moved into place
 only once the new file has been re-read and validated, so an existing dataset is never clobbered
 by a half-written one (and never replaced at all without ``overwrite``).
 
@@ -24,12 +27,14 @@ from typing import Callable, List, Optional
 import numpy as np
 
 from opa.dataset import (PerturbationDataset, atomic_move, load_actions, load_dataset, load_env_states, refuse_overwrite,
-                         split_state, state_at, write_perturbation)
+                         split_state, state_at, write_fail_labels, write_perturbation)
 from opa_tasks.poses import Pose
 
 SOURCE_DESC = ("OPA closed loop (pretrained policy, ground-truth scene graph, mink IK, pd_joint_pos) in the "
                "training scene; at a random early step the simulated human (opa_tasks.human) drags the end "
-               "effector to the hidden preference; the episode ends when the human lets go.")
+               "effector to the hidden preference; when the human lets go the policy carries on to the goal. "
+               "success = the task's success condition (goal reached and preference met at some step); "
+               "fail is always False (the tasks define no failure condition).")
 
 
 def make_env(task: str, **kwargs):
@@ -81,7 +86,7 @@ def record_dataset(task: str, n: int, seed: int, out, *, agent, overwrite: bool 
             human = SimulatedHuman(seed=int(rng.integers(0, 2**31 - 1)), gripper=grip)
             res = run_episode(rec, agent, ik, RunnerConfig(perception=False),
                               reset_kwargs=dict(seed=int(seed) + i, options=dict(options)),
-                              human=human, perturb_at=int(rng.integers(*perturb_window)), stop_after_perturbation=True)
+                              human=human, perturb_at=int(rng.integers(*perturb_window)))
             if res.perturbation is None:
                 raise RuntimeError(f"episode {i} reached the goal before the human stepped in; lower the perturbation step")
             perts.append(res.perturbation)
@@ -94,11 +99,47 @@ def record_dataset(task: str, n: int, seed: int, out, *, agent, overwrite: bool 
         with h5py.File(tmp_h5, "a") as f:
             for i, p in enumerate(perts):
                 write_perturbation(f[f"traj_{i}"], p, base)
+                write_fail_labels(f[f"traj_{i}"])
+        import json
+
+        meta_path = tmp_h5.with_suffix(".json")
+        meta = json.loads(meta_path.read_text())
+        for ep in meta["episodes"]:
+            ep.setdefault("fail", False)
+        meta_path.write_text(json.dumps(meta, indent=2))
+        compress_h5(tmp_h5)
         load_dataset(tmp_h5, task)  # re-read and validate before it replaces anything
         atomic_move(tmp_h5, out)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     return load_dataset(out, task)
+
+
+def compress_h5(path: Path) -> None:
+    """Rewrite an h5 file with gzip-compressed datasets and compact headers (h5py, ManiSkill's tools
+    and `ManiSkillTrajectoryDataset` read it unchanged; the per-step task state repeats and shrinks
+    to almost nothing)."""
+    import h5py
+
+    path = Path(path)
+    tmp = path.with_name(path.name + ".gz.tmp")
+
+    def copy(src, dst):
+        for k, v in src.attrs.items():
+            dst.attrs[k] = v
+        for name, item in src.items():
+            if isinstance(item, h5py.Group):
+                copy(item, dst.create_group(name))
+            else:
+                opts = dict(compression="gzip", compression_opts=6, shuffle=True) if item.shape != () else {}
+                d = dst.create_dataset(name, data=item[()], **opts)
+                for k, v in item.attrs.items():
+                    d.attrs[k] = v
+
+    # libver="latest": compact object headers, a third of the size for files of many small datasets
+    with h5py.File(path, "r") as src, h5py.File(tmp, "w", libver="latest") as dst:
+        copy(src, dst)
+    tmp.replace(path)
 
 
 @dataclass(frozen=True)

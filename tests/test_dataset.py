@@ -48,7 +48,7 @@ def test_record_then_replay_reproduces_states(recorded):
     for e in ds.episodes:
         p = e.perturbation
         assert e.reset_kwargs["options"] == {"scene": "train"}
-        assert 0 < p.start_step < p.end_step == e.elapsed_steps
+        assert 0 < p.start_step < p.end_step < e.elapsed_steps  # after the correction the policy carries on to the goal
         assert p.preference is not None and p.preference.target == "inspector"
     rep = replay_dataset(recorded)
     assert rep.ok, rep.to_dict()

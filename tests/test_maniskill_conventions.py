@@ -156,3 +156,158 @@ def test_unseeded_resets_draw_fresh_scenes_deterministically(task_id, make_task_
         assert [s for s, _, _ in three()] != seeds
     finally:
         env.close()
+
+
+# --- ManiSkill's tools, run the way a ManiSkill user runs them: a plain `python -m` subprocess -----
+def _plain_env():
+    """The environment of a plain shell: no `import opa_tasks` anywhere. PYTHONPATH is kept only
+    so the subprocess runs this checkout (it does not import anything by itself)."""
+    import os
+
+    env = dict(os.environ)
+    env.setdefault("OMP_NUM_THREADS", "1")
+    return env
+
+
+def _hook_installed() -> bool:
+    import site
+    from pathlib import Path
+
+    return any((Path(d) / "opa_maniskill_gym_envs.pth").is_file() for d in site.getsitepackages())
+
+
+def _run_tool(args, cwd, timeout=600):
+    import subprocess
+    import sys
+
+    assert _hook_installed(), ("the start-up hook opa_maniskill_gym_envs.pth is not in site-packages: "
+                               "re-install the package (pip install --no-deps --no-build-isolation -e .)")
+    return subprocess.run([sys.executable, "-m", *args], cwd=cwd, env=_plain_env(), capture_output=True, text=True,
+                          timeout=timeout)
+
+
+def _copy_shipped(task_id, dst, count=None):
+    """A copy of the shipped dataset (optionally its first `count` episodes, to keep the test short)."""
+    import json
+    import shutil
+
+    from opa.demo import shipped_dataset
+
+    src = shipped_dataset(task_id)
+    h5, js = dst / src.name, dst / src.with_suffix(".json").name
+    shutil.copy(src, h5)
+    meta = json.loads(src.with_suffix(".json").read_text())
+    if count is not None:
+        meta["episodes"] = meta["episodes"][:count]
+    js.write_text(json.dumps(meta))
+    return h5, meta
+
+
+def _saved(out_h5):
+    import h5py
+
+    with h5py.File(out_h5, "r") as f:
+        return {k: bool(f[k]["success"][-1]) for k in f}
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("task_id", TASK_IDS)
+def test_replay_tool_from_a_plain_shell_saves_every_successful_episode(task_id, tmp_path):
+    """`python -m mani_skill.trajectory.replay_trajectory --traj-path <copy> --use-env-states --save-traj
+    -o state`: no --allow-failure, every shipped episode succeeded, so every one must be saved."""
+    h5, meta = _copy_shipped(task_id, tmp_path)
+    assert all(e["success"] for e in meta["episodes"]), "the shipped episodes succeed under the task's condition"
+    r = _run_tool(["mani_skill.trajectory.replay_trajectory", "--traj-path", str(h5), "--use-env-states", "--save-traj",
+                   "-o", "state"], tmp_path)
+    n = len(meta["episodes"])
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert f"Replayed {n} episodes, {n}/{n}=100.00% demos saved" in r.stdout + r.stderr, (r.stdout + r.stderr)[-3000:]
+    (out,) = tmp_path.glob("*.state.pd_joint_pos.physx_cpu.h5")
+    saved = _saved(out)
+    assert len(saved) == n and all(saved.values())
+    # the replayed states carry the task state too (so the output replays in its own scene)
+    import h5py
+
+    with h5py.File(out, "r") as f:
+        assert "opa_task" in f["traj_0"]["env_states"]
+
+
+@pytest.mark.slow
+def test_replay_tool_converts_to_pd_ee_delta_pose_from_a_plain_shell(tmp_path):
+    """`-c pd_ee_delta_pose` (replays the actions through ManiSkill's controller conversion, no env
+    states): the converted episodes reach the goal with the preference met, so they are saved."""
+    task_id = "OPA-CanInspection-v1"
+    h5, meta = _copy_shipped(task_id, tmp_path, count=3)
+    r = _run_tool(["mani_skill.trajectory.replay_trajectory", "--traj-path", str(h5), "--save-traj",
+                   "-c", "pd_ee_delta_pose", "-o", "state"], tmp_path)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "Replayed 3 episodes, 3/3=100.00% demos saved" in r.stdout + r.stderr, (r.stdout + r.stderr)[-3000:]
+    (out,) = tmp_path.glob("*.state.pd_ee_delta_pose.physx_cpu.h5")
+    saved = _saved(out)
+    assert len(saved) == 3 and all(saved.values())
+    import json
+
+    assert json.loads(out.with_suffix(".json").read_text())["episodes"][0]["control_mode"] == "pd_ee_delta_pose"
+
+
+def test_demo_random_action_from_a_plain_shell(tmp_path):
+    r = _run_tool(["mani_skill.examples.demo_random_action", "-e", "OPA-CupLowTable-v1", "--render-backend", "cpu",
+                   "-o", "state"], tmp_path, timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "truncated tensor([True])" in r.stdout  # ran its 200 steps to the time limit
+
+
+def test_maniskill_trajectory_dataset_success_only_reads_the_shipped_dataset():
+    from mani_skill.trajectory.dataset import ManiSkillTrajectoryDataset
+
+    from opa.demo import shipped_dataset
+
+    for task_id in TASK_IDS:
+        ds = ManiSkillTrajectoryDataset(str(shipped_dataset(task_id)), success_only=True)
+        assert len(ds) > 0 and ds.success is not None and ds.fail is not None
+        assert bool(ds.success.any()) and not bool(ds.fail.any())
+
+
+def test_plain_gymnasium_import_knows_the_ids_without_the_simulator(tmp_path):
+    """Only `import gymnasium` in a fresh interpreter: the ids are there (start-up hook), nothing heavy is imported."""
+    import subprocess
+    import sys
+
+    assert _hook_installed(), "the start-up hook is not installed (pip install --no-deps --no-build-isolation -e .)"
+    code = ("import sys, gymnasium as gym; ids = sorted(k for k in gym.registry if k.startswith('OPA-')); "
+            "print(ids, 'mani_skill' in sys.modules, 'sapien' in sys.modules, 'torch' in sys.modules)")
+    r = subprocess.run([sys.executable, "-c", code], env=_plain_env(), capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == f"{TASK_IDS} False False False"
+
+
+def test_maniskill_registry_and_make_vec_before_the_first_make():
+    """Lazy entries behave like ManiSkill's own: `mani_skill.utils.registration.make` works before
+    any task module is imported, and `gym.make_vec` gives the same answer as for PickCube-v1."""
+    import subprocess
+    import sys
+
+    code = """
+import gymnasium as gym, opa_tasks
+from mani_skill.utils.registration import REGISTERED_ENVS, make
+import mani_skill.envs  # PickCube-v1, for comparison
+assert "opa_tasks.scan_item" not in __import__("sys").modules
+env = make("OPA-ScanItem-v1", obs_mode="state")
+print(type(env).__name__, type(REGISTERED_ENVS["OPA-ScanItem-v1"]).__name__)
+env.close()
+def vec(i):
+    try:
+        v = gym.make_vec(i, obs_mode="state"); out = type(v).__name__; v.close(); return out
+    except gym.error.Error as e:
+        return "Error: " + str(e)[:60]
+print(vec("OPA-CanInspection-v1") == vec("PickCube-v1"), vec("OPA-CanInspection-v1"))
+from mani_skill.vector.wrappers.gymnasium import ManiSkillVectorEnv
+v = ManiSkillVectorEnv(gym.make("OPA-CupLowTable-v1", obs_mode="state"))
+print(type(v).__name__, v.num_envs, tuple(v.reset(seed=0)[0].shape))
+"""
+    r = subprocess.run([sys.executable, "-c", code], env=_plain_env(), capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    lines = r.stdout.strip().splitlines()
+    assert lines[0] == "ScanItemEnv EnvSpec"  # made through ManiSkill's registry; the real spec replaced the lazy one
+    assert lines[1].startswith("True Error: Cannot use `vector_entry_point`"), lines[1]
+    assert lines[2].startswith("ManiSkillVectorEnv 1 (1,")
