@@ -1,4 +1,4 @@
-"""`opa checkpoints list | download | verify | path | register`."""
+"""`opa checkpoints list | download | verify | path | register | info | export`."""
 from __future__ import annotations
 
 import argparse
@@ -170,6 +170,140 @@ def _run_register(args: argparse.Namespace) -> int:
     return 0
 
 
+MODEL_CARD = Path(__file__).resolve().parent / "MODEL_CARD.md"
+
+
+def _facts(reg, e) -> str:
+    """The named entry as text: what the card's numbers refer to."""
+    import json
+
+    local = []
+    for loc in ("shipped", "cached"):
+        c = reg.check(e, loc, hash_it=True)
+        if c.present:
+            local.append(f"{loc} {c.path} ({'verified' if c.ok else 'DOES NOT MATCH'})")
+    trained = {k: v for k, v in e.trained_on.items() if k != "policy_config"}
+    lines = [
+        f"# {e.name}",
+        f"- file: {e.file} ({_human_size(e.size)}, {e.size} bytes)",
+        f"- sha256: {e.sha256}",
+        f"- sources: {', '.join(e.urls)}",
+        f"- local copies: {'; '.join(local) or 'none (opa checkpoints download ' + e.name + ')'}",
+        f"- licence: {e.licence}",
+        f"- manifest: {reg.manifest_path}",
+        "",
+        "## trained_on",
+        "```json",
+        json.dumps(trained, indent=2),
+        "```",
+        "## metrics",
+        "```json",
+        json.dumps(e.metrics, indent=2),
+        "```",
+    ]
+    return "\n".join(lines)
+
+
+def _card_text() -> str:
+    try:
+        return MODEL_CARD.read_text()
+    except FileNotFoundError:
+        raise ValueError(f"model card {MODEL_CARD} is missing") from None
+
+
+def _add_info(p: argparse.ArgumentParser) -> None:
+    p.add_argument("name")
+    p.add_argument("--json", action="store_true", help="print {entry, card} as JSON")
+    _common(p)
+
+
+def _run_info(args: argparse.Namespace) -> int:
+    reg = _registry(args)
+    e = reg.entry(args.name)
+    if args.json:
+        import json
+
+        print(json.dumps({"entry": e.to_dict(), "card": _card_text()}, indent=2))
+        return 0
+    print(_facts(reg, e))
+    print()
+    print(_card_text())
+    return 0
+
+
+def _add_export(p: argparse.ArgumentParser) -> None:
+    p.add_argument("dir", type=Path, help="folder to write (must not exist or be empty)")
+    p.add_argument("--name", action="append", default=None, help="checkpoint to export (repeatable; default: all)")
+    p.add_argument("--repo", default=None, help="Hub repo OWNER/REPO: adds hf://OWNER/REPO/FILE@REVISION to the exported entries")
+    p.add_argument("--revision", default="main",
+                   help="revision for the hf:// source (default main; after uploading, pin the commit hash)")
+    _common(p)
+
+
+def _hub_front_matter(entries) -> str:
+    licences = sorted({e.licence.lower() for e in entries})
+    return "\n".join([
+        "---",
+        f"license: {licences[0] if len(licences) == 1 else 'other'}",
+        "library_name: pytorch",
+        "pipeline_tag: robotics",
+        "tags:",
+        "  - robotics",
+        "  - maniskill",
+        "  - object-preference-adaptation",
+        "---",
+        "",
+    ])
+
+
+def _run_export(args: argparse.Namespace) -> int:
+    import json
+    import shutil
+
+    from checkpoints.hub import parse_hub_url
+    from checkpoints.manifest import MANIFEST_FORMAT
+
+    reg = _registry(args)
+    names = args.name or reg.manifest().names
+    entries = [reg.entry(n) for n in names]
+    out: Path = args.dir
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise ValueError(f"export folder {out} exists and is not empty; pass a new or empty folder")
+    if args.repo is not None:
+        if args.repo.count("/") != 1:
+            raise ValueError(f"--repo must be OWNER/REPO (a Hub model repo), got {args.repo!r}")
+        parse_hub_url(f"hf://{args.repo}/x@{args.revision}")  # ValueError naming the allowed characters
+    sources = [reg.path(n) for n in names]  # verified local files (downloads if needed)
+    out.mkdir(parents=True, exist_ok=True)
+    exported = []
+    for e, src in zip(entries, sources):
+        shutil.copyfile(src, out / e.file)
+        meta = reg.shipped_dir / f"{e.name}.train.json"
+        if meta.is_file():
+            shutil.copyfile(meta, out / meta.name)
+        d = e.to_dict()
+        if args.repo is not None:
+            hub = f"hf://{args.repo}/{e.file}@{args.revision}"
+            d["urls"] = [hub] + [u for u in d["urls"] if u != hub]
+        exported.append(d)
+    (out / "manifest.json").write_text(json.dumps({"format": MANIFEST_FORMAT, "checkpoints": exported}, indent=2) + "\n")
+    card = [_hub_front_matter(entries)] + [_facts(reg, e) + "\n" for e in entries] + [_card_text()]
+    (out / "README.md").write_text("\n".join(card))
+    # the exported folder must verify on its own: its manifest against its files
+    from checkpoints.registry import Registry
+
+    check = Registry(manifest_path=out / "manifest.json", cache_dir=out / ".no-cache")
+    bad = [e.name for e in check.manifest().entries if not check.check(e, "shipped").ok]
+    if bad:
+        raise RuntimeError(f"exported {out} does not verify for {bad}")
+    print(f"wrote {out}: {', '.join(e.file for e in entries)}, manifest.json (the entries"
+          f"{' with hf://' + args.repo + '/...@' + args.revision if args.repo else ''}), README.md (model card)")
+    if args.repo:
+        print(f"upload: hf upload {args.repo} {out} . ; then pin the commit: set the entries' @{args.revision} to the "
+              f"commit hash the upload printed")
+    return 0
+
+
 COMMANDS = [
     Command("checkpoints", "list", "table of checkpoints: name, size, shipped/cached, metrics", _add_list, _run_list,
             default=True),
@@ -181,4 +315,8 @@ COMMANDS = [
             _add_path, _run_path),
     Command("checkpoints", "register", "add/update a manifest entry (sha256, size, training metadata)",
             _add_register, _run_register),
+    Command("checkpoints", "info", "the manifest facts of a checkpoint and its model card (checkpoints/MODEL_CARD.md)",
+            _add_info, _run_info),
+    Command("checkpoints", "export", "write a folder ready to upload to a Hub repo: weights, manifest entries, model card",
+            _add_export, _run_export),
 ]

@@ -8,7 +8,10 @@ Format (``checkpoints/manifest.json``)::
                       "metrics": {...}, "licence": ...}]}
 
 URLs may contain ``${OPA_CHECKPOINT_BASE_URL}``; it is expanded at download time (see
-``checkpoints.download.expand_url``), so the manifest never pins a host we do not run.
+``checkpoints.download.expand_url``), so the manifest never pins a host we do not run. A URL may
+also be a Hugging Face Hub source ``hf://OWNER/REPO/FILE@REVISION`` (``checkpoints.hub``),
+resolved with ``huggingface_hub`` (HF_ENDPOINT, HF_HUB_OFFLINE, the HF cache) and checked
+against the same sha256.
 """
 from __future__ import annotations
 
@@ -68,6 +71,17 @@ class CheckpointEntry:
             urls = [urls]
         if not isinstance(urls, list) or not urls or not all(isinstance(u, str) and u for u in urls):
             raise ManifestError(f"{where}: field 'urls' must be a non-empty list of URL strings, got {urls!r}")
+        for u in urls:
+            if u.startswith("hf://"):
+                from checkpoints.hub import parse_hub_url
+
+                try:
+                    parse_hub_url(u)
+                except ValueError as exc:
+                    raise ManifestError(f"{where}: field 'urls': {exc}") from None
+            elif not re.match(r"^(https?|file)://|^\$\{OPA_CHECKPOINT_BASE_URL\}", u):
+                raise ManifestError(f"{where}: field 'urls': {u!r} is neither an http(s)/file URL, "
+                                    "a ${OPA_CHECKPOINT_BASE_URL}/... URL nor hf://OWNER/REPO/FILE@REVISION")
         trained_on = d["trained_on"]
         if not isinstance(trained_on, dict):
             raise ManifestError(f"{where}: field 'trained_on' must be an object")

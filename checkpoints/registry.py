@@ -1,4 +1,10 @@
-"""Name -> verified local file. Resolution order: shipped in the repo -> user cache -> download."""
+"""Name -> verified local file. Resolution order: shipped in the repo -> user cache -> download.
+
+Downloads try the entry's sources in manifest order: ``hf://OWNER/REPO/FILE@REVISION`` through
+`checkpoints.hub` (huggingface_hub, its cache and offline mode), plain URLs through
+`checkpoints.download`. Offline (``OPA_OFFLINE=1`` or ``HF_HUB_OFFLINE=1``) an hf:// source can
+still be served from a warm HF cache; plain URLs are not tried.
+"""
 from __future__ import annotations
 
 import os
@@ -7,8 +13,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import List, Mapping, Optional
 
-from checkpoints.download import (RetryPolicy, download_verified, expand_url, sha256_file, BASE_URL_VAR,
-                                  Log, _stderr)
+from checkpoints.download import (RetryPolicy, download_verified, ensure_writable_dir, expand_url, file_lock,
+                                  sha256_file, BASE_URL_VAR, DownloadError, Log, _stderr)
+from checkpoints.hub import HubError, fetch_from_hub, hub_offline as _hub_offline, is_hub_url
 from checkpoints.manifest import CheckpointEntry, Manifest, read_manifest
 
 PACKAGE_DIR = Path(__file__).resolve().parent
@@ -106,6 +113,12 @@ class Registry:
         hint = (": " + "; ".join(bad) + " (if it was retrained, run `opa checkpoints register`)") if bad else ""
         where = (f"checkpoint {name!r} has no verified local copy (shipped: {self.shipped_path(e)}, "
                  f"cached: {self.cached_path(e)})")
+        if offline and self.hub_urls(e):  # HF_HUB_OFFLINE alone is handled by `download` (then plain URLs still count)
+            try:
+                return self._from_hub(e, self.hub_urls(e), offline=True)
+            except DownloadError as exc:
+                raise FileNotFoundError(f"{where}, downloads are off ({OFFLINE_VAR} / HF_HUB_OFFLINE) and the HF "
+                                        f"cache has no verified copy: {exc}{hint}") from None
         if offline:
             raise FileNotFoundError(f"{where} and downloads are off ({OFFLINE_VAR} is set){hint}")
         if not self.urls(e):
@@ -123,5 +136,41 @@ class Registry:
                              f"{BASE_URL_VAR} (no public host is configured); set it or pass --url URL")
         if progress is None:
             progress = sys.stderr.isatty()
-        return download_verified(urls, self.cached_path(e), e.sha256, e.size, policy=policy, force=force,
-                                 progress=progress, log=self.log)
+        hub = [u for u in urls if is_hub_url(u)]
+        plain = [u for u in urls if not is_hub_url(u)]
+        failures = []
+        if hub:
+            dest = self.cached_path(e)
+            if not force and self.check(e, "cached").ok:
+                return dest
+            try:
+                return self._from_hub(e, hub, offline=_hub_offline(self.environ))
+            except DownloadError as exc:
+                if not plain:
+                    raise
+                failures.append(str(exc))
+                self.log(f"{exc}; trying the plain URLs")
+        try:
+            return download_verified(plain, self.cached_path(e), e.sha256, e.size, policy=policy, force=force,
+                                     progress=progress, log=self.log)
+        except DownloadError as exc:
+            if failures:
+                raise DownloadError("; ".join(failures + [str(exc)])) from None
+            raise
+
+    def hub_urls(self, entry: CheckpointEntry) -> List[str]:
+        return [u for u in entry.urls if is_hub_url(u)]
+
+    def _from_hub(self, e: CheckpointEntry, urls: List[str], offline: bool) -> Path:
+        """The first hf:// source that gives a verified file, copied into our cache (under its lock)."""
+        dest = self.cached_path(e)
+        ensure_writable_dir(dest.parent)
+        errors = []
+        with file_lock(dest.with_name(dest.name + ".lock"), self.log):
+            for url in urls:
+                try:
+                    return fetch_from_hub(url, dest, e.sha256, e.size, offline=offline, log=self.log)
+                except DownloadError as exc:
+                    errors.append(str(exc))
+                    self.log(str(exc))
+        raise HubError("; ".join(errors))
