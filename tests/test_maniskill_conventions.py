@@ -311,3 +311,26 @@ print(type(v).__name__, v.num_envs, tuple(v.reset(seed=0)[0].shape))
     assert lines[0] == "ScanItemEnv EnvSpec"  # made through ManiSkill's registry; the real spec replaced the lazy one
     assert lines[1].startswith("True Error: Cannot use `vector_entry_point`"), lines[1]
     assert lines[2].startswith("ManiSkillVectorEnv 1 (1,")
+
+
+def test_old_format_datasets_still_load_and_replay_newer_ones_are_refused(tmp_path):
+    """A format-1 dataset (env states without the task state) loads and replays with our tools; a
+    format this code does not know is refused with the version named."""
+    import h5py
+
+    from opa.dataset import load_dataset
+    from opa.dataset_record import replay_dataset
+
+    h5, meta = _copy_shipped("OPA-CupLowTable-v1", tmp_path, count=1)
+    with h5py.File(h5, "a") as f:
+        for k in list(f):
+            if k != "traj_0":
+                del f[k]
+        del f["traj_0/env_states/opa_task"]
+        f["traj_0/perturbation"].attrs["format_version"] = 1
+    rep = replay_dataset(h5, "OPA-CupLowTable-v1")
+    assert rep.ok and rep.episodes == 1, rep.to_dict()
+    with h5py.File(h5, "a") as f:
+        f["traj_0/perturbation"].attrs["format_version"] = 3
+    with pytest.raises(ValueError, match=r"traj_0/perturbation\.format_version is 3; this opa reads format versions \[1, 2\]"):
+        load_dataset(h5)
