@@ -1,7 +1,9 @@
 """ManiSkill3 task suite for Object Preference Adaptation (docs/tasks.md).
 
 Importing the package registers OPA-CanInspection-v1, OPA-ScanItem-v1 and OPA-CupLowTable-v1 with
-gymnasium; the simulator itself is imported only when an env is made.
+gymnasium (and with ManiSkill's registry once that is imported); the simulator itself is imported
+only when an env is made. ManiSkill's command-line tools, which never import this package, get the
+ids through the start-up hook the package installs (opa_tasks/_gym_hook.py, docs/tasks.md).
 """
 from opa_tasks.registration import TASKS, register_lazy
 

@@ -85,7 +85,7 @@ def _exact_pose(v: np.ndarray) -> Pose:
     return pose
 
 
-def vec_of(mapping: Mapping[str, Any], key: str) -> np.ndarray:
+def _layout_vec(mapping: Mapping[str, Any], key: str) -> np.ndarray:
     v = mapping[key]
     v = v.cpu().numpy() if hasattr(v, "cpu") else np.asarray(v)
     v = np.asarray(v, dtype=np.float64).reshape(-1)
@@ -409,7 +409,7 @@ class OPATaskEnv(BaseEnv):
         if not isinstance(layout_in, Mapping) or sorted(layout_in) != sorted(expected):
             got = sorted(layout_in) if isinstance(layout_in, Mapping) else layout_in
             raise ValueError(f"env state '{TASK_STATE_KEY}/layout' must place exactly {sorted(expected)} ({self.catalogue.task_id}), got {got}")
-        poses = {name: _exact_pose(vec_of(layout_in, name)) for name in expected}
+        poses = {name: _exact_pose(_layout_vec(layout_in, name)) for name in expected}
         names = self.catalogue.names()
         p = vec("preference", 7)
         ti = int(round(p[0]))
@@ -417,10 +417,11 @@ class OPATaskEnv(BaseEnv):
             raise ValueError(f"env state '{TASK_STATE_KEY}/preference' target index {ti} is not a non-carried object of {self.catalogue.task_id}")
         pref = Preference(names[ti], float(p[1]), tuple(p[2:6]), care_orientation=bool(p[6] > 0.5))
         hi, lo = vec("scene_seed", 2)
+        layout = SceneLayout(poses, _exact_pose(vec("start_tcp", 7)), _exact_pose(vec("goal_tcp", 7)))
+        met = torch.tensor([bool(vec("preference_met_ever", 1)[0] > 0.5)])
+        # everything validated: now change the env
         self.scene_seed = None if hi < 0 else int(hi) * 65536 + int(lo)
-        self._layout = SceneLayout(poses, _exact_pose(vec("start_tcp", 7)), _exact_pose(vec("goal_tcp", 7)))
-        self.preference = pref
-        self._pref_met_ever = torch.tensor([bool(vec("preference_met_ever", 1)[0] > 0.5)])
+        self._layout, self.preference, self._pref_met_ever = layout, pref, met
         for name, pose in poses.items():  # static fixtures are not in ManiSkill's sim state: move them here
             if self.catalogue.get(name).static:
                 self.objects[name].set_pose(pose.to_sapien())
