@@ -58,6 +58,12 @@ def build_parser(commands: Optional[List[Command]] = None) -> argparse.ArgumentP
         for c in cmds:
             p = sub.add_parser(c.name, help=c.help, description=c.help)
             c.add_args(p)
+            if c.default:
+                # `opa viz --out Y policy`: the options before the sub-command were parsed by the group
+                # parser; without this the sub-parser's defaults would silently overwrite them
+                for action in p._actions:
+                    if action.dest != "help":
+                        action.default = argparse.SUPPRESS
             p.set_defaults(_run=c.run)
     return parser
 

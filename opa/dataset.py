@@ -174,6 +174,13 @@ def load_dataset(path, task: Optional[str] = None) -> PerturbationDataset:
         raise ValueError(f"{h5_path}: env_info.env_id is {env_id!r}, expected {task!r} (a dataset from another task)")
     episodes: List[EpisodeRecord] = []
     with _open_h5(h5_path) as f:
+        in_h5 = sorted(k for k in f.keys() if k.startswith("traj_"))
+        listed = {f"traj_{ep.get('episode_id')}" for ep in meta["episodes"]}
+        if len(in_h5) != len(meta["episodes"]) or set(in_h5) - listed:
+            extra = sorted(set(in_h5) - listed)
+            raise ValueError(f"{json_path_for(h5_path)} lists {len(meta['episodes'])} episode(s) but {h5_path} holds "
+                             f"{len(in_h5)} trajectories" + (f" (not listed: {extra[:5]})" if extra else "")
+                             + "; the pair does not belong together (a stale or truncated sidecar?)")
         for ep in meta["episodes"]:
             traj = f"traj_{ep['episode_id']}"
             if traj not in f:

@@ -5,7 +5,7 @@ import argparse
 import json
 from pathlib import Path
 
-from opa.commands import Command
+from opa.commands import MAX_SEED, Command, check_int, check_output_dir, check_output_file
 
 
 def _args(p: argparse.ArgumentParser) -> None:
@@ -34,8 +34,29 @@ def _args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
+MAX_STEPS = 500  # waypoints of a planned baseline trajectory (memory grows quickly with it)
+MAX_PREFERENCE_DISTANCE_M = 2.0  # the tasks' check_preference bound, checked here before any cell runs
+
+
+def check_args(args: argparse.Namespace) -> None:
+    """Every argument and output path of `opa eval adaptation`, before the scenes are built."""
+    check_int(args.steps, "--steps", 3, MAX_STEPS)
+    check_int(args.seed, "--seed", 0, MAX_SEED)
+    check_int(args.scenes, "--scenes", 0, 1000)
+    check_int(args.trials, "--trials", 1, 1000)
+    check_int(args.workers, "--workers", 1, 256)
+    check_output_file(args.json, "--json")
+    md = args.markdown if args.markdown else str(Path(args.json).with_suffix(".md"))
+    check_output_file(md, "--markdown")
+    check_output_file(Path(args.json).with_name(Path(args.json).stem + ".perturbations.json"), "--json (its .perturbations.json)")
+    if args.plots:
+        check_output_dir(args.plots, "--plots")
+
+
 def _run(args: argparse.Namespace) -> int:
     import os
+
+    check_args(args)
 
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     import torch
@@ -50,6 +71,8 @@ def _run(args: argparse.Namespace) -> int:
     methods = parse_methods(args.methods)
     budgets = parse_budgets(args.budgets)
     pref = parse_preference_json(args.preference, args.task)
+    if pref is not None and pref.distance > MAX_PREFERENCE_DISTANCE_M:
+        raise ValueError(f"--preference 'distance' must be in [0, {MAX_PREFERENCE_DISTANCE_M}] m, got {pref.distance}")
     cfg = EvalConfig(task=args.task, methods=methods, budgets=budgets, scenes=args.scenes, trials=args.trials,
                      seed=args.seed, poses=args.poses, preference=pref.to_dict() if pref is not None else None,
                      clock=args.clock, perturbations=args.perturbations, steps=args.steps, checkpoint=args.checkpoint,

@@ -11,7 +11,7 @@ import sys
 import time
 from pathlib import Path
 
-from opa.commands import Command, write_json
+from opa.commands import MAX_SEED, Command, check_int, check_output_dir, check_output_file, write_json
 
 DEFAULT_TASK = "OPA-CanInspection-v1"
 DEFAULT_CHECKPOINT = "opa_3d"
@@ -51,6 +51,9 @@ def _demo_args(p: argparse.ArgumentParser) -> None:
 
 
 def _demo_run(args) -> int:
+    check_output_file(args.json, "--json")  # output paths before any episode runs
+    check_output_dir(args.out, "--out")
+    check_int(args.new_scenes, "--new-scenes", 1, 100)
     _single_thread()
     from opa.demo import NEW_SCENE_SEEDS, DemoConfig, format_table, run_demo
     from opa_tasks.preference import Preference
@@ -108,6 +111,9 @@ def _record_args(p: argparse.ArgumentParser) -> None:
 
 
 def _record_run(args) -> int:
+    check_output_file(args.out, "--out")
+    check_int(args.n, "--n", 1, 10_000)
+    check_int(args.seed, "--seed", 0, MAX_SEED - 10_000)
     _single_thread()
     from tqdm import tqdm
 
@@ -158,6 +164,7 @@ def _replay_args(p: argparse.ArgumentParser) -> None:
 
 
 def _replay_run(args) -> int:
+    check_output_file(args.json, "--json")
     _single_thread()
     from opa.dataset_record import replay_dataset
 
@@ -181,6 +188,7 @@ def _bench_args(p: argparse.ArgumentParser) -> None:
 
 
 def _bench_run(args) -> int:
+    check_output_file(args.json, "--json")
     _single_thread()
     from opa.bench_episode import run_bench
     from opa.runner import load_agent

@@ -72,11 +72,14 @@ class Preference:
         missing = [k for k in _JSON_KEYS if k not in merged]
         if missing:
             raise ValueError(f"preference is missing key(s) {missing}; required: {list(_JSON_KEYS)}")
+        care = merged.get("care_orientation", True)
+        if not isinstance(care, (bool, np.bool_)):  # bool("false") is True: only real booleans
+            raise ValueError(f"preference 'care_orientation' must be a JSON boolean (true or false), got {care!r}")
         return Preference(
             target=str(merged["target"]),
             distance=merged["distance"],
             relative_orientation_wxyz=tuple(merged["relative_orientation_wxyz"]),
-            care_orientation=bool(merged.get("care_orientation", True)),
+            care_orientation=bool(care),
         )
 
     @staticmethod

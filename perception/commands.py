@@ -4,7 +4,7 @@ from __future__ import annotations
 import argparse
 import os
 
-from opa.commands import Command, write_json
+from opa.commands import MAX_SEED, Command, check_int, check_output_file, write_json
 
 DEFAULT_TASK = "OPA-CanInspection-v1"
 
@@ -20,6 +20,12 @@ def _scene_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-icp", action="store_true", help="marker (+depth distance) poses only, no ICP")
     p.add_argument("--use-cameras", default=None, metavar="NAME[,NAME]",
                    help="perceive with these cameras only (default: all cameras of the task)")
+
+
+def _check_scene_args(args) -> None:
+    check_int(args.seed, "--seed", 0, MAX_SEED)
+    check_int(args.width, "--width", 16, 4096)  # the same bounds as `opa render --camera-size`
+    check_int(args.height, "--height", 16, 4096)
 
 
 def _perception_config(args):
@@ -52,6 +58,9 @@ def _eval_args(p: argparse.ArgumentParser) -> None:
 
 
 def _eval_run(args) -> int:
+    check_output_file(args.json, "--json")  # before minutes of rendering, not after
+    _check_scene_args(args)
+    check_int(args.n, "--n", 1, 10_000)
     _single_thread()
     from perception.evaluation import EvalConfig, evaluate
     from perception.report import eval_table
@@ -75,6 +84,9 @@ def _bench_args(p: argparse.ArgumentParser) -> None:
 
 
 def _bench_run(args) -> int:
+    check_output_file(args.json, "--json")
+    _check_scene_args(args)
+    check_int(args.reps, "--reps", 1, 10_000)
     _single_thread()
     from perception.bench import bench
 
@@ -94,6 +106,8 @@ def _viz_args(p: argparse.ArgumentParser) -> None:
 
 
 def _viz_run(args) -> int:
+    check_output_file(args.out, "--out")
+    _check_scene_args(args)
     _single_thread()
     from perception.viz import render_debug
 

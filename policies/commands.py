@@ -9,7 +9,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from opa.commands import Command, write_json
+from opa.commands import MAX_SEED, Command, check_int, check_output_dir, check_output_file, write_json
 
 
 def _data_args(p: argparse.ArgumentParser) -> None:
@@ -27,6 +27,10 @@ def _data_args(p: argparse.ArgumentParser) -> None:
 def _data_run(args: argparse.Namespace) -> int:
     from policies.data import DEFAULT_N, DEFAULT_SEED, default_data_dir, generate
 
+    check_int(args.n, "--n", 1, 1_000_000)
+    check_int(args.seed, "--seed", 0, MAX_SEED - 1)
+    check_int(args.workers, "--workers", 1, 256)
+    check_output_dir(args.out, "--out")
     kinds = ("pos", "rot") if args.kind == "all" else (args.kind,)
     for i, kind in enumerate(kinds):
         seed = DEFAULT_SEED[kind] if args.seed is None else args.seed + (i if args.kind == "all" else 0)
@@ -62,6 +66,8 @@ def _train_run(args: argparse.Namespace) -> int:
     from policies.paths import default_checkpoint
     from policies.train import TrainConfig, train, write_train_record
 
+    check_output_file(args.out, "--out")
+    check_int(args.seed, "--seed", 0, MAX_SEED)
     cfg = TrainConfig(dim=args.dim, pos_data=args.pos_data, rot_data=args.rot_data, pos_epochs=args.pos_epochs,
                       rot_epochs=args.rot_epochs, batch_size=args.batch_size, lr=args.lr, seed=args.seed)
     out = args.out or default_checkpoint(args.dim)
@@ -88,6 +94,9 @@ def _eval_run(args: argparse.Namespace) -> int:
     from policies.eval_synthetic import evaluate
     import checkpoints
 
+    check_output_file(args.json, "--json")  # before the scenes are run, not after
+    check_int(args.n, "--n", 1, 100_000)
+    check_int(args.seed, "--seed", 0, MAX_SEED)
     torch.set_num_threads(1)
     policy = checkpoints.load(args.checkpoint)
     res = evaluate(policy, args.n, args.seed, args.budget, progress=not args.no_progress)
@@ -115,6 +124,7 @@ def _bench_run(args: argparse.Namespace) -> int:
     from policies.bench import run_bench
     import checkpoints
 
+    check_output_file(args.json, "--json")
     if args.repeats < 1 or args.scenes < 1:
         raise ValueError(f"--repeats and --scenes must be >= 1, got {args.repeats} and {args.scenes}")
     res = run_bench(checkpoints.load(args.checkpoint), repeats=args.repeats, scenes=args.scenes)
@@ -137,6 +147,7 @@ def _viz_run(args: argparse.Namespace) -> int:
     import checkpoints
     from policies.viz import write_all
 
+    check_output_dir(args.out, "--out")
     for path in write_all(checkpoints.load(args.checkpoint), args.out, seed=args.seed):
         print(path)
     return 0
