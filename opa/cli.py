@@ -7,7 +7,7 @@ import sys
 from collections import defaultdict
 from typing import Iterable, List, Optional
 
-from opa.commands import Command
+from opa.commands import Command, interrupt_handlers, interrupt_message
 
 # Packages whose `commands` module contributes sub-commands; missing ones are skipped.
 COMMAND_MODULES = (
@@ -70,11 +70,15 @@ def build_parser(commands: Optional[List[Command]] = None) -> argparse.ArgumentP
 
 def main(argv: Optional[List[str]] = None) -> int:
     args = build_parser().parse_args(argv)
-    try:
-        return int(args._run(args) or 0)
-    except (ValueError, FileNotFoundError) as exc:
-        print(f"opa: error: {exc}", file=sys.stderr)
-        return 2
+    with interrupt_handlers():
+        try:
+            return int(args._run(args) or 0)
+        except (ValueError, FileNotFoundError) as exc:
+            print(f"opa: error: {exc}", file=sys.stderr)
+            return 2
+        except KeyboardInterrupt as exc:  # the first SIGINT / SIGTERM: one line, no traceback
+            print(interrupt_message(exc), file=sys.stderr)
+            return getattr(exc, "exit_code", 130)
 
 
 if __name__ == "__main__":

@@ -98,3 +98,120 @@ def check_int(value, option: str, lo: Optional[int] = None, hi: Optional[int] = 
 
 
 MAX_SEED = 2**31 - 1  # numpy / torch / SAPIEN seeds
+
+
+# --- interrupts ---------------------------------------------------------------------------------
+class Interrupted(KeyboardInterrupt):
+    """The first SIGINT / SIGTERM of a command. `kept` says what was kept and how to resume; the CLI
+    prints it in one line and exits with 128 + signum (130 for SIGINT, 143 for SIGTERM)."""
+
+    def __init__(self, signum: int, kept: str = "") -> None:
+        super().__init__(signum, kept)
+        self.signum = int(signum)
+        self.kept = kept
+
+    def with_kept(self, kept: str) -> "Interrupted":
+        return Interrupted(self.signum, kept)
+
+    @property
+    def exit_code(self) -> int:
+        return 128 + self.signum
+
+
+_SECOND_SIGNAL_HOOKS: list = []  # called (best effort) before a second signal ends the process at once
+
+
+def on_second_signal(hook: Callable[[], None]) -> Callable[[], None]:
+    """Register `hook` (e.g. kill worker processes) to run when a second signal exits at once; returns
+    a function that unregisters it."""
+    _SECOND_SIGNAL_HOOKS.append(hook)
+    return lambda: _SECOND_SIGNAL_HOOKS.remove(hook) if hook in _SECOND_SIGNAL_HOOKS else None
+
+
+def _kill_children() -> None:
+    """SIGKILL every multiprocessing child and the resource tracker, and reap them (briefly)."""
+    import multiprocessing
+    import time
+
+    pids = []
+    for p in multiprocessing.active_children():
+        try:
+            p.kill()
+            pids.append(p.pid)
+        except Exception:
+            pass
+    try:
+        from multiprocessing import resource_tracker
+
+        tracker = resource_tracker._resource_tracker._pid
+        if tracker is not None:
+            os.kill(tracker, 9)
+            pids.append(tracker)
+    except Exception:
+        pass
+    deadline = time.monotonic() + 2.0
+    for pid in pids:
+        while time.monotonic() < deadline:
+            try:
+                if os.waitpid(pid, os.WNOHANG)[0]:
+                    break
+            except ChildProcessError:
+                break
+            time.sleep(0.01)
+
+
+class interrupt_handlers:
+    """While active (main thread only): the first SIGINT/SIGTERM raises `Interrupted` where the
+    program is, so `finally` blocks save what is finished and remove temp files; a second one kills
+    the worker processes and exits at once with 128 + signum."""
+
+    SIGNALS = ("SIGINT", "SIGTERM")
+
+    def __enter__(self):
+        import signal
+        import threading
+
+        self._old = {}
+        self.count = 0
+        if threading.current_thread() is not threading.main_thread():
+            return self
+
+        def handler(signum, frame):
+            self.count += 1
+            if self.count > 1:
+                for hook in list(_SECOND_SIGNAL_HOOKS):
+                    try:
+                        hook()
+                    except Exception:
+                        pass
+                _kill_children()
+                try:
+                    os.write(2, f"\nopa: second {signal.Signals(signum).name}: stopped at once; files already "
+                             "written are kept (eval adaptation: every finished cell)\n".encode())
+                finally:
+                    os._exit(128 + signum)
+            raise Interrupted(signum)
+
+        self._handler = handler
+        for name in self.SIGNALS:
+            sig = getattr(signal, name)
+            self._old[sig] = signal.signal(sig, handler)
+        return self
+
+    def __exit__(self, *exc) -> bool:
+        import signal
+
+        if self.count:  # interrupted: the process is on its way out; a further signal still exits at once
+            self.count = max(self.count, 1)
+            return False
+        for sig, old in self._old.items():
+            signal.signal(sig, old)
+        return False
+
+
+def interrupt_message(exc: KeyboardInterrupt) -> str:
+    import signal
+
+    signum = getattr(exc, "signum", signal.SIGINT)
+    kept = getattr(exc, "kept", "") or "nothing half-written was left behind; run the same command again to start over"
+    return f"opa: interrupted by {signal.Signals(signum).name}: {kept}"

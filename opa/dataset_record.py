@@ -15,6 +15,7 @@ the perturbation's pose path.
 from __future__ import annotations
 
 import dataclasses
+import os
 import shutil
 import tempfile
 from dataclasses import dataclass
@@ -66,7 +67,8 @@ def record_dataset(task: str, n: int, seed: int, out, *, agent, overwrite: bool 
     refuse_overwrite(out, overwrite)
     options = {"scene": "train"} if preference is None else {"scene": "train", "preference": preference.to_dict()}
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=".record-", dir=out.parent))
+    _remove_stale_record_dirs(out.parent)
+    tmp = Path(tempfile.mkdtemp(prefix=f".record-{os.getpid()}-", dir=out.parent))
     try:
         env = make_env(task)
         rec = RecordEpisode(env, output_dir=str(tmp), trajectory_name=out.stem, save_video=False,
@@ -99,6 +101,21 @@ def record_dataset(task: str, n: int, seed: int, out, *, agent, overwrite: bool 
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     return load_dataset(out, task)
+
+
+def _remove_stale_record_dirs(folder: Path) -> None:
+    """Remove `.record-<pid>-*` folders whose recording process is gone (killed with SIGKILL, which
+    no `finally` survives); folders of live recordings are left alone."""
+    for d in Path(folder).glob(".record-*"):
+        pid = d.name[len(".record-"):].split("-", 1)[0]
+        if not d.is_dir() or not pid.isdigit():
+            continue
+        try:
+            os.kill(int(pid), 0)
+        except ProcessLookupError:
+            shutil.rmtree(d, ignore_errors=True)
+        except PermissionError:
+            pass
 
 
 @dataclass(frozen=True)

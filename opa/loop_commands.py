@@ -11,7 +11,7 @@ import sys
 import time
 from pathlib import Path
 
-from opa.commands import MAX_SEED, Command, check_int, check_output_dir, check_output_file, write_json
+from opa.commands import MAX_SEED, Command, Interrupted, check_int, check_output_dir, check_output_file, write_json
 
 DEFAULT_TASK = "OPA-CanInspection-v1"
 DEFAULT_CHECKPOINT = "opa_3d"
@@ -77,7 +77,11 @@ def _demo_run(args) -> int:
                      new_scene_seeds=seeds, dataset=Path(args.dataset) if args.dataset else None,
                      perturbation_index=args.perturbation_index, budget_s=args.budget_s, video=not args.no_video,
                      progress=sys.stderr.isatty())
-    res = run_demo(cfg)
+    try:
+        res = run_demo(cfg)
+    except Interrupted as exc:
+        raise exc.with_kept(f"the demo's files are written only at its end, nothing new in {cfg.out}; "
+                            "run `opa demo` again (it starts over)") from None
     t = res.table
     print(f"task {t['task']}, checkpoint {t['checkpoint']}, preference {json.dumps(t['preference'])}")
     print(f"scene graph: {'perception every %d steps' % cfg.perception_every if cfg.perception else 'ground truth'}; "
@@ -127,9 +131,14 @@ def _record_run(args) -> int:
         pref = Preference.from_json(args.preference, base=_env_class(load_task_module(args.task)).DEFAULT_PREFERENCE)
     t0 = time.perf_counter()
     bar = tqdm(total=args.n, desc="recording", disable=not sys.stderr.isatty())
-    ds = record_dataset(args.task, args.n, args.seed, args.out, agent=load_agent(args.checkpoint), overwrite=args.overwrite,
-                        progress=lambda i: bar.update(1), preference=pref)
-    bar.close()
+    try:
+        ds = record_dataset(args.task, args.n, args.seed, args.out, agent=load_agent(args.checkpoint),
+                            overwrite=args.overwrite, progress=lambda i: bar.update(1), preference=pref)
+    except Interrupted as exc:
+        raise exc.with_kept(f"nothing written to {args.out} (episodes are moved into place only once all {args.n} "
+                            "are recorded; the temporary folder was removed); run the same command again") from None
+    finally:
+        bar.close()
     print(f"wrote {ds.h5_path} and {ds.json_path}: {len(ds.episodes)} episodes of {ds.env_id} in {time.perf_counter() - t0:.1f} s")
     return 0
 

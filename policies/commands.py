@@ -9,7 +9,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from opa.commands import MAX_SEED, Command, check_int, check_output_dir, check_output_file, write_json
+from opa.commands import MAX_SEED, Command, Interrupted, check_int, check_output_dir, check_output_file, write_json
 
 
 def _data_args(p: argparse.ArgumentParser) -> None:
@@ -38,8 +38,15 @@ def _data_run(args: argparse.Namespace) -> int:
             out = default_data_dir(args.dim, kind)
         else:
             out = args.out / f"{args.dim}d_{kind}" if args.kind == "all" else args.out
-        meta = generate(args.dim, kind, DEFAULT_N[kind] if args.n is None else args.n, seed, out, workers=args.workers,
-                        progress=not args.no_progress)
+        try:
+            meta = generate(args.dim, kind, DEFAULT_N[kind] if args.n is None else args.n, seed, out,
+                            workers=args.workers, progress=not args.no_progress)
+        except Interrupted as exc:
+            done = [str(default_data_dir(args.dim, k) if args.out is None else
+                        (args.out / f"{args.dim}d_{k}" if args.kind == "all" else args.out)) for k in kinds[:i]]
+            raise exc.with_kept(f"{kind} data not written to {out} (data are written only once all trajectories are "
+                                f"generated){'; complete: ' + ', '.join(done) if done else ''}. Run the same command "
+                                "again to generate them") from None
         print(f"{out}: {meta['n_train']} train / {meta['n_test']} test steps from {meta['n']} trajectories "
               f"(seed {seed}) in {meta['wall_time_s']:.1f} s")
     return 0
@@ -71,7 +78,16 @@ def _train_run(args: argparse.Namespace) -> int:
     cfg = TrainConfig(dim=args.dim, pos_data=args.pos_data, rot_data=args.rot_data, pos_epochs=args.pos_epochs,
                       rot_epochs=args.rot_epochs, batch_size=args.batch_size, lr=args.lr, seed=args.seed)
     out = args.out or default_checkpoint(args.dim)
-    metrics = train(cfg, out, resume=args.resume, progress=not args.no_progress)
+    existed = Path(out).exists()
+    mtime = Path(out).stat().st_mtime if existed else None
+    try:
+        metrics = train(cfg, out, resume=args.resume, progress=not args.no_progress)
+    except Interrupted as exc:  # the checkpoint is written (atomically) after every epoch
+        if Path(out).exists() and (not existed or Path(out).stat().st_mtime != mtime):
+            kept = (f"{out} holds the last finished epoch; continue with the same options plus --resume {out}")
+        else:
+            kept = f"no epoch finished in this run, {out} not written" + (" (left as it was)" if existed else "")
+        raise exc.with_kept(kept) from None
     record = write_train_record(out)
     print(f"{out}: pos train/test {metrics['pos_train_loss']:.4f}/{metrics['pos_test_loss']:.4f}, "
           f"rot train/test {metrics['rot_train_loss']:.4f}/{metrics['rot_test_loss']:.4f}, "

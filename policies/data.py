@@ -120,6 +120,15 @@ def _stack(trajs: List[Dict[str, np.ndarray]], ids: np.ndarray) -> Dict[str, np.
     return out
 
 
+def _worker_signals() -> None:
+    """Pool workers leave SIGINT to the parent (a terminal's Ctrl-C reaches the whole process group;
+    the parent then terminates them) and die quietly on the pool's SIGTERM."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+
+
 def generate(dim: int, kind: str, n: int, seed: int, out: Union[str, Path], workers: int = 2,
              step: float = syn.DEFAULT_STEP, progress: bool = True) -> Dict:
     """Generate `n` expert trajectories into directory `out`; returns the meta dict."""
@@ -133,7 +142,7 @@ def generate(dim: int, kind: str, n: int, seed: int, out: Union[str, Path], work
     bar = tqdm(total=n, desc=f"data {dim}d {kind}", disable=not progress, unit="traj")
     trajs: List[Dict[str, np.ndarray]] = []
     if workers > 1:
-        with mp.get_context("fork").Pool(workers) as pool:
+        with mp.get_context("fork").Pool(workers, initializer=_worker_signals) as pool:
             for t in pool.imap(job, range(n), chunksize=16):
                 trajs.append(t)
                 bar.update()

@@ -164,3 +164,200 @@ def test_12_sidecar_with_fewer_episodes_than_the_h5_is_an_error(tmp_path):
     assert str(h5) in msg and str(h5.with_suffix(".json")) in msg and "3 episode" in msg and f"{n} trajectories" in msg
     shutil.copyfile(SHIPPED_H5.with_suffix(".json"), h5.with_suffix(".json"))
     assert len(load_dataset(h5, TASK).episodes) == n  # the matching pair still loads
+
+
+# --- 1 and 9: signals on long commands (real subprocesses, real signals) -----------------------
+def _env():
+    env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""), OMP_NUM_THREADS="1")
+    return env
+
+
+def _start(argv, cwd=ROOT, env=None, **kw):
+    """`opa ARGV` in its own session (like a terminal job: a signal to the group reaches every process)."""
+    return subprocess.Popen([sys.executable, "-m", "opa.cli", *argv], cwd=cwd, env=env or _env(), stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, start_new_session=True, **kw)
+
+
+def _wait_for(cond, timeout, proc=None, what="condition"):
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout:
+        if cond():
+            return
+        if proc is not None and proc.poll() is not None:
+            out, err = proc.communicate()
+            pytest.fail(f"process ended (rc {proc.returncode}) before {what}:\n{out[-2000:]}\n{err[-3000:]}")
+        time.sleep(0.1)
+    pytest.fail(f"timed out after {timeout} s waiting for {what}")
+
+
+def _session_alive(sid: int):
+    """Processes of session `sid` still running (zombies are dead: they only wait to be reaped)."""
+    alive = []
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit():
+            continue
+        try:
+            stat = (d / "stat").read_text()
+        except OSError:
+            continue
+        fields = stat[stat.rindex(")") + 2:].split()
+        if int(fields[3]) == sid and fields[0] != "Z":
+            alive.append((int(d.name), (d / "cmdline").read_bytes().replace(b"\0", b" ")[:200]))
+    return alive
+
+
+def _no_orphans(sid: int, timeout: float = 10.0):
+    t0 = time.monotonic()
+    while _session_alive(sid) and time.monotonic() - t0 < timeout:
+        time.sleep(0.2)
+    left = _session_alive(sid)
+    for pid, _ in left:  # do not leave them to the next test
+        try:
+            os.kill(pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+    assert not left, f"processes left running: {left}"
+
+
+def _finish(proc, timeout):
+    try:
+        return proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        out, err = proc.communicate()
+        pytest.fail(f"still running {timeout} s after the signal:\n{err[-3000:]}")
+
+
+EVAL = ["eval", "adaptation", "--methods", "online_star", "--budgets", "0.05", "--scenes", "1", "--steps", "10",
+        "--workers", "1", "--no-progress"]
+
+
+def _cells(path: Path) -> int:
+    try:
+        return len(json.loads(path.read_text())["cells"])
+    except (OSError, ValueError, KeyError):
+        return 0
+
+
+@pytest.mark.parametrize("sig, code", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
+def test_1_eval_adaptation_stops_on_the_first_signal_keeps_cells_and_resumes(sig, code, tmp_path):
+    out = tmp_path / "r.json"
+    tmpdir = tmp_path / "tmp"
+    tmpdir.mkdir()
+    proc = _start([*EVAL, "--trials", "4", "--json", str(out)], env=dict(_env(), TMPDIR=str(tmpdir)))
+    _wait_for(lambda: _cells(out) >= 1, 120, proc, "the first finished cell")
+    t0 = time.monotonic()
+    os.killpg(proc.pid, sig)  # the whole group, as a terminal's Ctrl-C does
+    _, err = _finish(proc, 30)
+    assert proc.returncode == code, err
+    assert time.monotonic() - t0 < 15  # the remaining cells were not run
+    assert "Traceback" not in err and "Exception" not in err, err
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert len(lines) == 1 and "interrupted by" in lines[0] and "resume" in lines[0] and str(out) in lines[0], err
+    kept = _cells(out)
+    assert 1 <= kept < 4
+    _no_orphans(proc.pid)
+    assert list(tmpdir.iterdir()) == []  # the checkpoint snapshot folder went with it (finding 9)
+    if sig == signal.SIGINT:  # the line's advice works: the same command resumes and finishes the rest
+        done = subprocess.run([sys.executable, "-m", "opa.cli", *EVAL, "--trials", "4", "--json", str(out)], cwd=ROOT,
+                              env=dict(_env(), TMPDIR=str(tmpdir)), capture_output=True, text=True, timeout=240)
+        assert done.returncode == 0, done.stderr
+        assert f"{kept} of 4 cells already in" in done.stdout and _cells(out) == 4
+        assert list(tmpdir.iterdir()) == []
+
+
+def test_1_a_second_ctrl_c_exits_at_once(tmp_path):
+    out = tmp_path / "r.json"
+    proc = _start([*EVAL, "--trials", "4", "--json", str(out)])
+    _wait_for(lambda: _cells(out) >= 1, 120, proc, "the first finished cell")
+    os.killpg(proc.pid, signal.SIGINT)
+    time.sleep(0.02)
+    os.killpg(proc.pid, signal.SIGINT)
+    t0 = time.monotonic()
+    _, err = _finish(proc, 15)
+    assert proc.returncode == 130 and time.monotonic() - t0 < 5, err
+    assert "Traceback" not in err
+    assert _cells(out) >= 1  # what was finished is still there, the file is whole
+    _no_orphans(proc.pid)
+
+
+def test_1_kill_9_of_the_main_process_leaves_no_worker_or_resource_tracker(tmp_path):
+    out = tmp_path / "r.json"
+    proc = _start([*EVAL, "--trials", "4", "--json", str(out)])
+    _wait_for(lambda: _cells(out) >= 1, 120, proc, "the first finished cell")
+    assert len(_session_alive(proc.pid)) >= 3  # main, worker, resource tracker
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.communicate(timeout=10)
+    _no_orphans(proc.pid, timeout=10)
+
+
+def test_1_data_generate_stops_on_ctrl_c(tmp_path):
+    out = tmp_path / "data"
+    proc = _start(["data", "generate", "--dim", "3", "--kind", "pos", "--n", "100000", "--workers", "2", "--out", str(out)])
+    _wait_for(lambda: len(_session_alive(proc.pid)) >= 3, 60, proc, "the pool workers")
+    time.sleep(2)
+    os.killpg(proc.pid, signal.SIGINT)
+    _, err = _finish(proc, 20)
+    assert proc.returncode == 130 and "Traceback" not in err, err
+    assert "interrupted by SIGINT" in err and "not written" in err
+    assert not (out / "meta.json").exists()
+    _no_orphans(proc.pid)
+
+
+def test_1_train_stops_on_ctrl_c_and_says_how_to_resume(tmp_path):
+    for kind in ("pos", "rot"):
+        subprocess.run([sys.executable, "-m", "opa.cli", "data", "generate", "--dim", "2", "--kind", kind, "--n", "20",
+                        "--workers", "1", "--no-progress", "--out", str(tmp_path / kind)], cwd=ROOT, env=_env(),
+                       check=True, capture_output=True, timeout=120)
+    ckpt = tmp_path / "p.pt"
+    proc = _start(["train", "--dim", "2", "--pos-data", str(tmp_path / "pos"), "--rot-data", str(tmp_path / "rot"),
+                   "--pos-epochs", "100000", "--rot-epochs", "1", "--no-progress", "--out", str(ckpt)])
+    _wait_for(ckpt.exists, 120, proc, "the first epoch's checkpoint")
+    os.killpg(proc.pid, signal.SIGINT)
+    _, err = _finish(proc, 20)
+    assert proc.returncode == 130 and "Traceback" not in err, err
+    assert f"--resume {ckpt}" in err
+    from policies.checkpoint_io import load_policy
+
+    load_policy(ckpt)  # whole
+    _no_orphans(proc.pid)
+
+
+def test_1_demo_stops_on_ctrl_c(tmp_path):
+    out = tmp_path / "demo"
+    proc = _start(["demo", "--no-perception", "--no-video", "--new-scenes", "1", "--out", str(out)])
+    _wait_for(out.exists, 120, proc, "the demo to start")
+    time.sleep(3)
+    os.killpg(proc.pid, signal.SIGINT)
+    _, err = _finish(proc, 20)
+    assert proc.returncode == 130 and "Traceback" not in err, err
+    assert "interrupted by SIGINT" in err
+    _no_orphans(proc.pid)
+
+
+def test_9_dataset_record_sigint_and_sigkill_leave_no_hidden_folder(tmp_path):
+    out = tmp_path / "d.h5"
+    record = ["dataset", "record", "--task", TASK, "--n", "5", "--out", str(out)]
+    hidden = lambda: [p for p in tmp_path.iterdir() if p.name.startswith(".record-")]  # noqa: E731
+    proc = _start(record)
+    _wait_for(lambda: bool(hidden()), 120, proc, "the recording's temporary folder")
+    time.sleep(2)
+    os.killpg(proc.pid, signal.SIGINT)
+    _, err = _finish(proc, 20)
+    assert proc.returncode == 130 and "Traceback" not in err, err
+    assert "nothing written" in err and hidden() == [] and not out.exists()
+    _no_orphans(proc.pid)
+    # SIGKILL: no finally runs; the next recording removes the dead one's folder
+    proc = _start(record)
+    _wait_for(lambda: bool(hidden()), 120, proc, "the recording's temporary folder")
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.communicate(timeout=10)
+    stale = hidden()
+    assert len(stale) == 1
+    proc = _start(record)
+    _wait_for(lambda: set(hidden()) - set(stale), 120, proc, "the next recording's folder")
+    assert not stale[0].exists()
+    os.killpg(proc.pid, signal.SIGTERM)
+    _, err = _finish(proc, 20)
+    assert proc.returncode == 143 and "Traceback" not in err and hidden() == []
+    _no_orphans(proc.pid)

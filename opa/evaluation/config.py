@@ -91,6 +91,21 @@ class EvalConfig:
         return [(m, b, t) for b in self.budgets for m in self.methods for t in range(self.trials)]
 
 
+def normalised_identity(identity: dict, *, checkpoint_sha256: Optional[str] = None,
+                        dataset_sha256: Optional[str] = None, default_preference: Optional[dict] = None) -> dict:
+    """`identity` with what names a file replaced by the file's content, so equivalent runs compare
+    equal and a changed file does not: the checkpoint (registry name or path) by its sha256; a
+    dataset (relative or absolute path) by its sha256; no preference by the task's default one."""
+    out = dict(identity)
+    if "checkpoint" in out:
+        out["checkpoint"] = {"sha256": checkpoint_sha256} if checkpoint_sha256 else {"unresolved": out["checkpoint"]}
+    if out.get("perturbations") not in (None, "kinematic"):
+        out["perturbations"] = {"dataset_sha256": dataset_sha256}
+    if out.get("preference") is None and default_preference is not None:
+        out["preference"] = dict(default_preference)
+    return out
+
+
 def cell_key(method: str, budget: float, trial: int) -> str:
     return f"{method}|{budget_key(budget)}|{trial}"
 

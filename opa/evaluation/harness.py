@@ -16,12 +16,12 @@ import zlib
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Dict, Optional
+from typing import Dict, Optional, Tuple
 
 import numpy as np
 
 from opa.evaluation.config import EvalConfig, budget_key
-from opa.evaluation.results import ResultsFile
+from opa.evaluation.results import ResultsFile, results_lock
 
 
 def method_seed(seed: int, trial: int, method: str) -> int:
@@ -101,8 +101,12 @@ def _run_cell_star(args) -> dict:
     return run_cell(*args)
 
 
-def prepare(config: EvalConfig, perturbations_path: Optional[Path] = None, log=print) -> Workload:
-    """Build the scenes (simulator, renderer for perception) and the perturbations of every trial."""
+def prepare(config: EvalConfig, perturbations_path: Optional[Path] = None, log=print,
+            checkpoint_path: Optional[str] = None) -> Workload:
+    """Build the scenes (simulator, renderer for perception) and the perturbations of every trial.
+
+    checkpoint_path: the (verified, snapshotted) checkpoint file `opa` uses; default: the file
+    `config.checkpoint` resolves to, used in place."""
     from opa.evaluation.config import task_default_preference
     from opa.evaluation.perturbations import dataset_trials, kinematic_trials, resolve_source, save_perturbations
     from opa.evaluation.scenes import build_scenes
@@ -126,24 +130,70 @@ def prepare(config: EvalConfig, perturbations_path: Optional[Path] = None, log=p
         save_perturbations(Path(perturbations_path), perts, source)
     ckpt = None
     if "opa" in config.methods:
-        ckpt = _snapshot_checkpoint(config.checkpoint, log)
+        import checkpoints
+
+        ckpt = checkpoint_path or str(checkpoints.resolve(config.checkpoint))
     return Workload(config, tuple(scenes), perts, ckpt)
 
 
-def _snapshot_checkpoint(name: str, log) -> str:
-    """A private copy of the checkpoint file, so every cell of the run uses the same weights even
-    if the file is replaced meanwhile; its sha256 goes to the log."""
+def verify_checkpoint(path: Path, shown: Optional[Path] = None) -> None:
+    """Load the policy in `path` once and check every weight is finite; ValueError naming `shown`
+    (the user's file, not a private copy) and the tensor."""
+    import torch
+
+    from policies.checkpoint_io import load_policy
+
+    shown = Path(shown or path)
+    try:
+        policy = load_policy(path)
+    except (ValueError, FileNotFoundError) as exc:
+        raise ValueError(f"--checkpoint {shown}: " + str(exc).replace(str(path), str(shown))) from None
+    for name, t in policy.state_dict().items():
+        if torch.is_floating_point(t) and not bool(torch.isfinite(t).all()):
+            bad = int((~torch.isfinite(t)).sum())
+            raise ValueError(f"--checkpoint {shown}: tensor {name!r} has {bad} non-finite value(s) (NaN/inf) of "
+                             f"{t.numel()}; the file is corrupt or from a diverged training run")
+
+
+def _snapshot_checkpoint(name: str, folder: Path, log) -> Tuple[str, str]:
+    """A private, verified copy of the checkpoint file in `folder` (the caller's temporary folder,
+    removed on every exit path), so every cell of the run uses the same weights even if the file is
+    replaced meanwhile. Returns (copy, its sha256)."""
     import shutil
-    import tempfile
 
     import checkpoints
     from checkpoints.download import sha256_file
 
     src = checkpoints.resolve(name)
-    dst = Path(tempfile.mkdtemp(prefix="opa-eval-")) / src.name
+    dst = Path(folder) / src.name
     shutil.copyfile(src, dst)
-    log(f"checkpoint {name}: {src} sha256 {sha256_file(dst)}")
-    return str(dst)
+    verify_checkpoint(dst, shown=src)
+    sha = sha256_file(dst)
+    log(f"checkpoint {name}: {src} sha256 {sha}")
+    return str(dst), sha
+
+
+def _checkpoint_sha(name: str) -> Optional[str]:
+    """sha256 of the file `name` resolves to, None if it does not resolve (only `opa` needs it)."""
+    import checkpoints
+    from checkpoints.download import sha256_file
+
+    try:
+        return sha256_file(checkpoints.resolve(name))
+    except Exception:
+        return None
+
+
+def _dataset_sha(source: str) -> Optional[str]:
+    from checkpoints.download import sha256_file
+    from opa.evaluation.perturbations import REPO
+
+    if source == "kinematic":
+        return None
+    p = Path(source)
+    if not p.is_file() and (REPO / p).is_file():
+        p = REPO / p
+    return sha256_file(p)
 
 
 def resolve_config(config: EvalConfig) -> EvalConfig:
@@ -159,29 +209,87 @@ def resolve_config(config: EvalConfig) -> EvalConfig:
     return replace(config, perturbations=resolve_source(config.perturbations, config.task, pref))
 
 
+def run_identity(config: EvalConfig, checkpoint_sha256: Optional[str]) -> dict:
+    """The identity a results file is compared on: files by content, defaults made explicit."""
+    from dataclasses import replace
+
+    from opa.evaluation.config import normalised_identity, task_default_preference
+
+    if config.perturbations != "kinematic" and not config.perturbations.endswith(".h5"):  # 'auto' of a prepared workload
+        config = resolve_config(config)
+    identity = dict(config.identity(), perturbations=config.perturbations)
+    return normalised_identity(identity, checkpoint_sha256=checkpoint_sha256,
+                               dataset_sha256=_dataset_sha(config.perturbations),
+                               default_preference=task_default_preference(config.task).to_dict())
+
+
+def remove_stale_temp_dirs(parent: Path, prefix: str) -> None:
+    """Remove `<prefix><pid>-*` folders in `parent` whose process is gone (left by a kill -9)."""
+    import shutil
+
+    for d in Path(parent).glob(f"{prefix}*-*"):
+        pid = d.name[len(prefix):].split("-", 1)[0]
+        if not pid.isdigit() or not d.is_dir():
+            continue
+        try:
+            os.kill(int(pid), 0)
+        except ProcessLookupError:
+            shutil.rmtree(d, ignore_errors=True)
+        except PermissionError:  # alive, someone else's
+            pass
+
+
 def run(config: EvalConfig, json_path: Path, *, progress: bool = True, log=print,
         work: Optional[Workload] = None) -> ResultsFile:
-    """Run every cell of `config` not yet in `json_path` (resuming), saving after each."""
+    """Run every cell of `config` not yet in `json_path` (resuming), saving after each.
+
+    The results file is locked for the whole run (a second run on it is refused); the checkpoint
+    is copied into a temporary folder that is removed on every exit path. On the first SIGINT /
+    SIGTERM (`opa.commands.Interrupted`, raised by the CLI's handlers) pending cells are cancelled,
+    the workers terminated, the finished cells written, and Interrupted is re-raised saying so."""
+    import tempfile
+
+    json_path = Path(json_path)
+    remove_stale_temp_dirs(Path(tempfile.gettempdir()), "opa-eval-")
+    with results_lock(json_path), tempfile.TemporaryDirectory(prefix=f"opa-eval-{os.getpid()}-") as tmp:
+        return _run_locked(config, json_path, progress, log, work, Path(tmp))
+
+
+def _run_locked(config: EvalConfig, json_path: Path, progress: bool, log, work: Optional[Workload], tmp: Path) -> ResultsFile:
+    from opa.commands import Interrupted
+
     in_process = work is not None  # a prepared workload (tests): run here; the CLI: worker processes
+    ckpt_copy = None
     if work is None:
         config = resolve_config(config)
+        if "opa" in config.methods:  # load and verify it before anything is prepared or written
+            ckpt_copy, ckpt_sha = _snapshot_checkpoint(config.checkpoint, tmp, log)
+        else:
+            ckpt_sha = _checkpoint_sha(config.checkpoint)
     else:  # a prepared workload (tests, calibration) fixes the perturbation source
         from dataclasses import replace
 
+        from checkpoints.download import sha256_file
+
         config = replace(config, perturbations=work.config.perturbations)
-    results = ResultsFile(json_path, config)  # refuses a file of another configuration before any work
+        ckpt_sha = sha256_file(Path(work.checkpoint_path)) if work.checkpoint_path else _checkpoint_sha(config.checkpoint)
+    # refuses a file of another configuration before any work
+    results = ResultsFile(json_path, config, identity=run_identity(config, ckpt_sha))
+    existed = json_path.exists()
     todo = [c for c in config.cells() if not results.done(*c)]
     log(f"{len(config.cells()) - len(todo)} of {len(config.cells())} cells already in {json_path}; running {len(todo)}")
     if not todo:
         results.save()
         return results
-    json_path = Path(json_path)
-    work = work or prepare(config, json_path.with_name(json_path.stem + ".perturbations.json"), log)
-    from tqdm import tqdm
-
-    bar = tqdm(total=len(todo), desc="cells", unit="cell", disable=not progress, file=sys.stderr)
+    n_before = len(results.cells)
+    bar = None
     t0 = time.perf_counter()
     try:
+        work = work or prepare(config, json_path.with_name(json_path.stem + ".perturbations.json"), log,
+                               checkpoint_path=ckpt_copy)
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(todo), desc="cells", unit="cell", disable=not progress, file=sys.stderr)
         if in_process:
             _init_worker(work)
             for c in todo:
@@ -190,23 +298,102 @@ def run(config: EvalConfig, json_path: Path, *, progress: bool = True, log=print
                 bar.set_postfix_str(f"{c[0]} {budget_key(c[1])}s t{c[2]}")
                 bar.update()
         else:
-            import multiprocessing as mp
-
-            # single-threaded BLAS in the workers (set before they start): the same summation order
-            # on every run, so a seed gives bit-identical numbers
-            for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-                os.environ[var] = "1"
-            with ProcessPoolExecutor(max_workers=config.workers, mp_context=mp.get_context("spawn"),
-                                     initializer=_init_worker, initargs=(work,)) as pool:
-                futures = {pool.submit(_run_cell_star, c): c for c in todo}
-                for fut in as_completed(futures):
-                    c = futures[fut]
-                    results.add(fut.result())
-                    results.save()
-                    bar.set_postfix_str(f"{c[0]} {budget_key(c[1])}s t{c[2]}")
-                    bar.update()
+            _run_pool(config, work, todo, results, bar)
+    except Interrupted as exc:
+        new = len(results.cells) - n_before
+        left = len(todo) - new
+        raise exc.with_kept(
+            f"kept {len(results.cells)} finished cell(s) in {json_path} ({new} from this run); {left} cell(s) not run. "
+            "Run the same command again to resume") from None
     finally:
-        bar.close()
+        if bar is not None:
+            bar.close()
         results.wall_time_s += time.perf_counter() - t0
-        results.save()
+        if existed or len(results.cells) > n_before:  # nothing finished: write nothing
+            results.save()
     return results
+
+
+def _run_pool(config: EvalConfig, work: Workload, todo, results: ResultsFile, bar) -> None:
+    """The cells in `config.workers` spawned processes; any exit from here (a cell's error, an
+    interrupt) cancels what is pending and terminates the workers before it propagates."""
+    import multiprocessing as mp
+
+    from opa.commands import on_second_signal
+
+    # single-threaded BLAS in the workers (set before they start): the same summation order
+    # on every run, so a seed gives bit-identical numbers
+    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ[var] = "1"
+    pool = ProcessPoolExecutor(max_workers=config.workers, mp_context=mp.get_context("spawn"),
+                               initializer=_init_worker_process, initargs=(work, os.getpid()))
+    unregister = on_second_signal(lambda: _kill_workers(pool, hard=True))
+    futures = {}
+    try:
+        futures = {pool.submit(_run_cell_star, c): c for c in todo}
+        for fut in as_completed(futures):
+            c = futures[fut]
+            results.add(fut.result())
+            results.save()
+            bar.set_postfix_str(f"{c[0]} {budget_key(c[1])}s t{c[2]}")
+            bar.update()
+    except BaseException:
+        # no Future.cancel() here: the pool's manager thread marks every pending future broken once
+        # the workers are gone (cancelling them first makes it raise InvalidStateError, CPython 3.11)
+        _kill_workers(pool)
+        pool.shutdown(wait=True)
+        raise
+    else:
+        pool.shutdown(wait=True)
+    finally:
+        unregister()
+        del pool
+        stop_resource_tracker()
+
+
+def stop_resource_tracker() -> None:
+    """Stop (and reap) multiprocessing's resource tracker once no worker needs it, so it outlives
+    nothing: it would otherwise linger until the interpreter exits and then be left unreaped."""
+    import gc
+    from multiprocessing import resource_tracker
+
+    gc.collect()  # the pool's queues unregister their semaphores when collected
+    try:
+        resource_tracker._resource_tracker._stop()
+    except Exception:
+        pass
+
+
+def _kill_workers(pool: ProcessPoolExecutor, hard: bool = False) -> None:
+    procs = list((getattr(pool, "_processes", None) or {}).values())
+    for p in procs:
+        try:
+            p.kill() if hard else p.terminate()
+        except Exception:
+            pass
+    if hard:
+        return
+    for p in procs:
+        p.join(timeout=5)
+        if p.is_alive():
+            p.kill()
+            p.join(timeout=5)
+
+
+def _init_worker_process(work: Workload, parent_pid: int) -> None:
+    """A worker: SIGINT ignored (a terminal's Ctrl-C reaches the whole process group; the parent
+    decides and terminates the workers), and it exits by itself if the parent dies (kill -9)."""
+    import signal
+    import threading
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+
+    def watch_parent() -> None:
+        while True:
+            time.sleep(0.5)
+            if os.getppid() != parent_pid:
+                os._exit(1)
+
+    threading.Thread(target=watch_parent, name="opa-parent-watch", daemon=True).start()
+    _init_worker(work)

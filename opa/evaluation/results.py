@@ -6,13 +6,22 @@
      "wall_time_s": ...}
 
 Resuming: a file whose "config" differs from this run's identity is refused (ValueError, file
-untouched); cells already in the file are skipped. Every write goes to a temporary file that then
-replaces the old one, so an interrupted run never leaves a half-written file.
+untouched); cells already in the file are skipped. The identity records files by content (the
+checkpoint's and the dataset's sha256, see `config.normalised_identity`), not by path. Every write
+goes to a temporary file that then replaces the old one, so an interrupted run never leaves a
+half-written file.
+
+Concurrent runs: a run holds an exclusive `fcntl` lock on the sidecar `<json>.lock` from before it
+reads the file until it has written its last cell. A second run on the same file is refused at
+once (ValueError naming the file and the holder's pid), never merged: two runs of one
+configuration would compute the same cells twice, and of two configurations one would be refused
+anyway. The lock goes with the process (also on kill -9), so a stale `.lock` file never blocks.
 """
 from __future__ import annotations
 
 import json
 import os
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Dict, Iterable, Optional
 
@@ -23,10 +32,56 @@ from opa.evaluation.config import EvalConfig, budget_key, cell_key
 FORMAT = 1
 
 
+def lock_path(path: Path) -> Path:
+    path = Path(path)
+    return path.with_name(path.name + ".lock")
+
+
+@contextmanager
+def results_lock(path: Path):
+    """Hold the exclusive lock of results file `path` (sidecar `<path>.lock`) or refuse at once."""
+    import fcntl
+
+    lp = lock_path(path)
+    lp.parent.mkdir(parents=True, exist_ok=True)
+    while True:
+        fd = os.open(lp, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            try:
+                holder = os.read(fd, 64).decode(errors="replace").strip() or "?"
+            finally:
+                os.close(fd)
+            raise ValueError(f"--json {path}: another run (pid {holder}) is writing this results file (lock {lp}); "
+                             "wait for it to finish, or choose another --json. Nothing was changed") from None
+        # the holder before us may have removed the lock file after we opened it: lock the current one
+        try:
+            same = os.fstat(fd).st_ino == os.stat(lp).st_ino
+        except FileNotFoundError:
+            same = False
+        if same:
+            break
+        os.close(fd)
+    try:
+        os.ftruncate(fd, 0)
+        os.write(fd, f"{os.getpid()}\n".encode())
+        yield lp
+    finally:
+        try:
+            os.unlink(lp)
+        except FileNotFoundError:
+            pass
+        os.close(fd)
+
+
 class ResultsFile:
-    def __init__(self, path: Path, config: EvalConfig) -> None:
+    def __init__(self, path: Path, config: EvalConfig, identity: Optional[dict] = None) -> None:
+        """identity: what decides the numbers (default `config.identity()`; the harness passes the
+        normalised one, with files replaced by their sha256)."""
         self.path = Path(path)
         self.config = config
+        self.identity = json.loads(json.dumps(identity if identity is not None else config.identity()))
         self.cells: Dict[str, dict] = {}
         self.wall_time_s = 0.0
         if self.path.exists():
@@ -41,7 +96,7 @@ class ResultsFile:
         if not isinstance(doc, dict) or doc.get("format") != FORMAT or "config" not in doc:
             raise ValueError(f"--json {self.path}: exists but is not a results file of `opa eval adaptation` "
                              f"(format {FORMAT}); move it away or choose another --json")
-        mine = self.config.identity()
+        mine = self.identity
         theirs = doc["config"]
         if theirs != json.loads(json.dumps(mine)):
             diff = sorted(k for k in set(mine) | set(theirs) if json.dumps(mine.get(k)) != json.dumps(theirs.get(k)))
@@ -61,13 +116,17 @@ class ResultsFile:
         return aggregate(self.cells.values(), self.config.methods, self.config.budgets, self.config.trials)
 
     def save(self) -> None:
-        doc = {"format": FORMAT, "config": self.config.identity(), "run": self.config.to_dict(),
+        doc = {"format": FORMAT, "config": self.identity, "run": self.config.to_dict(),
                "results": self.aggregate(), "wall_time_s": self.wall_time_s,
                "cells": dict(sorted(self.cells.items()))}
         self.path.parent.mkdir(parents=True, exist_ok=True)
         tmp = self.path.with_name(f".{self.path.name}.{os.getpid()}.tmp")
-        tmp.write_text(json.dumps(doc, indent=1, sort_keys=False))
-        os.replace(tmp, self.path)
+        try:
+            tmp.write_text(json.dumps(doc, indent=1, sort_keys=False))
+            os.replace(tmp, self.path)
+        except BaseException:
+            tmp.unlink(missing_ok=True)
+            raise
 
 
 def _stats(values) -> dict:
