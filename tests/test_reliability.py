@@ -361,3 +361,131 @@ def test_9_dataset_record_sigint_and_sigkill_leave_no_hidden_folder(tmp_path):
     _, err = _finish(proc, 20)
     assert proc.returncode == 143 and "Traceback" not in err and hidden() == []
     _no_orphans(proc.pid)
+
+
+# --- 3: one run per results file ----------------------------------------------------------------
+def test_3_a_second_run_on_the_same_json_is_refused(tmp_path, capsys):
+    out = tmp_path / "r.json"
+    out.write_text("{}")  # whatever is there is not touched by the refused run
+    holder = subprocess.Popen([sys.executable, "-c", (
+        "import sys, time; from opa.evaluation.results import results_lock\n"
+        f"with results_lock({str(out)!r}):\n    print('locked', flush=True); time.sleep(60)")],
+        cwd=ROOT, env=_env(), stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "locked"
+        rc = main([*EVAL, "--trials", "1", "--json", str(out)])
+        err = capsys.readouterr().err
+        assert rc == 2 and "another run" in err and f"pid {holder.pid}" in err and str(out) in err, err
+        assert out.read_text() == "{}" and not (tmp_path / "r.perturbations.json").exists()
+    finally:
+        holder.kill()
+        holder.wait()
+    # the lock went with the (killed) holder: a stale .lock file does not block the next run
+    from opa.evaluation.results import results_lock
+
+    with results_lock(out) as lp:
+        assert lp.read_text().strip() == str(os.getpid())
+
+
+# --- 4: resume by content; equivalent configurations accepted ------------------------------------
+def test_4_resume_compares_files_by_content_and_normalises_equivalent_options(tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(ROOT)
+    out = tmp_path / "r.json"
+    base = [*EVAL, "--trials", "1", "--json", str(out)]
+    assert main(base) == 0  # checkpoint opa_3d, perturbations auto -> the shipped dataset, default preference
+    first = out.read_text()
+    capsys.readouterr()
+    doc = json.loads(first)
+    from checkpoints.download import sha256_file
+
+    assert doc["config"]["checkpoint"] == {"sha256": sha256_file(ROOT / "checkpoints" / "opa_3d.pt")}
+    assert set(doc["config"]["perturbations"]) == {"dataset_sha256"}
+    own = tmp_path / "mine.pt"
+    shutil.copyfile(ROOT / "checkpoints" / "opa_3d.pt", own)
+    default = '{"target": "inspector", "distance": 0.35, "relative_orientation_wxyz": [0, 0, 0, 1], "care_orientation": true}'
+    equivalent = [
+        ["--checkpoint", str(ROOT / "checkpoints" / "opa_3d.pt")],  # the registry name's file, by path
+        ["--checkpoint", str(own)],  # the same bytes elsewhere
+        ["--perturbations", f"opa_tasks/data/{TASK}.h5"],  # relative
+        ["--perturbations", str(SHIPPED_H5)],  # absolute
+        ["--preference", default],  # the default, given explicitly
+        ["--preference", '{"distance": 0.35}'],
+    ]
+    for extra in equivalent:
+        rc = main(base + extra)
+        cap = capsys.readouterr()
+        assert rc == 0 and "1 of 1 cells already in" in cap.out, (extra, cap.err)
+    # different weights under the same path: refused, file untouched
+    shutil.copyfile(ROOT / "checkpoints" / "opa_2d.pt", own)
+    before = out.read_bytes()
+    rc = main(base + ["--checkpoint", str(own)])
+    err = capsys.readouterr().err
+    assert rc == 2 and "another configuration" in err and "checkpoint" in err and "sha256" in err, err
+    assert out.read_bytes() == before
+    # a dataset replaced under the same path: refused too
+    ds = tmp_path / "d.h5"
+    shutil.copyfile(SHIPPED_H5, ds)
+    shutil.copyfile(SHIPPED_H5.with_suffix(".json"), ds.with_suffix(".json"))
+    out2 = tmp_path / "r2.json"
+    assert main([*EVAL, "--trials", "1", "--json", str(out2), "--perturbations", str(ds)]) == 0
+    with open(ds, "ab") as f:
+        f.write(b"\0")
+    rc = main([*EVAL, "--trials", "1", "--json", str(out2), "--perturbations", str(ds)])
+    err = capsys.readouterr().err
+    assert rc == 2 and "perturbations" in err and "dataset_sha256" in err, err
+
+
+# --- 9: no leaked /tmp/opa-eval-* ------------------------------------------------------------------
+def test_9_eval_leaves_no_temp_folder_and_removes_a_dead_runs(tmp_path, capsys, monkeypatch):
+    import tempfile
+
+    tmp = tmp_path / "tmp"
+    tmp.mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp))
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    stale = tmp / f"opa-eval-{dead.pid}-abc"  # what a kill -9 leaves
+    stale.mkdir()
+    (stale / "opa_3d.pt").write_bytes(b"x")
+    mine = tmp / f"opa-eval-{os.getpid()}-live"  # a live process's folder is left alone
+    mine.mkdir()
+    out = tmp_path / "r.json"
+    # opa is the method that snapshots the checkpoint: one tiny cell of it
+    assert main(["eval", "adaptation", "--methods", "opa", "--budgets", "0.05", "--scenes", "0", "--trials", "1",
+                 "--steps", "5", "--no-progress", "--json", str(out)]) == 0
+    assert "checkpoint opa_3d" in capsys.readouterr().out
+    assert sorted(p.name for p in tmp.iterdir()) == [mine.name]
+    # an error exit (a checkpoint name that is not there, found after the folder was made) removes it too
+    assert main(["eval", "adaptation", "--methods", "opa", "--budgets", "0.05", "--scenes", "0", "--trials", "1",
+                 "--checkpoint", "no_such_ckpt", "--no-progress", "--json", str(tmp_path / "x.json")]) == 2
+    assert sorted(p.name for p in tmp.iterdir()) == [mine.name]
+
+
+# --- 10: a bad checkpoint writes nothing ---------------------------------------------------------
+def _nan_checkpoint(path: Path) -> str:
+    import torch
+
+    blob = torch.load(ROOT / "checkpoints" / "opa_3d.pt", map_location="cpu", weights_only=True)
+    name = next(k for k, v in blob["state_dict"].items() if v.is_floating_point() and v.numel() > 1)
+    blob["state_dict"][name][0] = float("nan")
+    torch.save(blob, path)
+    return name
+
+
+@pytest.mark.parametrize("kind", ["nan", "garbage", "missing"])
+def test_10_bad_checkpoint_writes_nothing(kind, tmp_path, capsys):
+    ckpt = tmp_path / "bad.pt"
+    tensor = None
+    if kind == "nan":
+        tensor = _nan_checkpoint(ckpt)
+    elif kind == "garbage":
+        ckpt.write_bytes(b"not a checkpoint")
+    out = tmp_path / "r.json"
+    rc = main(["eval", "adaptation", "--methods", "opa,online_star", "--budgets", "0.05", "--scenes", "1", "--trials", "1",
+               "--no-progress", "--checkpoint", str(ckpt), "--json", str(out)])
+    cap = capsys.readouterr()
+    assert rc == 2 and "bad.pt" in cap.err and "opa-eval" not in cap.err, cap.err
+    if tensor:
+        assert f"tensor {tensor!r}" in cap.err and "NaN" in cap.err
+    assert "built" not in cap.out  # refused before the scenes were built
+    assert sorted(p.name for p in tmp_path.iterdir()) == (["bad.pt"] if kind != "missing" else [])
