@@ -23,6 +23,8 @@ from pathlib import Path
 from typing import Callable, Iterator, List, Optional, Sequence
 
 BASE_URL_VAR = "OPA_CHECKPOINT_BASE_URL"
+DEADLINE_VAR = "OPA_DOWNLOAD_DEADLINE_S"
+DEFAULT_DEADLINE_S = 1800.0  # a whole download (every URL, attempt and backoff) ends within this
 _CHUNK = 1 << 16
 _USER_AGENT = "opa-checkpoints/0.1 (+python-urllib)"
 _CONTENT_RANGE_RE = re.compile(r"bytes\s+(\d+)-(\d+)/(\d+|\*)")
@@ -54,13 +56,58 @@ class _UrlFailed(Exception):
     """A failure specific to one URL (404, bad size, bad hash): move on to the next URL."""
 
 
+class DeadlineExceeded(DownloadError):
+    """The overall download deadline passed; the .part is kept, so the next try resumes it."""
+
+
+def effective_deadline_s(policy: "RetryPolicy", environ=os.environ) -> float:
+    if policy.deadline_s is not None:
+        return float(policy.deadline_s)
+    text = environ.get(DEADLINE_VAR, "").strip()
+    if not text:
+        return DEFAULT_DEADLINE_S
+    try:
+        value = float(text)
+    except ValueError:
+        value = float("nan")
+    if not value > 0 or value == float("inf"):
+        raise ValueError(f"{DEADLINE_VAR}={text!r}: must be a number of seconds > 0")
+    return value
+
+
+class _Deadline:
+    def __init__(self, seconds: float, dest: Path) -> None:
+        self.seconds, self.dest = seconds, dest
+        self.end = time.monotonic() + seconds
+
+    def left(self) -> float:
+        return self.end - time.monotonic()
+
+    def check(self, part: Path, size: int) -> None:
+        if self.left() <= 0:
+            have = part.stat().st_size if part.exists() else 0
+            raise DeadlineExceeded(
+                f"could not download {self.dest.name} within the overall deadline of {self.seconds:g} s "
+                f"({DEADLINE_VAR}); {have} of {size} bytes kept in {part} (the next try resumes it); "
+                f"{self.dest} was not written")
+
+    def timeout(self, per_read: float) -> float:
+        return max(0.05, min(per_read, self.left()))
+
+
 @dataclass(frozen=True)
 class RetryPolicy:
     timeout_s: float = 30.0  # per socket operation (connect, each read): a stalled server trips it
     retries: int = 3  # extra attempts per URL after the first
     backoff_s: float = 1.0  # sleep backoff_s * 2**attempt between attempts
+    # overall limit of one download in seconds, however the server behaves (a server that drips a
+    # byte every few seconds never trips the per-read timeout); None: $OPA_DOWNLOAD_DEADLINE_S at
+    # download time, else DEFAULT_DEADLINE_S
+    deadline_s: Optional[float] = None
 
     def __post_init__(self) -> None:
+        if self.deadline_s is not None and not (isinstance(self.deadline_s, (int, float)) and self.deadline_s > 0):
+            raise ValueError(f"download deadline must be > 0 seconds, got {self.deadline_s!r}")
         # timeout 0 makes sockets non-blocking and retries < 0 skips every attempt: both fail obscurely
         if not self.timeout_s > 0:
             raise ValueError(f"download timeout (--timeout) must be > 0 seconds, got {self.timeout_s!r}")
@@ -118,7 +165,7 @@ def file_lock(lock_path: Path, log: Log = _stderr) -> Iterator[None]:
 
 
 def _fetch_once(opener, url: str, part: Path, size: int,
-                timeout_s: float, desc: str, progress: bool) -> None:
+                timeout_s: float, desc: str, progress: bool, deadline: Optional[_Deadline] = None) -> None:
     """One attempt: append to ``part`` from its current length until ``size`` bytes are there."""
     import http.client  # network modules load on first download, keeping `opa --help` fast
     import urllib.error
@@ -128,6 +175,9 @@ def _fetch_once(opener, url: str, part: Path, size: int,
     req = urllib.request.Request(url, headers={"User-Agent": _USER_AGENT})
     if offset:
         req.add_header("Range", f"bytes={offset}-")
+    if deadline is not None:
+        deadline.check(part, size)
+        timeout_s = deadline.timeout(timeout_s)
     try:
         resp = opener.open(req, timeout=timeout_s)
     except urllib.error.HTTPError as exc:
@@ -185,6 +235,9 @@ def _fetch_once(opener, url: str, part: Path, size: int,
                     except OSError as exc:  # disk full etc.: not the network's fault, do not retry
                         raise DownloadError(f"cannot write {part}: {exc}") from None
                     bar.update(len(chunk))
+                    if deadline is not None:
+                        out.flush()
+                        deadline.check(part, size)
                 out.flush()
                 os.fsync(out.fileno())
         except (TimeoutError, socket.timeout):
@@ -207,6 +260,7 @@ def download_verified(urls: Sequence[str], dest: Path, sha256: str, size: int, *
     dest = Path(dest)
     ensure_writable_dir(dest.parent)
     part = dest.with_name(dest.name + ".part")
+    deadline = _Deadline(effective_deadline_s(policy), dest)
     with file_lock(dest.with_name(dest.name + ".lock"), log):
         if dest.exists() and not force:
             if dest.stat().st_size == size and sha256_file(dest) == sha256:
@@ -223,7 +277,7 @@ def download_verified(urls: Sequence[str], dest: Path, sha256: str, size: int, *
         checksum_failed = False
         for url in urls:
             try:
-                _download_one(opener, url, part, size, sha256, policy, dest.name, progress, log)
+                _download_one(opener, url, part, size, sha256, policy, dest.name, progress, log, deadline)
             except _UrlFailed as exc:
                 failures.append(f"{url}: {exc}")
                 checksum_failed = checksum_failed or isinstance(exc.__cause__, ChecksumError)
@@ -236,18 +290,18 @@ def download_verified(urls: Sequence[str], dest: Path, sha256: str, size: int, *
 
 
 def _download_one(opener, url: str, part: Path, size: int, sha256: str, policy: RetryPolicy,
-                  desc: str, progress: bool, log: Log) -> None:
+                  desc: str, progress: bool, log: Log, deadline: Optional[_Deadline] = None) -> None:
     """Make ``part`` hold ``size`` bytes from ``url`` with the right hash, or delete it and raise."""
     if part.exists() and part.stat().st_size > size:
         part.unlink()
     resumed = part.exists() and part.stat().st_size > 0
-    _transfer(opener, url, part, size, policy, desc, progress, log)
+    _transfer(opener, url, part, size, policy, desc, progress, log, deadline)
     actual = sha256_file(part)
     if actual != sha256 and resumed:
         # The old .part may come from another version of the file: one clean try from zero.
         log(f"{url}: resumed file does not match the manifest; downloading it from the start")
         part.unlink()
-        _transfer(opener, url, part, size, policy, desc, progress, log)
+        _transfer(opener, url, part, size, policy, desc, progress, log, deadline)
         actual = sha256_file(part)
     if actual != sha256:
         part.unlink(missing_ok=True)
@@ -256,13 +310,13 @@ def _download_one(opener, url: str, part: Path, size: int, sha256: str, policy: 
 
 
 def _transfer(opener, url: str, part: Path, size: int, policy: RetryPolicy, desc: str, progress: bool,
-              log: Log) -> None:
+              log: Log, deadline: Optional[_Deadline] = None) -> None:
     """Fetch with retries and exponential backoff, resuming the .part after each failure."""
     attempts = policy.retries + 1
     for attempt in range(attempts):
         try:
             if not (part.exists() and part.stat().st_size == size):
-                _fetch_once(opener, url, part, size, policy.timeout_s, desc, progress)
+                _fetch_once(opener, url, part, size, policy.timeout_s, desc, progress, deadline)
             return
         except _UrlFailed:
             part.unlink(missing_ok=True)
@@ -272,6 +326,8 @@ def _transfer(opener, url: str, part: Path, size: int, policy: RetryPolicy, desc
                 raise _UrlFailed(f"{exc} (gave up after {attempts} attempt(s))") from None
             wait = policy.backoff_s * (2 ** attempt)
             have = part.stat().st_size if part.exists() else 0
+            if deadline is not None:
+                wait = max(0.0, min(wait, deadline.left()))
             log(f"{url}: {exc}; retry {attempt + 1}/{policy.retries} in {wait:g} s (resuming from byte {have})")
             time.sleep(wait)
 

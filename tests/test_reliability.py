@@ -489,3 +489,96 @@ def test_10_bad_checkpoint_writes_nothing(kind, tmp_path, capsys):
         assert f"tensor {tensor!r}" in cap.err and "NaN" in cap.err
     assert "built" not in cap.out  # refused before the scenes were built
     assert sorted(p.name for p in tmp_path.iterdir()) == (["bad.pt"] if kind != "missing" else [])
+
+
+# --- 11: an overall download deadline ----------------------------------------------------------------
+DRIP = bytes(range(40))
+
+
+@pytest.fixture
+def drip_server():
+    """A loopback HTTP server that sends the headers, then one byte every second (never stalls long
+    enough for a per-read timeout)."""
+    import threading
+    from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+
+    stop = threading.Event()
+
+    class Drip(BaseHTTPRequestHandler):
+        def log_message(self, *args):
+            pass
+
+        def do_GET(self):
+            self.send_response(200)
+            self.send_header("Content-Length", str(len(DRIP)))
+            self.end_headers()
+            for b in DRIP:
+                if stop.is_set():
+                    return
+                try:
+                    self.wfile.write(bytes([b]))
+                    self.wfile.flush()
+                except OSError:
+                    return
+                time.sleep(1.0)
+
+    srv = ThreadingHTTPServer(("127.0.0.1", 0), Drip)
+    srv.daemon_threads = True
+    threading.Thread(target=srv.serve_forever, daemon=True).start()
+    yield f"http://127.0.0.1:{srv.server_address[1]}/drip.pt"
+    stop.set()
+    srv.shutdown()
+    srv.server_close()
+
+
+def _download_in_thread(url, dest, policy, limit_s):
+    import hashlib
+    import threading
+
+    from checkpoints.download import download_verified
+
+    box = {}
+
+    def go():
+        try:
+            box["result"] = download_verified([url], dest, hashlib.sha256(DRIP).hexdigest(), len(DRIP), policy=policy,
+                                              progress=False, log=lambda *_: None)
+        except BaseException as exc:  # noqa: BLE001 (reported below)
+            box["error"] = exc
+
+    t0 = time.monotonic()
+    th = threading.Thread(target=go, daemon=True)
+    th.start()
+    th.join(limit_s)
+    assert not th.is_alive(), f"download still running after {limit_s} s (no overall deadline)"
+    return box, time.monotonic() - t0
+
+
+@pytest.mark.parametrize("how", ["parameter", "environment"])
+def test_11_dripping_server_hits_the_overall_deadline(how, drip_server, tmp_path, monkeypatch):
+    from checkpoints.download import DEADLINE_VAR, DownloadError, RetryPolicy
+
+    dest = tmp_path / "drip.pt"
+    if how == "parameter":
+        policy = RetryPolicy(timeout_s=5.0, retries=3, backoff_s=0.01, deadline_s=3.0)
+    else:
+        monkeypatch.setenv(DEADLINE_VAR, "3")
+        policy = RetryPolicy(timeout_s=5.0, retries=3, backoff_s=0.01)
+    box, took = _download_in_thread(drip_server, dest, policy, limit_s=20)
+    err = box.get("error")
+    assert isinstance(err, DownloadError), box
+    assert "overall deadline of 3 s" in str(err) and DEADLINE_VAR in str(err)
+    assert 2.5 < took < 8.0
+    assert not dest.exists()
+    part = tmp_path / "drip.pt.part"
+    assert 0 < part.stat().st_size < len(DRIP)  # kept for a later resume
+
+
+def test_11_bad_deadline_values_are_refused(monkeypatch):
+    from checkpoints.download import DEADLINE_VAR, RetryPolicy, effective_deadline_s
+
+    with pytest.raises(ValueError, match="deadline must be > 0"):
+        RetryPolicy(deadline_s=0)
+    monkeypatch.setenv(DEADLINE_VAR, "soon")
+    with pytest.raises(ValueError, match=DEADLINE_VAR):
+        effective_deadline_s(RetryPolicy())
