@@ -16,17 +16,25 @@ MM_PER_M = 1000.0
 TRUNCATION_BIAS_MM = 0.5
 
 
+DEFAULT_VALID_RANGE_M = (0.05, 10.0)  # the task cameras: nothing closer than 5 cm; the floor is seen up to ~4.4 m; 32767 = saturated
+
+
 @dataclass(frozen=True)
 class DepthCheck:
-    """depth as uint16 mm (holes = 0), the fraction of holes, and warnings naming what was wrong."""
+    """depth as uint16 mm (holes = 0), the fraction of holes, the fraction of pixels outside the
+    camera's valid range (made holes too), and warnings naming what was wrong."""
 
     depth_mm: np.ndarray
     hole_fraction: float
     warnings: Tuple[str, ...]
+    invalid_fraction: float = 0.0
 
 
-def check_depth(depth_mm: np.ndarray, camera: str = "") -> DepthCheck:
-    """Validate a depth image; ValueError for a wrong shape/dtype, warnings for holes/negatives."""
+def check_depth(depth_mm: np.ndarray, camera: str = "",
+                valid_range_m: Optional[Tuple[float, float]] = DEFAULT_VALID_RANGE_M) -> DepthCheck:
+    """Validate a depth image; ValueError for a wrong shape/dtype, warnings for holes/negatives and
+    for values outside ``valid_range_m`` (saturated: 32767 mm, or closer than the camera can see),
+    which become holes: a depth the camera cannot produce is no measurement."""
     d = np.asarray(depth_mm)
     if d.ndim == 3 and d.shape[2] == 1:
         d = d[..., 0]
@@ -40,10 +48,19 @@ def check_depth(depth_mm: np.ndarray, camera: str = "") -> DepthCheck:
         warnings.append(f"depth[{camera!r}]: {int(neg.sum())} negative values treated as holes")
         d = np.where(neg, 0, d)
     u16 = np.ascontiguousarray(d.astype(np.uint16))
+    invalid = 0.0
+    if valid_range_m is not None:
+        lo, hi = (v * MM_PER_M for v in valid_range_m)
+        bad = (u16 > 0) & ((u16 < lo) | (u16 > hi))
+        invalid = float(bad.mean())
+        if invalid > 0:
+            warnings.append(f"depth[{camera!r}]: {int(bad.sum())} pixels ({invalid:.0%}) outside the camera's valid range "
+                            f"[{valid_range_m[0]:g}, {valid_range_m[1]:g}] m (saturated or implausible); treated as holes")
+            u16 = np.where(bad, np.uint16(0), u16)
     holes = 1.0 - np.count_nonzero(u16) / u16.size
     if holes > 0.5:
         warnings.append(f"depth[{camera!r}]: {holes:.0%} of pixels are holes (zero depth)")
-    return DepthCheck(u16, float(holes), tuple(warnings))
+    return DepthCheck(u16, float(holes), tuple(warnings), invalid)
 
 
 def backproject(

@@ -16,7 +16,7 @@ from scipy.spatial.transform import Rotation
 
 from opa_tasks.poses import Pose
 from perception.camera import CameraView, camera_views
-from perception.depth import backproject, check_depth, depth_at
+from perception.depth import DEFAULT_VALID_RANGE_M, backproject, check_depth, depth_at
 from perception.marker_detection import MarkerDetection, detect_markers
 from perception.marker_pose import object_corner_points, project, solve_points_pnp, solve_tag_pnp
 from perception.refinement import IcpConfig, IcpResult, ModelCloud, refine_icp
@@ -42,6 +42,15 @@ class PerceptionConfig:
     roi_margin_px: int = 6
     plane_rms_m: float = 0.0015  # depth under a tag flatter than this gives the tag's normal
     cameras: Optional[Tuple[str, ...]] = None  # None: every camera of the observation
+    # --- plausibility: a measurement failing one of these is dropped (the object's node goes
+    # stale / missing with a warning naming the camera and the reason), never reported confidently
+    depth_valid_range_m: Tuple[float, float] = DEFAULT_VALID_RANGE_M  # other depths are holes
+    max_invalid_depth_fraction: float = 0.5  # more of the image out of range: the camera's depth is broken
+    depth_scale_tolerance: float = 0.15  # |depth under a tag / its PnP depth - 1| above this: inconsistent
+    icp_disagree_m: float = 0.02  # ICP's solution this far from the marker pose: the two contradict
+    icp_disagree_deg: float = 20.0
+    workspace_min_m: Tuple[float, float, float] = (-2.0, -2.0, -0.5)  # world box any task object lies in
+    workspace_max_m: Tuple[float, float, float] = (2.0, 2.0, 2.5)
 
 
 @dataclass
@@ -115,11 +124,12 @@ class Perceiver:
         off along the ray. The depth under the tag tells both: the right solution predicts a constant
         depth offset (small spread); the median measured/predicted depth rescales the translation;
         a plane fitted to the back-projected tag interior gives its normal, to which the tag's z is
-        turned. Returns None when the depth under the tag is unusable (holes, occlusion).
+        turned. Returns (T, measured/PnP depth ratio), or (None, nan) when the depth under the tag
+        is unusable (holes, occlusion).
         """
         g = np.linspace(-0.35, 0.35, 5) * size
         grid = np.array([[x, y, 0.0] for x in g for y in g])
-        best, best_spread, best_pts = None, np.inf, None
+        best, best_spread, best_pts, best_ratio = None, np.inf, None, float("nan")
         for T in cands:
             pc = grid @ T[:3, :3].T + T[:3, 3]
             if (pc[:, 2] <= 0).any():
@@ -133,11 +143,12 @@ class Perceiver:
             spread = float(np.median(np.abs(diff - np.median(diff))))
             if spread < best_spread:
                 best, best_spread = T.copy(), spread
-                best[:3, 3] *= float(np.median(z[ok] / pc[ok, 2]))
+                best_ratio = float(np.median(z[ok] / pc[ok, 2]))
+                best[:3, 3] *= best_ratio
                 rays = np.linalg.solve(view.K, np.vstack([uv[ok].T, np.ones(ok.sum())])).T
                 best_pts = rays * z[ok, None]
         if best is None:
-            return None
+            return None, float("nan")
         centre = best_pts.mean(axis=0)
         _, sv, vt = np.linalg.svd(best_pts - centre, full_matrices=False)
         normal = vt[2] if vt[2] @ centre < 0 else -vt[2]  # the tag faces the camera
@@ -147,23 +158,25 @@ class Perceiver:
             sn, c = np.linalg.norm(axis), float(np.clip(a @ normal, -1.0, 1.0))
             if sn > 1e-9:
                 best[:3, :3] = Rotation.from_rotvec(axis / sn * np.arctan2(sn, c)).as_matrix() @ best[:3, :3]
-        return best
+        return best, best_ratio
 
-    def _depth_rescaled(self, view: CameraView, depth_mm, T_cam_obj: np.ndarray, markers) -> np.ndarray:
-        """Scale T_cam_obj's translation by the median measured/predicted depth over its tags' interiors."""
+    def _depth_rescaled(self, view: CameraView, depth_mm, T_cam_obj: np.ndarray, markers) -> Tuple[np.ndarray, float]:
+        """Scale T_cam_obj's translation by the median measured/predicted depth over its tags'
+        interiors; returns (T, that ratio) (ratio 1 when the depth is unusable)."""
         g = np.linspace(-0.35, 0.35, 5)
         unit = np.array([[x, y, 0.0] for x in g for y in g])
         pts = np.vstack([m.pose_in_object.transform_points(unit * m.size_m) for m in markers])
         pc = pts @ T_cam_obj[:3, :3].T + T_cam_obj[:3, 3]
         if (pc[:, 2] <= 0).any():
-            return T_cam_obj
+            return T_cam_obj, 1.0
         z = depth_at(depth_mm, (pc @ view.K.T)[:, :2] / pc[:, 2:3])
         ok = np.isfinite(z)
         if ok.sum() < 8:
-            return T_cam_obj
+            return T_cam_obj, 1.0
         out = T_cam_obj.copy()
-        out[:3, 3] *= float(np.median(z[ok] / pc[ok, 2]))
-        return out
+        ratio = float(np.median(z[ok] / pc[ok, 2]))
+        out[:3, 3] *= ratio
+        return out, ratio
 
     def _tag_in_object(self, marker) -> np.ndarray:
         """inv(T_obj_tag) as a matrix, cached per tag."""
@@ -181,7 +194,12 @@ class Perceiver:
             T_cam_tag = r.T
             if depth_mm is not None:
                 cands = [r.T] if r.T_alt is None else [r.T, r.T_alt]
-                checked = self._depth_checked(view, depth_mm, marker.size_m, cands)
+                checked, ratio = self._depth_checked(view, depth_mm, marker.size_m, cands)
+                if checked is not None and abs(ratio - 1.0) > cfg.depth_scale_tolerance:
+                    warn(f"camera {view.name!r}: object {spec.name!r} tag {d.tag_id}: depth under the tag is "
+                         f"{ratio:.2f} x the distance the marker's size gives (tolerance {cfg.depth_scale_tolerance:g}); "
+                         "depth and marker contradict, not measured by this camera")
+                    return None
                 T_cam_tag = r.T if checked is None else checked
             singles.append((r.reprojection_px, T_cam_tag @ self._tag_in_object(marker), marker))
         singles.sort(key=lambda s: s[0])
@@ -198,7 +216,11 @@ class Perceiver:
                 # PnP's own distance is poor for small tags: rescale it by the depth under the tags again
                 T_cam_obj, err = joint.T, joint.reprojection_px
                 if depth_mm is not None:
-                    T_cam_obj = self._depth_rescaled(view, depth_mm, T_cam_obj, used)
+                    T_cam_obj, ratio = self._depth_rescaled(view, depth_mm, T_cam_obj, used)
+                    if abs(ratio - 1.0) > cfg.depth_scale_tolerance:
+                        warn(f"camera {view.name!r}: object {spec.name!r}: depth under its tags is {ratio:.2f} x the "
+                             f"distance their sizes give (tolerance {cfg.depth_scale_tolerance:g}); not measured by this camera")
+                        return None
         if err > cfg.max_reprojection_px:
             warn(f"camera {view.name!r}: object {spec.name!r} tags {[d.tag_id for d in dets]} reproject with "
                  f"{err:.1f} px > {cfg.max_reprojection_px} px; ignored")
@@ -244,19 +266,27 @@ class Perceiver:
 
         views = camera_views(observation, list(cfg.cameras) if cfg.cameras else None)
         depths = {}
+        broken: set = set()
         for v in views:
             if v.depth_mm is None:
                 warn(f"camera {v.name!r}: no depth image; poses from markers only")
                 depths[v.name] = None
                 continue
-            chk = check_depth(v.depth_mm, v.name)
+            chk = check_depth(v.depth_mm, v.name, cfg.depth_valid_range_m)
             for m in chk.warnings:
                 warn(m)
             depths[v.name] = chk.depth_mm
+            if chk.invalid_fraction > cfg.max_invalid_depth_fraction:
+                warn(f"camera {v.name!r}: {chk.invalid_fraction:.0%} of the depth image is outside the valid range "
+                     f"{list(cfg.depth_valid_range_m)} m: the depth sensor is not working; nothing measured by this camera")
+                broken.add(v.name)
 
         detections: Dict[str, List[MarkerDetection]] = {}
         per_obj: Dict[str, List[Tuple[CameraView, Pose, float, float, Tuple[int, ...]]]] = defaultdict(list)
         for v in views:
+            if v.name in broken:
+                detections[v.name] = []
+                continue
             t0 = time.perf_counter()
             dets = detect_markers(v.rgb, backend=cfg.backend, camera=v.name)
             t1 = time.perf_counter()
@@ -298,6 +328,15 @@ class Perceiver:
                 est.icp = refine_icp(pts, model, marker_pose, cfg.icp, cat.get(name).symmetry)
                 est.pose = est.icp.pose
                 t["icp"] += time.perf_counter() - t1
+                if not est.icp.accepted and (est.icp.shift_m > cfg.icp_disagree_m or est.icp.turn_deg > cfg.icp_disagree_deg):
+                    warn(f"camera(s) {list(est.cameras)}: object {name!r}: the depth fits {est.icp.shift_m * 1000:.0f} mm / "
+                         f"{est.icp.turn_deg:.0f} deg away from the marker pose; depth and marker contradict, not measured")
+                    continue
+            lo, hi = np.asarray(cfg.workspace_min_m), np.asarray(cfg.workspace_max_m)
+            if not (np.all(est.pose.p >= lo) and np.all(est.pose.p <= hi)):
+                warn(f"camera(s) {list(est.cameras)}: object {name!r} measured at {np.round(est.pose.p, 2).tolist()} m, "
+                     f"outside the workspace {lo.tolist()}..{hi.tolist()} m; not measured")
+                continue
             estimates[name] = est
 
         own_tracker = tracker if tracker is not None else Tracker()

@@ -46,6 +46,8 @@ class IcpResult:
     rmse_m: float
     n_points: int
     reason: str = ""
+    shift_m: float = 0.0  # how far the ICP solution was from the initial (marker) pose, accepted or not
+    turn_deg: float = 0.0
 
 
 class ModelCloud:
@@ -173,5 +175,5 @@ def refine_icp(
     elif shift > cfg.max_shift_m or turn > cfg.max_turn_deg:
         reason = f"moved {shift * 1000:.0f} mm / {turn:.1f} deg from the marker pose"
     if reason:
-        return IcpResult(init, False, fitness, rmse, len(pts_obj), reason)
-    return IcpResult(refined, True, fitness, rmse, len(pts_obj))
+        return IcpResult(init, False, fitness, rmse, len(pts_obj), reason, float(shift), float(turn))
+    return IcpResult(refined, True, fitness, rmse, len(pts_obj), "", float(shift), float(turn))
