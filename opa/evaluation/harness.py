@@ -211,8 +211,6 @@ def resolve_config(config: EvalConfig) -> EvalConfig:
 
 def run_identity(config: EvalConfig, checkpoint_sha256: Optional[str]) -> dict:
     """The identity a results file is compared on: files by content, defaults made explicit."""
-    from dataclasses import replace
-
     from opa.evaluation.config import normalised_identity, task_default_preference
 
     if config.perturbations != "kinematic" and not config.perturbations.endswith(".h5"):  # 'auto' of a prepared workload
