@@ -18,6 +18,7 @@ the perturbation's pose path.
 from __future__ import annotations
 
 import dataclasses
+import os
 import shutil
 import tempfile
 from dataclasses import dataclass
@@ -26,6 +27,7 @@ from typing import Callable, List, Optional
 
 import numpy as np
 
+from opa.commands import remove_stale_temp_dirs
 from opa.dataset import (PerturbationDataset, atomic_move, load_actions, load_dataset, load_env_states, refuse_overwrite,
                          split_state, state_at, write_fail_labels, write_perturbation)
 from opa_tasks.poses import Pose
@@ -71,7 +73,8 @@ def record_dataset(task: str, n: int, seed: int, out, *, agent, overwrite: bool 
     refuse_overwrite(out, overwrite)
     options = {"scene": "train"} if preference is None else {"scene": "train", "preference": preference.to_dict()}
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=".record-", dir=out.parent))
+    remove_stale_temp_dirs(out.parent, ".record-")
+    tmp = Path(tempfile.mkdtemp(prefix=f".record-{os.getpid()}-", dir=out.parent))
     try:
         env = make_env(task)
         rec = RecordEpisode(env, output_dir=str(tmp), trajectory_name=out.stem, save_video=False,

@@ -5,7 +5,7 @@ import argparse
 import json
 from pathlib import Path
 
-from opa.commands import Command
+from opa.commands import MAX_SEED, Command, check_int, check_output_dir, check_output_file
 
 
 def _args(p: argparse.ArgumentParser) -> None:
@@ -42,6 +42,25 @@ def _args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
+MAX_STEPS = 500  # waypoints of a planned baseline trajectory (memory grows quickly with it)
+MAX_PREFERENCE_DISTANCE_M = 2.0  # the tasks' check_preference bound, checked here before any cell runs
+
+
+def check_args(args: argparse.Namespace) -> None:
+    """Every argument and output path of `opa eval adaptation`, before the scenes are built."""
+    check_int(args.steps, "--steps", 3, MAX_STEPS)
+    check_int(args.seed, "--seed", 0, MAX_SEED)
+    check_int(args.scenes, "--scenes", 0, 1000)
+    check_int(args.trials, "--trials", 1, 1000)
+    check_int(args.workers, "--workers", 1, 256)
+    check_output_file(args.json, "--json")
+    md = args.markdown if args.markdown else str(Path(args.json).with_suffix(".md"))
+    check_output_file(md, "--markdown")
+    check_output_file(Path(args.json).with_name(Path(args.json).stem + ".perturbations.json"), "--json (its .perturbations.json)")
+    if args.plots:
+        check_output_dir(args.plots, "--plots")
+
+
 def _config(args: argparse.Namespace, task: str):
     from opa.evaluation.config import (EvalConfig, parse_adapt_objects, parse_budgets, parse_methods,
                                        parse_preference_json)
@@ -49,6 +68,8 @@ def _config(args: argparse.Namespace, task: str):
 
     task_class(task)  # unknown task -> ValueError listing the known ones
     pref = parse_preference_json(args.preference, task)
+    if pref is not None and pref.distance > MAX_PREFERENCE_DISTANCE_M:
+        raise ValueError(f"--preference 'distance' must be in [0, {MAX_PREFERENCE_DISTANCE_M}] m, got {pref.distance}")
     return EvalConfig(task=task, methods=parse_methods(args.methods), budgets=parse_budgets(args.budgets),
                       scenes=args.scenes, trials=args.trials, seed=args.seed, poses=args.poses,
                       preference=pref.to_dict() if pref is not None else None, clock=args.clock,
@@ -67,6 +88,8 @@ def task_results_path(json_path: Path, task: str) -> Path:
 def _run(args: argparse.Namespace) -> int:
     import os
 
+    check_args(args)
+
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     import torch
 
@@ -80,6 +103,8 @@ def _run(args: argparse.Namespace) -> int:
     tasks = list(TASKS) if args.task == "all" else [args.task]
     configs = [_config(args, t) for t in tasks]  # every argument checked before any work
     paths = [task_results_path(json_path, t) for t in tasks] if args.task == "all" else [json_path]
+    for path in (paths if args.task == "all" else []):
+        check_output_file(path, "--json (its per-task results file)")
     docs, wall = {}, 0.0
     for cfg, path in zip(configs, paths):
         res = run(cfg, path, progress=not args.no_progress)
@@ -123,10 +148,10 @@ def _stats_run(args: argparse.Namespace) -> int:
     tasks = list(TASKS) if args.task == "all" else [args.task]
     for t in tasks:
         task_class(t)
-    if not 1 <= args.n <= 1000:
-        raise ValueError(f"--n must be in [1, 1000], got {args.n}")
-    if args.seed < 0:
-        raise ValueError(f"--seed must be >= 0, got {args.seed}")
+    check_int(args.n, "--n", 1, 1000)
+    check_int(args.seed, "--seed", 0, MAX_SEED)
+    if args.json:
+        check_output_file(args.json, "--json")
     out = {}
     for t in tasks:
         st = scene_stats(t, args.n, new_scene_seeds(args.seed, 1)[0])  # the candidate seeds of `eval adaptation`

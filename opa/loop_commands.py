@@ -11,7 +11,7 @@ import sys
 import time
 from pathlib import Path
 
-from opa.commands import Command, write_json
+from opa.commands import MAX_SEED, Command, Interrupted, check_int, check_output_dir, check_output_file, write_json
 
 DEFAULT_TASK = "OPA-CanInspection-v1"
 DEFAULT_CHECKPOINT = "opa_3d"
@@ -51,6 +51,9 @@ def _demo_args(p: argparse.ArgumentParser) -> None:
 
 
 def _demo_run(args) -> int:
+    check_output_file(args.json, "--json")  # output paths before any episode runs
+    check_output_dir(args.out, "--out")
+    check_int(args.new_scenes, "--new-scenes", 1, 100)
     _single_thread()
     from opa.demo import NEW_SCENE_SEEDS, DemoConfig, format_table, run_demo
     from opa_tasks.preference import Preference
@@ -74,7 +77,11 @@ def _demo_run(args) -> int:
                      new_scene_seeds=seeds, dataset=Path(args.dataset) if args.dataset else None,
                      perturbation_index=args.perturbation_index, budget_s=args.budget_s, video=not args.no_video,
                      progress=sys.stderr.isatty())
-    res = run_demo(cfg)
+    try:
+        res = run_demo(cfg)
+    except Interrupted as exc:
+        raise exc.with_kept(f"the demo's files are written only at its end, nothing new in {cfg.out}; "
+                            "run `opa demo` again (it starts over)") from None
     t = res.table
     print(f"task {t['task']}, checkpoint {t['checkpoint']}, preference {json.dumps(t['preference'])}")
     print(f"scene graph: {'perception every %d steps' % cfg.perception_every if cfg.perception else 'ground truth'}; "
@@ -108,6 +115,9 @@ def _record_args(p: argparse.ArgumentParser) -> None:
 
 
 def _record_run(args) -> int:
+    check_output_file(args.out, "--out")
+    check_int(args.n, "--n", 1, 10_000)
+    check_int(args.seed, "--seed", 0, MAX_SEED - 10_000)
     _single_thread()
     from tqdm import tqdm
 
@@ -121,9 +131,14 @@ def _record_run(args) -> int:
         pref = Preference.from_json(args.preference, base=_env_class(load_task_module(args.task)).DEFAULT_PREFERENCE)
     t0 = time.perf_counter()
     bar = tqdm(total=args.n, desc="recording", disable=not sys.stderr.isatty())
-    ds = record_dataset(args.task, args.n, args.seed, args.out, agent=load_agent(args.checkpoint), overwrite=args.overwrite,
-                        progress=lambda i: bar.update(1), preference=pref)
-    bar.close()
+    try:
+        ds = record_dataset(args.task, args.n, args.seed, args.out, agent=load_agent(args.checkpoint),
+                            overwrite=args.overwrite, progress=lambda i: bar.update(1), preference=pref)
+    except Interrupted as exc:
+        raise exc.with_kept(f"nothing written to {args.out} (episodes are moved into place only once all {args.n} "
+                            "are recorded; the temporary folder was removed); run the same command again") from None
+    finally:
+        bar.close()
     print(f"wrote {ds.h5_path} and {ds.json_path}: {len(ds.episodes)} episodes of {ds.env_id} in {time.perf_counter() - t0:.1f} s")
     return 0
 
@@ -158,6 +173,7 @@ def _replay_args(p: argparse.ArgumentParser) -> None:
 
 
 def _replay_run(args) -> int:
+    check_output_file(args.json, "--json")
     _single_thread()
     from opa.dataset_record import replay_dataset
 
@@ -181,6 +197,7 @@ def _bench_args(p: argparse.ArgumentParser) -> None:
 
 
 def _bench_run(args) -> int:
+    check_output_file(args.json, "--json")
     _single_thread()
     from opa.bench_episode import run_bench
     from opa.runner import load_agent

@@ -10,13 +10,22 @@ metric: `opa.evaluation.metrics.METRICS` (preference_success, position_loss_m, r
 rotation_at_closest_rad, rotation_loss_half_angle_rad, collision_rate, goal_reached_rate).
 
 Resuming: a file whose "config" differs from this run's identity is refused (ValueError, file
-untouched), and so is a file of the old protocol (format 1); cells already in the file are skipped. Every write goes to a temporary file that then
-replaces the old one, so an interrupted run never leaves a half-written file.
+untouched), and so is a file of the old protocol (format 1); cells already in the file are skipped.
+The identity records files by content (the checkpoint's and the dataset's sha256, see
+`config.normalised_identity`), not by path. Every write goes to a temporary file that then replaces
+the old one, so an interrupted run never leaves a half-written file.
+
+Concurrent runs: a run holds an exclusive `fcntl` lock on the sidecar `<json>.lock` from before it
+reads the file until it has written its last cell. A second run on the same file is refused at
+once (ValueError naming the file and the holder's pid), never merged: two runs of one
+configuration would compute the same cells twice, and of two configurations one would be refused
+anyway. The lock goes with the process (also on kill -9), so a stale `.lock` file never blocks.
 """
 from __future__ import annotations
 
 import json
 import os
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Dict, Iterable, List, Optional
 
@@ -28,10 +37,70 @@ from opa.evaluation.metrics import per_scene_values
 FORMAT = 2
 
 
+def dataset_sha256(source: str) -> Optional[str]:
+    """sha256 of a perturbation dataset given as a path (absolute, or relative to the cwd or the
+    repository); None for "kinematic"."""
+    from checkpoints.download import sha256_file
+    from opa.evaluation.perturbations import REPO
+
+    if source == "kinematic":
+        return None
+    p = Path(source)
+    if not p.is_file() and (REPO / p).is_file():
+        p = REPO / p
+    return sha256_file(p)
+
+
+def lock_path(path: Path) -> Path:
+    path = Path(path)
+    return path.with_name(path.name + ".lock")
+
+
+@contextmanager
+def results_lock(path: Path):
+    """Hold the exclusive lock of results file `path` (sidecar `<path>.lock`) or refuse at once."""
+    import fcntl
+
+    lp = lock_path(path)
+    lp.parent.mkdir(parents=True, exist_ok=True)
+    while True:
+        fd = os.open(lp, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            try:
+                holder = os.read(fd, 64).decode(errors="replace").strip() or "?"
+            finally:
+                os.close(fd)
+            raise ValueError(f"--json {path}: another run (pid {holder}) is writing this results file (lock {lp}); "
+                             "wait for it to finish, or choose another --json. Nothing was changed") from None
+        # the holder before us may have removed the lock file after we opened it: lock the current one
+        try:
+            same = os.fstat(fd).st_ino == os.stat(lp).st_ino
+        except FileNotFoundError:
+            same = False
+        if same:
+            break
+        os.close(fd)
+    try:
+        os.ftruncate(fd, 0)
+        os.write(fd, f"{os.getpid()}\n".encode())
+        yield lp
+    finally:
+        try:
+            os.unlink(lp)
+        except FileNotFoundError:
+            pass
+        os.close(fd)
+
+
 class ResultsFile:
-    def __init__(self, path: Path, config: EvalConfig) -> None:
+    def __init__(self, path: Path, config: EvalConfig, identity: Optional[dict] = None) -> None:
+        """identity: what decides the numbers (default `config.identity()`; the harness passes the
+        normalised one, with files replaced by their sha256)."""
         self.path = Path(path)
         self.config = config
+        self.identity = json.loads(json.dumps(identity if identity is not None else config.identity()))
         self.cells: Dict[str, dict] = {}
         self.wall_time_s = 0.0
         self.scenes: Optional[dict] = None  # SceneSetReport.to_dict() of the run
@@ -52,8 +121,8 @@ class ResultsFile:
         if not isinstance(doc, dict) or doc.get("format") != FORMAT or "config" not in doc:
             raise ValueError(f"--json {self.path}: exists but is not a results file of `opa eval adaptation` "
                              f"(format {FORMAT}); move it away or choose another --json")
-        mine = self.config.identity()
-        theirs = doc["config"]
+        mine = self.identity
+        theirs = self._comparable(dict(doc["config"]), doc.get("cells", {}))
         if theirs != json.loads(json.dumps(mine)):
             diff = sorted(k for k in set(mine) | set(theirs) if json.dumps(mine.get(k)) != json.dumps(theirs.get(k)))
             raise ValueError(f"--json {self.path} holds results of another configuration (differs in {diff}: file "
@@ -62,6 +131,24 @@ class ResultsFile:
         self.cells = dict(doc.get("cells", {}))
         self.scenes = doc.get("scenes")
         self.wall_time_s = float(doc.get("wall_time_s", 0.0))
+
+    def _comparable(self, theirs: dict, cells: dict) -> dict:
+        """The stored identity, made comparable with this run's: a dataset recorded by path (files of
+        before content hashing) by the sha256 of that file now, no preference by the task's default;
+        the checkpoint only when the file holds OPA cells (it decides no other method's numbers, so a
+        file of baseline cells adopts this run's checkpoint)."""
+        p = theirs.get("perturbations")
+        if isinstance(p, str) and p.endswith(".h5") and isinstance(self.identity.get("perturbations"), dict):
+            theirs["perturbations"] = {"dataset_sha256": dataset_sha256(p)}
+        if not any(k.startswith("opa|") for k in cells) and "checkpoint" in self.identity:
+            theirs["checkpoint"] = self.identity["checkpoint"]
+        elif isinstance(theirs.get("checkpoint"), str) and isinstance(self.identity.get("checkpoint"), dict):
+            theirs["checkpoint"] = {"unverified": theirs["checkpoint"]}  # OPA cells of weights known by name only
+        if theirs.get("preference") is None:  # recorded before defaults were made explicit
+            from opa.evaluation.config import task_default_preference
+
+            theirs["preference"] = task_default_preference(theirs.get("task", self.config.task)).to_dict()
+        return json.loads(json.dumps(theirs))
 
     def done(self, method: str, budget: float, trial: int) -> bool:
         return cell_key(method, budget, trial) in self.cells
@@ -73,13 +160,17 @@ class ResultsFile:
         return aggregate(self.cells.values(), self.config.methods, self.config.budgets, self.config.trials)
 
     def save(self) -> None:
-        doc = {"format": FORMAT, "config": self.config.identity(), "run": self.config.to_dict(),
+        doc = {"format": FORMAT, "config": self.identity, "run": self.config.to_dict(),
                "scenes": self.scenes, "results": self.aggregate(), "wall_time_s": self.wall_time_s,
                "cells": dict(sorted(self.cells.items()))}
         self.path.parent.mkdir(parents=True, exist_ok=True)
         tmp = self.path.with_name(f".{self.path.name}.{os.getpid()}.tmp")
-        tmp.write_text(json.dumps(doc, indent=1, sort_keys=False))
-        os.replace(tmp, self.path)
+        try:
+            tmp.write_text(json.dumps(doc, indent=1, sort_keys=False))
+            os.replace(tmp, self.path)
+        except BaseException:
+            tmp.unlink(missing_ok=True)
+            raise
 
 
 def _stats(values) -> dict:
