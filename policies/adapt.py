@@ -1,72 +1,94 @@
-"""One-shot adaptation from one physical correction (paper sec. V-B), with the reference code's defects fixed.
+"""One-shot adaptation from one physical correction (paper sec. V-B), as the authors ran it.
 
-Only the adaptable objects' (c_P, c_R, offset) change; the core weights and the start/goal
-features are frozen (their requires_grad is off while adapting). The perturbation's start and end
-pose are linearly interpolated (slerp for the orientation) into T waypoints x*_1..x*_T
-(T = length / step, clipped to [2, max_rollout_steps]). Loss per random restart:
+Only object features (c_P, c_R, offset) change; the core weights and the start/goal features are
+frozen (their requires_grad is off while adapting).
 
-  position: the policy is rolled out open-loop from the start pose with a differentiable step of
-      |end - start| / T, so early mistakes are paid for later, and *every* object of the graph acts on
-      every step (the reference code only looked at object 0):
-      L_P = sum_t (t/T) |x_t - x*_t|^2 / step^2 / sum_t (t/T)
-  rotation: at the correction's own states x*_{t-1} the desired orientation should be the human's at
-      waypoint t: L_R = sum_t (t/T)^12 rot_loss(w(x*_{t-1}), R*_t) / sum_t (t/T)^12 (steep weights:
-      what the human ends with is what they want; slerped middle orientations are only a guess).
+Targets (as the authors' experiments): the perturbation's start and end position are linearly
+interpolated into `waypoints` positions x*_0..x*_{T-1}; the desired orientation at every waypoint is
+the *final* orientation of the correction (what the human ends with is what they want).
 
-Restarts run as one batch: restart 0 starts from the current features, restart 1 from "ignore", the
-rest uniformly in the learned ranges (c_P within repel..attract; c_R within ignore..care, i.e. the
-ROTATION bounds; offsets uniform on SO(3) / the circle). After every Adam step features are clipped
-to their learned ranges, quaternions renormalised, angles wrapped; a restart that produces a
-non-finite value goes back to its best finite state. L_P depends only on c_P and L_R only on
-(c_R, offset), so each part keeps its own best restart. Stops at the time budget, at `max_iters`,
-or when the restarts' summed best loss improved by less than `tol` (relative) over `patience`
-iterations (converged).
+Losses, per candidate and random restart (the two parts are separate problems with separate restarts):
+  position: the policy is rolled out open-loop from x*_0 for T-1 differentiable steps of
+      |x*_{T-1} - x*_0| / (T-1); L_P = mean_t | |x_t - o| - |x*_t - o| | over the adapted object(s) o
+      (the authors' distance-to-object profile: it asks for the preferred *distance*, not for the
+      world-frame path, which is what carries over to a new scene).
+  rotation: at the correction's states x*_0..x*_{T-2} the desired orientation should be the final
+      one: L_R = mean_t rot_loss(w(x*_t), R*) (3-D: 2 - <x,x*> - <y,y*>; 2-D: 1 - <w,w*>).
+
+Attribution (which object the correction is about): the candidates are the objects the correction
+passes within NEAR_SRD size-relative distances of. Each candidate is adapted *alone* (all candidates
+x restarts in one batch); its score is the relative decrease of the object-agnostic losses
+(waypoint position error and L_R) over the unadapted features, and the best-scoring candidate is the
+attributed object — the authors' inspector-only graph is the special case of one candidate.
+`names=` (the paper's oracle attribution) adapts exactly those objects, jointly. No candidate →
+stop_reason "no_object"; no candidate that lowers the losses → "no_improvement"; both leave every
+feature unchanged and converged False.
+
+Restarts: position: current, "ignore", then uniform over the learned position types' box widened by
+a quarter of its span on each side; rotation: current, then c_R uniform over the learned rotation
+box and offsets uniform on SO(3) (normalised 4-D Gaussians; 2-D: uniform angles). c_P is NOT
+clipped to [repel, attract] (that pinned every correction at "attract"); it and c_R are only held
+within `feature_bound` spans of their box's centre (a generous norm bound: beyond it the network
+was never trained, so a feature there means nothing). Offsets are renormalised / wrapped; a restart
+that produces non-finite values goes back to its best finite state with its Adam moments reset.
+Budget: position gets `pos_budget_fraction` of it, rotation the rest; each phase also stops at
+`max_iters` or when the restarts' summed best loss improved by less than `tol` over `patience`.
 """
 from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from typing import Dict, List, Optional, Sequence, Union
+from typing import Dict, List, Optional, Sequence, Tuple, Union
 
 import numpy as np
 import torch
-from scipy.spatial.transform import Rotation, Slerp
 
 from opa_tasks.feedback import Perturbation
 from opa_tasks.poses import Pose
 from perception.scene_graph import SceneGraph
 from policies.agent import OPAAgent
-from policies.geometry import angle_to_vec, matrix_to_6d, rotation_loss
+from policies.geometry import rotation_loss
 from policies.inputs import node_features, node_tensors
 from policies.model import ObjectFeatures, OPAPolicy
-from policies.scene import SceneTensors, pose_position, pose_rotation, yaw_of
+from policies.scene import SceneTensors, encode_pose_rotation, pose_position, pose_rotation
 from policies.units import to_units
+
+NEAR_SRD = 2.0
+STOP_REASONS = ("converged", "budget", "max_iters", "no_object", "no_improvement")
 
 
 @dataclass(frozen=True)
 class AdaptConfig:
-    restarts: int = 8
-    lr: float = 0.25  # Adam step, as a fraction of each feature's learned range (offsets: quaternion units / rad)
-    max_iters: int = 150
-    max_rollout_steps: int = 6
-    step_m: float = 0.02  # nominal policy step, sets T; ignored when adapting an OPAAgent (its step_m is used)
+    restarts: int = 8  # position restarts per candidate
+    rot_restarts: int = 16  # rotation restarts per candidate: offsets on SO(3) need more
+    lr: float = 0.25  # Adam step, as a fraction of each feature's learned span (offsets: quaternion units / rad)
+    max_iters: int = 150  # per phase
+    waypoints: int = 5  # T, as the authors
+    pos_budget_fraction: float = 0.5
+    feature_bound: float = 1.5  # |c - centre| <= feature_bound * |span| of the learned types
+    min_translation_m: float = 0.02  # shorter corrections carry no position information (one policy step)
+    min_score: float = 0.05  # relative loss decrease a candidate must reach to be attributed
     tol: float = 5e-3
     patience: int = 5
-    rot_weight: float = 1.0
-    rot_weight_power: float = 12.0  # waypoint t weighs (t/T)^power in the rotation loss: the end pose matters most
     seed: int = 0
 
     def __post_init__(self) -> None:
-        if self.restarts < 1:
-            raise ValueError(f"adapt restarts must be >= 1, got {self.restarts}")
-        if self.max_rollout_steps < 2:
-            raise ValueError(f"adapt max_rollout_steps must be >= 2, got {self.max_rollout_steps}")
+        for name in ("restarts", "rot_restarts", "max_iters"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"adapt {name} must be >= 1, got {getattr(self, name)}")
+        if self.waypoints < 2:
+            raise ValueError(f"adapt waypoints must be >= 2, got {self.waypoints}")
+        if not 0.0 < self.pos_budget_fraction < 1.0:
+            raise ValueError(f"adapt pos_budget_fraction must be in (0, 1), got {self.pos_budget_fraction}")
 
 
 @dataclass
 class AdaptResult:
     """features: adapted features per object name; loss_history: best total loss after each
-    iteration; wall_time_s; converged: stopped because the loss stopped improving (not budget/iters)."""
+    iteration (position phase, then rotation phase); converged: every phase stopped because its loss
+    stopped improving; attributed: the object(s) the correction was attributed to (() when none);
+    candidates: the objects considered; loss_decrease: per candidate, the relative decrease of the
+    position + rotation losses when that candidate alone is adapted (oracle mode: the given group)."""
 
     features: Dict[str, ObjectFeatures]
     loss_history: List[float]
@@ -74,11 +96,15 @@ class AdaptResult:
     converged: bool
     iterations: int
     restarts: int
-    best_restart: tuple  # (position restart, rotation restart)
+    best_restart: tuple  # (position restart, rotation restart) of the attributed group
     position_loss: float
     rotation_loss: float
     stop_reason: str = ""
     cpu_time_s: float = 0.0  # process CPU time: the wall time without other processes' share of the cores
+    attributed: Tuple[str, ...] = ()
+    candidates: Tuple[str, ...] = ()
+    loss_decrease: Dict[str, float] = field(default_factory=dict)
+    mode: str = "auto"  # "auto" (attribution by loss decrease) or "oracle" (names given)
 
 
 def validate_perturbation(perturbation: Perturbation) -> None:
@@ -94,38 +120,113 @@ def validate_perturbation(perturbation: Perturbation) -> None:
             raise ValueError(f"perturbation pose {i} contains NaN or infinite values: {p.to_list()}")
 
 
-def _targets(perturbation: Perturbation, dim: int, step_units: float, max_steps: int):
-    p0, p1 = perturbation.start, perturbation.end
-    x0, x1 = pose_position(p0, dim), pose_position(p1, dim)
-    length = float(np.linalg.norm(x1 - x0))
-    T = int(np.clip(np.ceil(length / step_units), 2, max_steps))
-    s = np.arange(1, T + 1) / T
-    xs = x0[None] + s[:, None] * (x1 - x0)[None]
+def random_offsets(gen: torch.Generator, shape: tuple, dim: int) -> torch.Tensor:
+    """Offsets uniform on SO(3) (unit quaternions from normalised 4-D Gaussians, wxyz) or on the circle."""
     if dim == 2:
-        a0, a1 = yaw_of(p0.R), yaw_of(p1.R)
-        da = (a1 - a0 + np.pi) % (2 * np.pi) - np.pi
-        enc = np.stack([np.cos(a0 + s * da), np.sin(a0 + s * da)], 1)
-    else:
-        rots = Slerp([0.0, 1.0], Rotation.concatenate([p0.rotation, p1.rotation]))(s).as_matrix()
-        enc = np.concatenate([rots[:, :, 0], rots[:, :, 1]], 1)
-    return x0, xs, enc, length, T
+        return (torch.rand(shape + (1,), generator=gen) * 2 - 1) * np.pi
+    q = torch.randn(shape + (4,), generator=gen)
+    return q / q.norm(dim=-1, keepdim=True)
+
+
+def objects_near_correction(policy: OPAPolicy, scene: SceneTensors, perturbation: Perturbation) -> List[str]:
+    """Objects the correction (its poses and the straight start-end segment) passes within NEAR_SRD
+    size-relative distance of; [] when it is far from every object (nothing to attribute it to)."""
+    if len(scene.names) == 0:
+        return []
+    dim = policy.config.dim
+    pts = np.array([pose_position(p, dim) for p in perturbation.poses])
+    pts = np.concatenate([pts, pts[0] + np.linspace(0, 1, 11)[:, None] * (pts[-1] - pts[0])[None]])
+    d = np.linalg.norm(pts[:, None] - scene.positions.numpy()[None].astype(float), axis=-1)
+    srd = (d / (scene.radii.numpy()[None].astype(float) + policy.config.agent_radius)).min(0)
+    return [n for n, v in zip(scene.names, srd) if v < NEAR_SRD]
+
+
+def _bounded(c: torch.Tensor, centre: torch.Tensor, radius: float) -> torch.Tensor:
+    """c held within `radius` (norm) of `centre`: the generous bound of the trained feature region."""
+    rel = c - centre
+    n = rel.norm(dim=-1, keepdim=True).clamp(min=1e-9)
+    return centre + rel * torch.clamp(radius / n, max=1.0)
+
+
+class _Problem:
+    """Tensors shared by both phases: targets, node geometry, fixed features, candidate groups.
+
+    Batch layout: B = G groups x R restarts, row g * R + r. A group is the set of objects adapted
+    together (auto mode: one candidate each; oracle mode: one group of the given names)."""
+
+    def __init__(self, policy: OPAPolicy, scene: SceneTensors, current: Dict[str, ObjectFeatures],
+                 groups: List[List[str]], perturbation: Perturbation, start: Pose, goal: Pose, cfg: AdaptConfig) -> None:
+        self.policy, self.scene, self.cfg, self.dim = policy, scene, cfg, policy.config.dim
+        f32 = lambda a: torch.as_tensor(np.asarray(a, dtype=np.float32))
+        names = list(scene.names)
+        self.G, self.N = len(groups), len(names)
+        self.mask = torch.tensor([[n in g for n in names] for g in groups])  # (G, N)
+        self.fixed = [f32(np.array([getattr(current[n], k) for n in names])) for k in ("c_p", "c_r", "offset")]
+        x0, x1 = pose_position(perturbation.start, self.dim), pose_position(perturbation.end, self.dim)
+        T = cfg.waypoints
+        self.xs = f32(x0[None] + np.linspace(0, 1, T)[:, None] * (x1 - x0)[None])  # (T, d)
+        self.length = float(np.linalg.norm(x1 - x0))
+        self.step = self.length / (T - 1)
+        self.w_star = f32(encode_pose_rotation(perturbation.end, self.dim))
+        self.obj_p = scene.positions
+        self.gt_dist = (self.xs[1:, None] - self.obj_p[None]).norm(dim=-1)  # (T-1, N)
+        self.nt_args = (f32(pose_position(start, self.dim)), f32(pose_rotation(start, self.dim)),
+                        f32(pose_position(goal, self.dim)), f32(pose_rotation(goal, self.dim)))
+
+    def full(self, k: int, own: torch.Tensor) -> torch.Tensor:
+        """(G, R, N, F) group parameters -> (G*R, N, F) features of every object (others fixed)."""
+        G, R = own.shape[:2]
+        f = torch.where(self.mask[:, None, :, None], own, self.fixed[k][None, None])
+        return f.reshape(G * R, self.N, -1)
+
+    def position_losses(self, c_p: torch.Tensor):
+        """Rollout from x*_0; returns (distance-profile loss, waypoint error), each (G, R)."""
+        G, R = c_p.shape[:2]
+        nt = node_tensors(self.policy, self.scene, *self.nt_args, batch=G * R)
+        fp, _, _ = node_features(self.policy, self.full(0, c_p), self.fixed[1][None].expand(G * R, -1, -1),
+                                 self.fixed[2][None].expand(G * R, -1, -1))
+        x = self.xs[0][None].expand(G * R, -1)
+        prof, wp = 0.0, 0.0
+        for t in range(1, len(self.xs)):  # open-loop, differentiable rollout: every object acts on every step
+            v, _ = self.policy.position_action(x, nt.pos_p, nt.pos_r, fp, nt.goal)
+            x = x + self.step * v
+            d = (x[:, None] - self.obj_p[None]).norm(dim=-1)  # (B, N)
+            prof = prof + (d - self.gt_dist[t - 1][None]).abs()
+            wp = wp + (x - self.xs[t][None]).norm(dim=-1)
+        m = self.mask.float()[:, None].expand(G, R, self.N).reshape(G * R, self.N)
+        prof = (prof * m).sum(-1) / m.sum(-1) / (len(self.xs) - 1)
+        return prof.reshape(G, R), (wp / (len(self.xs) - 1)).reshape(G, R)
+
+    def rotation_losses(self, c_r: torch.Tensor, off: torch.Tensor) -> torch.Tensor:
+        """Desired orientation at x*_0..x*_{T-2} vs the final orientation; (G, R)."""
+        G, R = c_r.shape[:2]
+        T1 = len(self.xs) - 1
+        B = G * R
+        nt = node_tensors(self.policy, self.scene, *self.nt_args, batch=B * T1)
+        _, fr, fo = node_features(self.policy, self.fixed[0][None].expand(B, -1, -1), self.full(1, c_r), self.full(2, off))
+        rep = lambda t: t.unsqueeze(1).expand((B, T1) + t.shape[1:]).reshape((B * T1,) + t.shape[1:])
+        agent = self.xs[:-1][None].expand(B, -1, -1).reshape(B * T1, self.dim)
+        w, _ = self.policy.rotation_action(agent, nt.rot_p, nt.rot_r, nt.rot_R, rep(fo), rep(fr))
+        return rotation_loss(w, self.w_star[None]).reshape(G, R, T1).mean(-1)
 
 
 class _Adam:
-    """Adam on a few tensors (plain, so the first call costs nothing extra and per-restart state can be reset)."""
+    """Adam on a few tensors, with per-restart moment reset. Not torch.optim.Adam: its first
+    construction in a process imports torch._dynamo (~1.5 s here), which would eat the whole budget."""
 
     def __init__(self, params, lrs, b1: float = 0.9, b2: float = 0.999, eps: float = 1e-8) -> None:
         self.params, self.lrs, self.b1, self.b2, self.eps, self.t = params, lrs, b1, b2, eps, 0
         self.m = [torch.zeros_like(p) for p in params]
         self.v = [torch.zeros_like(p) for p in params]
 
+    @torch.no_grad()
     def step(self) -> None:
         self.t += 1
         c1, c2 = 1 - self.b1 ** self.t, 1 - self.b2 ** self.t
         for p, m, v, lr in zip(self.params, self.m, self.v, self.lrs):
             if p.grad is None:
                 continue
-            g = torch.nan_to_num(p.grad, nan=0.0, posinf=0.0, neginf=0.0)
+            g = torch.nan_to_num(p.grad, nan=0.0, posinf=0.0, neginf=0.0)  # one bad restart must not poison the rest
             m.mul_(self.b1).add_(g, alpha=1 - self.b1)
             v.mul_(self.b2).addcmul_(g, g, value=1 - self.b2)
             p.sub_(lr * (m / c1) / ((v / c2).sqrt() + self.eps))
@@ -136,48 +237,95 @@ class _Adam:
             v[rows] = 0.0
 
 
-def _random_offsets(gen: torch.Generator, shape, dim: int) -> torch.Tensor:
-    if dim == 2:
-        return (torch.rand(shape + (1,), generator=gen) * 2 - 1) * np.pi
-    q = torch.randn(shape + (4,), generator=gen)
-    return q / q.norm(dim=-1, keepdim=True)
+def _descend(params: List[torch.Tensor], lrs: List[float], loss_fn, project, deadline: float, cfg: AdaptConfig):
+    """Batched Adam over restarts. loss_fn() -> (objective (G, R), side (G, R)); project() after each
+    step. Returns best params, best objective, side loss at the best, history, iterations, stop reason."""
+    opt = _Adam(params, lrs)
+    best = [p.detach().clone() for p in params]
+    best_l = best_side = None
+    history: List[float] = []
+    sums: List[float] = []
+    stop, it = "max_iters", 0
+    for it in range(1, cfg.max_iters + 1):
+        obj, side = loss_fn()
+        fin = torch.isfinite(obj)
+        with torch.no_grad():
+            if best_l is None:
+                best_l, best_side = torch.full_like(obj, float("inf")), side.detach().clone()
+            imp = fin & (obj < best_l)
+            best_l = torch.where(imp, obj.detach(), best_l)
+            best_side = torch.where(imp, side.detach(), best_side)
+            for b, p in zip(best, params):
+                b[imp] = p.detach()[imp]
+        history.append(float(best_l.min()))
+        sums.append(float(best_l[torch.isfinite(best_l)].sum()))
+        if time.perf_counter() >= deadline:
+            stop = "budget"
+            break
+        if len(sums) > cfg.patience and sums[-1 - cfg.patience] - sums[-1] <= cfg.tol * max(abs(sums[-1 - cfg.patience]), 1e-6):
+            stop = "converged"
+            break
+        for p in params:
+            p.grad = None
+        obj[fin].sum().backward()
+        opt.step()
+        with torch.no_grad():
+            project()
+            bad = ~torch.stack([torch.isfinite(p).flatten(2).all(-1) for p in params]).all(0)
+            if bad.any():  # back to the restart's best finite state, with fresh Adam moments
+                for b, p in zip(best, params):
+                    p[bad] = b[bad]
+                opt.reset(bad)
+    return best, best_l, best_side, history, it, stop
 
 
-NEAR_SRD = 2.0
+def _feature_box(policy: OPAPolicy, key: str):
+    lo, hi = (torch.tensor(b, dtype=torch.float32) for b in policy.feature_bounds()[key])
+    span = (hi - lo).clamp(min=1e-3)
+    return lo, span, 0.5 * (lo + hi), float(span.norm())
 
 
-def objects_near_correction(policy: OPAPolicy, scene: SceneTensors, perturbation: Perturbation) -> List[str]:
-    """Objects the correction passes within NEAR_SRD size-relative distance of (else the nearest one).
-
-    Only these are adapted by default: an object the correction never comes near gets (almost) no
-    gradient, and Adam, which normalises step sizes, would still walk its features to random values."""
-    dim = policy.config.dim
-    pts = np.array([pose_position(p, dim) for p in perturbation.poses])
-    x0, x1 = pts[0], pts[-1]
-    pts = np.concatenate([pts, x0[None] + np.linspace(0, 1, 11)[:, None] * (x1 - x0)[None]])
-    d = np.linalg.norm(pts[:, None] - scene.positions.numpy()[None].astype(float), axis=-1)
-    srd = (d / (scene.radii.numpy()[None].astype(float) + policy.config.agent_radius)).min(0)
-    near = [n for n, v in zip(scene.names, srd) if v < NEAR_SRD]
-    return near or [scene.names[int(np.argmin(srd))]]
+def _position_phase(pb: _Problem, current: Dict[str, ObjectFeatures], ign: ObjectFeatures, deadline: float, gen):
+    cfg, R, G, N = pb.cfg, pb.cfg.restarts, pb.G, pb.N
+    lo, span, centre, radius = _feature_box(pb.policy, "c_p")
+    c_p = lo + span * (torch.rand((G, R, N, len(lo)), generator=gen) * 1.5 - 0.25)
+    c_p[:, 0] = pb.fixed[0]
+    if R > 1:
+        c_p[:, 1] = torch.tensor(ign.c_p, dtype=torch.float32)
+    c_p.requires_grad_(True)
+    proj = lambda: c_p.copy_(_bounded(c_p, centre, cfg.feature_bound * radius))
+    return _descend([c_p], [cfg.lr * float(span.mean())], lambda: pb.position_losses(c_p), proj, deadline, cfg)
 
 
-def adapt(agent_or_policy: Union[OPAAgent, OPAPolicy], graph: SceneGraph, perturbation: Perturbation,
-          budget_s: float = 1.0, *, start: Optional[Pose] = None, goal: Optional[Pose] = None,
-          names: Optional[Sequence[str]] = None, config: Optional[AdaptConfig] = None,
-          initial: Optional[Dict[str, ObjectFeatures]] = None) -> AdaptResult:
-    """Adapt the objects' features to one perturbation (poses in the frame of the agent pose).
+def _rotation_phase(pb: _Problem, deadline: float, gen):
+    cfg, R, G, N, dim = pb.cfg, pb.cfg.rot_restarts, pb.G, pb.N, pb.dim
+    lo, span, centre, radius = _feature_box(pb.policy, "c_r")
+    c_r = lo + span * torch.rand((G, R, N, len(lo)), generator=gen)  # the ROTATION box, not the position one
+    off = random_offsets(gen, (G, R, N), dim)
+    c_r[:, 0], off[:, 0] = pb.fixed[1], pb.fixed[2]
+    c_r.requires_grad_(True)
+    off.requires_grad_(True)
 
-    agent_or_policy: an `OPAAgent` (its features are the starting point and are updated in place;
-        start/goal default to the agent's) or an `OPAPolicy` (start and goal must be given).
-    names: objects to adapt (default: `objects_near_correction`, those the correction passes within
-        2 size-relative distances of, else the nearest); the others keep their features.
-    initial: starting features per name when adapting a bare policy (default "ignore")."""
-    t_start = time.perf_counter()
-    cpu_start = time.process_time()
+    def proj():
+        c_r.copy_(_bounded(c_r, centre, cfg.feature_bound * radius))
+        if dim == 3:
+            off.copy_(off / off.norm(dim=-1, keepdim=True).clamp(min=1e-6))
+        else:
+            off.copy_(torch.remainder(off + np.pi, 2 * np.pi) - np.pi)
+
+    def losses():
+        lr_ = pb.rotation_losses(c_r, off)
+        return lr_, lr_
+
+    return _descend([c_r, off], [cfg.lr * float(span.mean()), cfg.lr], losses, proj, deadline, cfg)
+
+
+def _setup(agent_or_policy, graph: SceneGraph, perturbation: Perturbation, budget_s: float,
+           start: Optional[Pose], goal: Optional[Pose], initial: Optional[Dict[str, ObjectFeatures]]):
+    """Checks the arguments; returns (agent or None, policy, scene, start, goal, current features)."""
     validate_perturbation(perturbation)
     if not (np.isfinite(budget_s) and budget_s > 0):
         raise ValueError(f"adapt budget_s must be a finite number > 0 (seconds), got {budget_s!r}")
-    cfg = config or AdaptConfig()
     agent = agent_or_policy if isinstance(agent_or_policy, OPAAgent) else None
     policy = agent.policy if agent else agent_or_policy
     if not isinstance(policy, OPAPolicy):
@@ -187,150 +335,109 @@ def adapt(agent_or_policy: Union[OPAAgent, OPAPolicy], graph: SceneGraph, pertur
     if start is None or goal is None:
         raise ValueError("adapt needs the motion's start and goal poses: pass start= and goal= "
                          "(or an OPAAgent that has acted / been reset)")
-    dim = policy.config.dim
-    scene = SceneTensors.from_graph(graph, dim)
+    scene = SceneTensors.from_graph(graph, policy.config.dim)
     if len(scene.names) == 0:
         raise ValueError("adapt: the scene graph has no objects, so there is nothing to adapt")
-    if names is None:
-        names = objects_near_correction(policy, scene, perturbation)
-    names = list(names)
-    unknown = [n for n in names if n not in scene.names]
-    if unknown:
-        raise ValueError(f"adapt names {unknown} are not in the scene graph (objects: {list(scene.names)})")
-    if not names:
-        raise ValueError("adapt names is empty: nothing to adapt")
     if agent:
         current = {n: f.copy() for n, f in zip(scene.names, agent.features_for(scene.names))}
     else:
         ign = policy.ignore_features()
         current = {n: (initial or {}).get(n, ign).copy() for n in scene.names}
-    step_units = to_units(agent.step_m if agent else cfg.step_m)
-    x0, xs, enc, length, T = _targets(perturbation, dim, step_units, cfg.max_rollout_steps)
-    step = length / T
+    return agent, policy, scene, start, goal, current
 
-    R, N = cfg.restarts, len(scene.names)
-    adapt_mask = torch.tensor([n in names for n in scene.names])
-    idx = torch.tensor([names.index(n) if n in names else 0 for n in scene.names])
-    fixed_p = torch.tensor(np.array([current[n].c_p for n in scene.names]), dtype=torch.float32)[None].expand(R, -1, -1)
-    fixed_r = torch.tensor(np.array([current[n].c_r for n in scene.names]), dtype=torch.float32)[None].expand(R, -1, -1)
-    fixed_o = torch.tensor(np.array([current[n].offset for n in scene.names]), dtype=torch.float32)[None].expand(R, -1, -1)
 
-    bounds = policy.feature_bounds()
-    lo_p, hi_p = (torch.tensor(b, dtype=torch.float32) for b in bounds["c_p"])
-    lo_r, hi_r = (torch.tensor(b, dtype=torch.float32) for b in bounds["c_r"])
+def _groups(policy: OPAPolicy, scene: SceneTensors, perturbation: Perturbation, names: Optional[Sequence[str]]):
+    """Candidate groups: oracle mode one group of `names`; auto mode one group per nearby object."""
+    if names is None:
+        return [[n] for n in objects_near_correction(policy, scene, perturbation)], "auto"
+    names = list(names)
+    unknown = [n for n in names if n not in scene.names]
+    if unknown:
+        raise ValueError(f"adapt names {unknown} are not in the scene graph (objects: {list(scene.names)})")
+    if not names:
+        raise ValueError("adapt names is empty: nothing to adapt (pass None to let adaptation attribute the correction)")
+    return [names], "oracle"
+
+
+def adapt(agent_or_policy: Union[OPAAgent, OPAPolicy], graph: SceneGraph, perturbation: Perturbation,
+          budget_s: float = 1.0, *, start: Optional[Pose] = None, goal: Optional[Pose] = None,
+          names: Optional[Sequence[str]] = None, config: Optional[AdaptConfig] = None,
+          initial: Optional[Dict[str, ObjectFeatures]] = None) -> AdaptResult:
+    """Adapt object features to one perturbation (poses in the frame of the agent pose).
+
+    agent_or_policy: an `OPAAgent` (its features are the starting point and are updated in place;
+        start/goal default to the agent's) or an `OPAPolicy` (start and goal must be given).
+    names: the objects the correction is about (the paper's oracle attribution), adapted jointly;
+        None: attribute it (see the module docstring). Objects not attributed keep their features.
+    initial: starting features per name when adapting a bare policy (default "ignore")."""
+    t0, cpu0 = time.perf_counter(), time.process_time()
+    cfg = config or AdaptConfig()
+    agent, policy, scene, start, goal, current = _setup(agent_or_policy, graph, perturbation, budget_s, start, goal, initial)
+    groups, mode = _groups(policy, scene, perturbation, names)
+    unchanged = lambda reason, cands=(), dec=None: AdaptResult(
+        {n: f.copy() for n, f in current.items()}, [], time.perf_counter() - t0, False, 0, 0, (0, 0), float("nan"),
+        float("nan"), reason, time.process_time() - cpu0, (), tuple(cands), dict(dec or {}), mode)
+    if not groups:
+        return unchanged("no_object")
+    pb = _Problem(policy, scene, current, groups, perturbation, start, goal, cfg)
     gen = torch.Generator().manual_seed(cfg.seed)
-    A = len(names)
-    ign = policy.ignore_features()
-    cur_p = torch.tensor(np.array([current[n].c_p for n in names]), dtype=torch.float32)
-    cur_r = torch.tensor(np.array([current[n].c_r for n in names]), dtype=torch.float32)
-    cur_o = torch.tensor(np.array([current[n].offset for n in names]), dtype=torch.float32)
-    c_p = lo_p + (hi_p - lo_p) * torch.rand((R, A, len(lo_p)), generator=gen)
-    c_r = lo_r + (hi_r - lo_r) * torch.rand((R, A, len(lo_r)), generator=gen)  # from the ROTATION bounds
-    off = _random_offsets(gen, (R, A), dim)
-    c_p[0], c_r[0], off[0] = cur_p, cur_r, cur_o
-    if R > 1:
-        c_p[1], c_r[1], off[1] = (torch.tensor(v, dtype=torch.float32) for v in (ign.c_p, ign.c_r, ign.offset))
-    c_p, c_r, off = (t.clone().requires_grad_(True) for t in (c_p, c_r, off))
-    # Adam steps are ~lr in parameter units whatever the gradient scale, so lr is scaled by each range.
-    lrs = (cfg.lr * float((hi_p - lo_p).clamp(min=1e-3).mean()), cfg.lr * float((hi_r - lo_r).clamp(min=1e-3).mean()), cfg.lr)
-    opt = _Adam((c_p, c_r, off), lrs)
-    f32 = lambda a: torch.as_tensor(np.asarray(a, dtype=np.float32))
-    nt = node_tensors(policy, scene, f32(pose_position(start, dim)), f32(pose_rotation(start, dim)),
-                      f32(pose_position(goal, dim)), f32(pose_rotation(goal, dim)), batch=R)
-    x_star = f32(xs)[None]
-    wt_p = torch.arange(1, T + 1, dtype=torch.float32) / T
-    wt_p = wt_p / wt_p.sum()
-    # Rotation is evaluated at the correction's own states (known up front, so all T at once): the
-    # orientation the policy asks for at waypoint t-1 should be the human's at waypoint t.
-    rot_states = torch.cat([f32(x0)[None], x_star[0, :-1]], 0)  # (T, d)
-    wt_r = (torch.arange(1, T + 1, dtype=torch.float32) / T) ** cfg.rot_weight_power
-    wt_r = wt_r / wt_r.sum()
-    w_star = f32(enc)[None].expand(R, -1, -1).reshape(R * T, -1)
-    rep_t = lambda t: t.unsqueeze(1).expand((R, T) + t.shape[1:]).reshape((R * T,) + t.shape[1:])
-    rot_p, rot_r, rot_R = rep_t(nt.rot_p), rep_t(nt.rot_r), rep_t(nt.rot_R)
-    agent_r = rot_states[None].expand(R, -1, -1).reshape(R * T, dim)
-    move = length > 1e-6
-
-    def losses():
-        lp = torch.zeros(R)
-        if move:
-            full_p = torch.where(adapt_mask[None, :, None], c_p[:, idx], fixed_p)
-            fp, _, _ = node_features(policy, full_p, fixed_r, fixed_o)
-            x = f32(x0)[None].expand(R, -1)
-            for t in range(T):  # open-loop, differentiable rollout: every object acts on every step
-                v, _ = policy.position_action(x, nt.pos_p, nt.pos_r, fp, nt.goal)
-                x = x + step * v
-                lp = lp + wt_p[t] * ((x - x_star[:, t]) ** 2).sum(-1) / (step * step)
-        full_r = torch.where(adapt_mask[None, :, None], c_r[:, idx], fixed_r)
-        full_o = torch.where(adapt_mask[None, :, None], off[:, idx], fixed_o)
-        _, fr, fo = node_features(policy, fixed_p, full_r, full_o)
-        w, _ = policy.rotation_action(agent_r, rot_p, rot_r, rot_R, rep_t(fo), rep_t(fr))
-        lr_ = (rotation_loss(w, w_star).reshape(R, T) * wt_r).sum(-1)
-        return lp, lr_
-
-    history: List[float] = []
-    sums: List[float] = []
-    best_p = torch.full((R,), float("inf"))
-    best_r = torch.full((R,), float("inf"))
-    best = (c_p.detach().clone(), c_r.detach().clone(), off.detach().clone())
-    stop, it = "max_iters", 0
-    params_frozen = [p.requires_grad for p in policy.parameters()]
+    moved = pb.length >= to_units(cfg.min_translation_m)
+    frozen = [p.requires_grad for p in policy.parameters()]
     for p in policy.parameters():
-        p.requires_grad_(False)  # core weights and start/goal tables frozen: gradients reach only c_P, c_R, offsets
+        p.requires_grad_(False)  # core weights and start/goal tables frozen: gradients reach only object features
     try:
-        for it in range(1, cfg.max_iters + 1):
-            lp, lr_ = losses()
-            fin_p, fin_r = torch.isfinite(lp), torch.isfinite(lr_)
-            with torch.no_grad():
-                imp_p = fin_p & (lp < best_p)
-                imp_r = fin_r & (lr_ < best_r)
-                best_p = torch.where(imp_p, lp.detach(), best_p)
-                best_r = torch.where(imp_r, lr_.detach(), best_r)
-                best[0][imp_p] = c_p.detach()[imp_p]
-                best[1][imp_r] = c_r.detach()[imp_r]
-                best[2][imp_r] = off.detach()[imp_r]
-            history.append(float(best_p.min() + cfg.rot_weight * best_r.min()))
-            sums.append(float(best_p.sum() + cfg.rot_weight * best_r.sum()))  # every restart settled?
-            if time.perf_counter() - t_start >= budget_s:
-                stop = "budget"
-                break
-            if len(sums) > cfg.patience:
-                old = sums[-1 - cfg.patience]
-                if old - sums[-1] <= cfg.tol * max(abs(old), 1e-6):
-                    stop = "converged"
-                    break
-            for g in (c_p, c_r, off):
-                g.grad = None
-            (lp[fin_p].sum() + cfg.rot_weight * lr_[fin_r].sum()).backward()
-            with torch.no_grad():
-                opt.step()  # then project back into the learned ranges
-                c_p.copy_(torch.maximum(torch.minimum(c_p, hi_p), lo_p))
-                c_r.copy_(torch.maximum(torch.minimum(c_r, hi_r), lo_r))
-                if dim == 3:
-                    off.copy_(off / off.norm(dim=-1, keepdim=True).clamp(min=1e-6))
-                else:
-                    off.copy_(torch.remainder(off + np.pi, 2 * np.pi) - np.pi)
-                bad = ~(torch.isfinite(c_p).all(-1).all(-1) & torch.isfinite(c_r).all(-1).all(-1) & torch.isfinite(off).all(-1).all(-1))
-                if bad.any():  # back to the restart's best finite state
-                    for b, cur in zip(best, (c_p, c_r, off)):
-                        cur[bad] = b[bad]
-                    opt.reset(bad)
+        with torch.no_grad():
+            own = lambda k: pb.fixed[k][None, None].expand(pb.G, 1, -1, -1)
+            base_wp = float(pb.position_losses(own(0))[1][0, 0]) if moved else 0.0
+            base_r = float(pb.rotation_losses(own(1), own(2))[0, 0])
+        pos = None
+        if moved:
+            pos = _position_phase(pb, current, policy.ignore_features(), t0 + cfg.pos_budget_fraction * budget_s, gen)
+        rot = _rotation_phase(pb, t0 + budget_s, gen)
     finally:
-        for p, rg in zip(policy.parameters(), params_frozen):
+        for p, rg in zip(policy.parameters(), frozen):
             p.requires_grad_(rg)
-    # Position and rotation features are independent (c_P drives the rollout, c_R/offset only the
-    # orientation at the correction's states), so each takes its own best restart.
-    kp = int(torch.argmin(best_p)) if torch.isfinite(best_p).any() else 0
-    kr = int(torch.argmin(best_r)) if torch.isfinite(best_r).any() else 0
-    out = {n: current[n].copy() for n in scene.names}
-    for j, n in enumerate(names):
-        o = best[2][kr, j].numpy().astype(np.float64)
-        if dim == 3:
+    return _finish(agent, scene, current, groups, mode, pos, rot, base_wp, base_r, cfg, t0, cpu0)
+
+
+def _finish(agent, scene, current, groups, mode, pos, rot, base_wp, base_r, cfg, t0, cpu0) -> AdaptResult:
+    """Score the groups, pick the attributed one, write its features (agent updated in place)."""
+    G = len(groups)
+    kr = torch.argmin(rot[1], dim=1)  # best rotation restart per group
+    lr_best = rot[1][torch.arange(G), kr]
+    dec = (base_r - lr_best) / (base_r + 0.02)
+    if pos is not None:
+        kp = torch.argmin(pos[1], dim=1)
+        wp_best = pos[2][torch.arange(G), kp]
+        dec = dec + (base_wp - wp_best) / (base_wp + 0.05)
+    else:
+        kp = torch.zeros(G, dtype=torch.long)
+    dec = torch.nan_to_num(dec, nan=-np.inf)
+    scores = {n: float(dec[g]) for g, grp in enumerate(groups) for n in grp}
+    g = int(torch.argmax(dec))
+    pos_hist = pos[3] if pos is not None else []
+    history = [h + base_r for h in pos_hist] + [(pos_hist[-1] if pos_hist else 0.0) + h for h in rot[3]]
+    iters = (pos[4] if pos is not None else 0) + rot[4]
+    reasons = ([pos[5]] if pos is not None else []) + [rot[5]]
+    if mode == "auto" and float(dec[g]) < cfg.min_score:
+        res = AdaptResult({n: f.copy() for n, f in current.items()}, history, time.perf_counter() - t0, False, iters,
+                          cfg.restarts, (0, 0), float("nan"), float("nan"), "no_improvement",
+                          time.process_time() - cpu0, (), tuple(n for grp in groups for n in grp), scores, mode)
+        return res
+    out = {n: f.copy() for n, f in current.items()}
+    names = list(scene.names)
+    for n in groups[g]:
+        j = names.index(n)
+        c_p = pos[0][0][g, int(kp[g]), j].numpy().astype(np.float64) if pos is not None else current[n].c_p.copy()
+        o = rot[0][1][g, int(kr[g]), j].numpy().astype(np.float64)
+        if len(o) == 4:
             o = o / np.linalg.norm(o)
             o = o if o[0] >= 0 else -o
-        out[n] = ObjectFeatures(best[0][kp, j].numpy().astype(np.float64).copy(),
-                                best[1][kr, j].numpy().astype(np.float64).copy(), o.copy())
+        out[n] = ObjectFeatures(c_p.copy(), rot[0][0][g, int(kr[g]), j].numpy().astype(np.float64).copy(), o.copy())
     if agent:
-        agent.features.update(out)
-    return AdaptResult(out, history, time.perf_counter() - t_start, stop == "converged", it, R, (kp, kr),
-                       float(best_p[kp]), float(best_r[kr]), stop, time.process_time() - cpu_start)
+        agent.features.update({n: out[n] for n in groups[g]})
+    stop = next((r for r in reasons if r != "converged"), "converged")
+    p_loss = float(pos[1][g, int(kp[g])]) if pos is not None else 0.0
+    return AdaptResult(out, history, time.perf_counter() - t0, stop == "converged", iters, cfg.restarts,
+                       (int(kp[g]), int(kr[g])), p_loss, float(lr_best[g]), stop, time.process_time() - cpu0,
+                       tuple(groups[g]), tuple(n for grp in groups for n in grp), scores, mode)
