@@ -11,7 +11,10 @@
 Writes ``OUT/demo.mp4`` (before / human correction / after, training scene), ``OUT/paths.png``
 (carried-object paths) and ``OUT/demo.json`` (or ``--json``): the table below as JSON,
 ``{"before"|"after": {"train_scene"|"new_scenes": {position_loss_m, rotation_loss_rad,
-goal_reached_rate, min_distance_m}}}``.
+goal_reached_rate, min_distance_m}}}``, plus ``adapt_attributed`` (the object(s) adaptation
+attributed the correction to; ``[]`` with ``adapt_stop_reason`` "no_object" / "no_improvement"
+when none), ``adapt_mode`` ("auto", or "oracle" with ``--adapt-objects``), ``adapt_candidates``
+and ``adapt_loss_decrease`` (per candidate).
 """
 from __future__ import annotations
 
@@ -54,6 +57,7 @@ class DemoConfig:
     budget_s: float = 1.0
     video: bool = True
     progress: bool = True
+    adapt_objects: Optional[Sequence[str]] = None  # oracle attribution (None: adaptation attributes the correction)
 
 
 @dataclass
@@ -183,6 +187,12 @@ def run_demo(cfg: DemoConfig, agent=None) -> DemoResult:
         before_train.initial_graph if before_train.initial_graph is not None else ground_truth_scene_graph(env))
     train_scene = {"target": u.ground_truth_poses()[u.preference.target], "goal": u.goal_carried_pose,
                    "start": u.start_tcp_pose * u.carried_offset, "preference": u.preference}
+    if cfg.adapt_objects is not None:  # refused before the remaining episodes run, not after
+        known = [n.name for n in train_graph.nodes]
+        missing = [n for n in cfg.adapt_objects if n not in known]
+        if missing or not cfg.adapt_objects:
+            raise ValueError(f"--adapt-objects {list(cfg.adapt_objects)}: {missing or 'empty'} not objects of {cfg.task} "
+                             f"(objects: {known})")
     before_new = [episode(s, "", False) for s in cfg.new_scene_seeds]
 
     # The human's correction: a shipped one, or a fresh one when the preference is not the shipped one.
@@ -210,7 +220,8 @@ def run_demo(cfg: DemoConfig, agent=None) -> DemoResult:
 
     bar.set_postfix_str("adapting")
     ta = time.perf_counter()
-    adapt_res = adapt(agent, train_graph, _carried_frame(pert), budget_s=cfg.budget_s, start=start_c, goal=goal_c)
+    adapt_res = adapt(agent, train_graph, _carried_frame(pert), budget_s=cfg.budget_s, start=start_c, goal=goal_c,
+                      names=None if cfg.adapt_objects is None else list(cfg.adapt_objects))
     adapt_time = time.perf_counter() - ta
     bar.update(1)
 
@@ -225,7 +236,10 @@ def run_demo(cfg: DemoConfig, agent=None) -> DemoResult:
         "task": cfg.task, "checkpoint": cfg.checkpoint, "preference": u.preference.to_dict(),
         "perception": cfg.perception, "perception_every": cfg.perception_every,
         "new_scene_seeds": [int(s) for s in cfg.new_scene_seeds], "perturbation": source,
-        "adapt_time_s": adapt_time, "adapt_stop_reason": getattr(adapt_res, "stop_reason", ""),
+        "adapt_time_s": adapt_time, "adapt_stop_reason": adapt_res.stop_reason,
+        "adapt_mode": adapt_res.mode, "adapt_attributed": list(adapt_res.attributed),
+        "adapt_candidates": list(adapt_res.candidates),
+        "adapt_loss_decrease": {k: float(v) for k, v in adapt_res.loss_decrease.items()},
         "per_scene": {
             when: [dict(r.metrics(), scene_seed=r.scene_seed) for r in rs]
             for when, rs in (("before", [before_train, *before_new]), ("after", [after_train, *after_new]))

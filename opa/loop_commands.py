@@ -48,6 +48,9 @@ def _demo_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--perturbation-index", type=int, default=0, help="which perturbation of the dataset (default 0)")
     p.add_argument("--budget-s", type=float, default=1.0, help="adaptation time budget in seconds (default %(default)s)")
     p.add_argument("--no-video", action="store_true", help="skip the mp4")
+    p.add_argument("--adapt-objects", default=None, metavar="NAMES",
+                   help="comma-separated objects the correction is about (the paper's oracle attribution, adapted "
+                        "jointly); default: adaptation attributes the correction itself")
 
 
 def _demo_run(args) -> int:
@@ -68,17 +71,25 @@ def _demo_run(args) -> int:
     if args.preference is not None:
         env_cls = _env_class(load_task_module(args.task))
         pref = Preference.from_json(args.preference, base=env_cls.DEFAULT_PREFERENCE)
+    adapt_objects = None
+    if args.adapt_objects is not None:
+        adapt_objects = tuple(n.strip() for n in args.adapt_objects.split(",") if n.strip())
+        if not adapt_objects:
+            raise ValueError(f"--adapt-objects must name at least one object (comma-separated), got {args.adapt_objects!r}")
     seeds = tuple(NEW_SCENE_SEEDS[i] if i < len(NEW_SCENE_SEEDS) else 100 + i + 1 for i in range(args.new_scenes))
     cfg = DemoConfig(task=args.task, checkpoint=args.checkpoint, out=Path(args.out), json_path=Path(args.json) if args.json else None,
                      preference=pref, perception=not args.no_perception, perception_every=args.perception_every,
                      new_scene_seeds=seeds, dataset=Path(args.dataset) if args.dataset else None,
                      perturbation_index=args.perturbation_index, budget_s=args.budget_s, video=not args.no_video,
-                     progress=sys.stderr.isatty())
+                     progress=sys.stderr.isatty(), adapt_objects=adapt_objects)
     res = run_demo(cfg)
     t = res.table
     print(f"task {t['task']}, checkpoint {t['checkpoint']}, preference {json.dumps(t['preference'])}")
     print(f"scene graph: {'perception every %d steps' % cfg.perception_every if cfg.perception else 'ground truth'}; "
           f"perturbation: {t['perturbation']}; adaptation {res.adapt_time_s:.2f} s")
+    attributed = ", ".join(t["adapt_attributed"]) or f"none ({t['adapt_stop_reason']})"
+    how = "given by --adapt-objects" if t["adapt_mode"] == "oracle" else "attributed by adaptation"
+    print(f"correction about: {attributed} ({how}; candidates: {', '.join(t['adapt_candidates']) or 'none'})")
     print(format_table(t, t["preference"]["target"]))
     for k, v in res.files.items():
         print(f"wrote {v}")

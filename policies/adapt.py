@@ -68,6 +68,7 @@ class AdaptConfig:
     feature_bound: float = 1.5  # |c - centre| <= feature_bound * |span| of the learned types
     min_translation_m: float = 0.02  # shorter corrections carry no position information (one policy step)
     min_score: float = 0.05  # relative loss decrease a candidate must reach to be attributed
+    explain_fraction: float = 0.25  # a candidate "explains" the correction if each part's decrease is >= this x the best
     tol: float = 5e-3
     patience: int = 5
     seed: int = 0
@@ -105,6 +106,7 @@ class AdaptResult:
     candidates: Tuple[str, ...] = ()
     loss_decrease: Dict[str, float] = field(default_factory=dict)
     mode: str = "auto"  # "auto" (attribution by loss decrease) or "oracle" (names given)
+    decrease_parts: Dict[str, Tuple[float, float]] = field(default_factory=dict)  # absolute (position, rotation) decrease per candidate
 
 
 def validate_perturbation(perturbation: Perturbation) -> None:
@@ -170,6 +172,8 @@ class _Problem:
         self.w_star = f32(encode_pose_rotation(perturbation.end, self.dim))
         self.obj_p = scene.positions
         self.gt_dist = (self.xs[1:, None] - self.obj_p[None]).norm(dim=-1)  # (T-1, N)
+        srd = self.gt_dist[-1] / (scene.radii + policy.config.agent_radius)  # the correction's end, per object
+        self.srd_end = torch.stack([srd[self.mask[g]].min() for g in range(self.G)])  # per group (its nearest member)
         self.nt_args = (f32(pose_position(start, self.dim)), f32(pose_rotation(start, self.dim)),
                         f32(pose_position(goal, self.dim)), f32(pose_rotation(goal, self.dim)))
 
@@ -388,7 +392,7 @@ def adapt(agent_or_policy: Union[OPAAgent, OPAPolicy], graph: SceneGraph, pertur
     try:
         with torch.no_grad():
             own = lambda k: pb.fixed[k][None, None].expand(pb.G, 1, -1, -1)
-            base_wp = float(pb.position_losses(own(0))[1][0, 0]) if moved else 0.0
+            base_p = pb.position_losses(own(0))[0][:, 0] if moved else torch.zeros(pb.G)  # own-object profile per group
             base_r = float(pb.rotation_losses(own(1), own(2))[0, 0])
         pos = None
         if moved:
@@ -397,32 +401,45 @@ def adapt(agent_or_policy: Union[OPAAgent, OPAPolicy], graph: SceneGraph, pertur
     finally:
         for p, rg in zip(policy.parameters(), frozen):
             p.requires_grad_(rg)
-    return _finish(agent, scene, current, groups, mode, pos, rot, base_wp, base_r, cfg, t0, cpu0)
+    return _finish(agent, scene, current, groups, mode, pos, rot, base_p, base_r, pb.srd_end, cfg, t0, cpu0)
 
 
-def _finish(agent, scene, current, groups, mode, pos, rot, base_wp, base_r, cfg, t0, cpu0) -> AdaptResult:
-    """Score the groups, pick the attributed one, write its features (agent updated in place)."""
+def _finish(agent, scene, current, groups, mode, pos, rot, base_p, base_r, srd_end, cfg, t0, cpu0) -> AdaptResult:
+    """Score the groups, pick the attributed one, write its features (agent updated in place).
+
+    Per part, a group's decrease of its own loss (position: the profile of distances to ITS object,
+    so the object whose distance the correction changed most, and that the policy can reproduce,
+    gains most) is divided by the best group's; the two shares and a proximity prior are summed. A
+    part no group improves is left out; a winner that lowers neither part by `min_score` (relative)
+    is no attribution."""
     G = len(groups)
+    ar = torch.arange(G)
     kr = torch.argmin(rot[1], dim=1)  # best rotation restart per group
-    lr_best = rot[1][torch.arange(G), kr]
-    dec = (base_r - lr_best) / (base_r + 0.02)
-    if pos is not None:
-        kp = torch.argmin(pos[1], dim=1)
-        wp_best = pos[2][torch.arange(G), kp]
-        dec = dec + (base_wp - wp_best) / (base_wp + 0.05)
-    else:
-        kp = torch.zeros(G, dtype=torch.long)
-    dec = torch.nan_to_num(dec, nan=-np.inf)
-    scores = {n: float(dec[g]) for g, grp in enumerate(groups) for n in grp}
-    g = int(torch.argmax(dec))
+    lr_best = rot[1][ar, kr]
+    d_r = (base_r - lr_best).clamp(min=0.0)
+    kp = torch.argmin(pos[1], dim=1) if pos is not None else torch.zeros(G, dtype=torch.long)
+    d_p = (base_p - pos[1][ar, kp]).clamp(min=0.0) if pos is not None else torch.zeros(G)
+    d_p, d_r = torch.nan_to_num(d_p), torch.nan_to_num(d_r)
+    share = lambda d, floor: d / d.max() if float(d.max()) > floor else torch.ones_like(d)
+    s_p, s_r = share(d_p, 1e-3), share(d_r, 1e-4)
+    dec = s_p + s_r
+    # Groups that explain the correction (each part lowered by >= explain_fraction of the best
+    # group's decrease); of those, the one the correction ends nearest to, size-relative: a loss
+    # decrease alone cannot tell neighbours apart (a nearby object with adapted features can turn
+    # the carried object too), the human brings the carried object to the object they mean.
+    explains = (s_p >= cfg.explain_fraction) & (s_r >= cfg.explain_fraction)
+    g = int(torch.argmin(torch.where(explains, srd_end, torch.full_like(srd_end, float("inf")))))
+    rel = torch.maximum(d_p / (base_p + 1e-6), d_r / (base_r + 1e-6))
+    scores = {n: float(dec[i]) for i, grp in enumerate(groups) for n in grp}
+    parts = {n: (float(d_p[i]), float(d_r[i])) for i, grp in enumerate(groups) for n in grp}
     pos_hist = pos[3] if pos is not None else []
     history = [h + base_r for h in pos_hist] + [(pos_hist[-1] if pos_hist else 0.0) + h for h in rot[3]]
     iters = (pos[4] if pos is not None else 0) + rot[4]
     reasons = ([pos[5]] if pos is not None else []) + [rot[5]]
-    if mode == "auto" and float(dec[g]) < cfg.min_score:
+    if mode == "auto" and float(rel[g]) < cfg.min_score:
         res = AdaptResult({n: f.copy() for n, f in current.items()}, history, time.perf_counter() - t0, False, iters,
                           cfg.restarts, (0, 0), float("nan"), float("nan"), "no_improvement",
-                          time.process_time() - cpu0, (), tuple(n for grp in groups for n in grp), scores, mode)
+                          time.process_time() - cpu0, (), tuple(n for grp in groups for n in grp), scores, mode, parts)
         return res
     out = {n: f.copy() for n, f in current.items()}
     names = list(scene.names)
@@ -440,4 +457,4 @@ def _finish(agent, scene, current, groups, mode, pos, rot, base_wp, base_r, cfg,
     p_loss = float(pos[1][g, int(kp[g])]) if pos is not None else 0.0
     return AdaptResult(out, history, time.perf_counter() - t0, stop == "converged", iters, cfg.restarts,
                        (int(kp[g]), int(kr[g])), p_loss, float(lr_best[g]), stop, time.process_time() - cpu0,
-                       tuple(groups[g]), tuple(n for grp in groups for n in grp), scores, mode)
+                       tuple(groups[g]), tuple(n for grp in groups for n in grp), scores, mode, parts)

@@ -39,9 +39,11 @@ from torch import nn
 from policies.geometry import angle_to_vec, gram_schmidt_6d, matrix_to_6d, quat_wxyz_to_matrix, safe_normalize
 from policies.units import DEFAULT_AGENT_RADIUS, DEFAULT_GOAL_RADIUS
 
-POS_TYPES: Tuple[str, ...] = ("repel", "attract", "goal")
+# The first 3 are the paper's; config.pos_types = 5 adds a strong attract (pulls from 2 reaches) and a
+# learned "none" (an object the expert ignores), which is then the neutral initialisation of new objects.
+POS_TYPES: Tuple[str, ...] = ("repel", "attract", "goal", "strong_attract", "none")
 ROT_TYPES: Tuple[str, ...] = ("ignore", "care", "start", "goal")
-REPEL, ATTRACT, POS_GOAL = 0, 1, 2
+REPEL, ATTRACT, POS_GOAL, STRONG_ATTRACT, POS_NONE = 0, 1, 2, 3, 4
 IGNORE, CARE, ROT_START, ROT_GOAL = 0, 1, 2, 3
 LAMBDA_P = 0.5
 LAMBDA_R = 0.0
@@ -60,6 +62,10 @@ class PolicyConfig:
     agent_radius: float = DEFAULT_AGENT_RADIUS
     goal_radius: float = DEFAULT_GOAL_RADIUS
     srd_clip: float = 10.0  # size-relative distance is clipped here: far is far
+    # > 0: the goal node's radius is this times the current distance to the goal (as the reference
+    # code), so the goal's size-relative distance stays ~1 however far it is; 0: fixed goal_radius.
+    goal_radius_scale: float = 0.0
+    pos_types: int = 3  # 3: repel / attract / goal (paper); 5: + strong_attract + none (see POS_TYPES)
 
     def __post_init__(self) -> None:
         if self.dim not in (2, 3):
@@ -72,6 +78,15 @@ class PolicyConfig:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and np.isfinite(v) and v > 0):
                 raise ValueError(f"policy config '{name}' must be a finite number > 0, got {v!r}")
+        v = self.goal_radius_scale
+        if not (isinstance(v, (int, float)) and np.isfinite(v) and v >= 0):
+            raise ValueError(f"policy config 'goal_radius_scale' must be a finite number >= 0 (0: fixed goal_radius), got {v!r}")
+        if self.pos_types not in (3, 5):
+            raise ValueError(f"policy config 'pos_types' must be 3 (paper) or 5 (+ strong_attract, none), got {self.pos_types!r}")
+
+    @property
+    def n_pos_types(self) -> int:
+        return self.pos_types
 
     @property
     def rot_dim(self) -> int:
@@ -155,7 +170,7 @@ class OPAPolicy(nn.Module):
             torch.manual_seed(seed)
             self.pos_net = RelationNetwork(c.dim + 2 + c.pos_feat_dim, c.dim, c.hidden, c.layers)
             self.rot_net = RelationNetwork(c.rot_dim + 1 + c.rot_feat_dim, 1, c.hidden, c.layers)
-        self.pos_table = nn.Parameter(0.1 * torch.randn(len(POS_TYPES), c.pos_feat_dim, generator=gen))
+        self.pos_table = nn.Parameter(0.1 * torch.randn(c.n_pos_types, c.pos_feat_dim, generator=gen))
         self.rot_table = nn.Parameter(0.1 * torch.randn(len(ROT_TYPES), c.rot_feat_dim, generator=gen))
         # Starts at identity: the offset is then pulled straight toward the true one (no 180-deg saddle).
         self.care_offset = nn.Parameter(torch.tensor([0.0] if c.dim == 2 else [1.0, 0.0, 0.0, 0.0]))
@@ -182,7 +197,11 @@ class OPAPolicy(nn.Module):
     def position_action(self, agent, nodes_p, nodes_r, c_p, goal, mask=None):
         """Unit translation direction (B, d) and attention (B, N).
 
-        agent (B, d); nodes_p (B, N, d); nodes_r (B, N) radii; c_p (B, N, Fp); goal (B, d); mask (B, N) bool."""
+        agent (B, d); nodes_p (B, N, d); nodes_r (B, N) radii; c_p (B, N, Fp); goal (B, d); mask (B, N) bool.
+        The goal is the LAST node; with `goal_radius_scale` > 0 its radius is scaled with the goal distance."""
+        if self.config.goal_radius_scale > 0:
+            gd = self.config.goal_radius_scale * torch.sqrt(((goal - agent) ** 2).sum(-1) + 1e-12)
+            nodes_r = torch.cat([nodes_r[..., :-1], gd.unsqueeze(-1)], dim=-1)
         rel, dist, srd = self._size_relative_distance(agent, nodes_p, nodes_r)
         direction = rel / (dist.unsqueeze(-1) + 1e-9)
         to_goal = safe_normalize(goal - agent).unsqueeze(-2)
@@ -221,7 +240,8 @@ class OPAPolicy(nn.Module):
         with torch.no_grad():
             t = self.pos_table.detach()
             lam = float(self.lambda_p)
-            c_p = (1 - lam) * t[REPEL] + lam * t[ATTRACT]
+            # a learned neutral type if the data had one; else the calibrated repel-attract mix
+            c_p = t[POS_NONE] if self.config.pos_types > POS_NONE else (1 - lam) * t[REPEL] + lam * t[ATTRACT]
             r = self.rot_table.detach()
             c_r = (1 - LAMBDA_R) * r[IGNORE] + LAMBDA_R * r[CARE]
         return ObjectFeatures(c_p.numpy().astype(np.float64), c_r.numpy().astype(np.float64),
@@ -229,8 +249,9 @@ class OPAPolicy(nn.Module):
 
     def typed_features(self, pos_type: str, rot_type: str) -> ObjectFeatures:
         """The learned training-table features of a type pair, e.g. ("attract", "care")."""
-        if pos_type not in POS_TYPES[:2] or rot_type not in ROT_TYPES[:2]:
-            raise ValueError(f"typed_features: pos_type must be one of {POS_TYPES[:2]} and rot_type one of "
+        allowed = self.object_pos_types()
+        if pos_type not in allowed or rot_type not in ROT_TYPES[:2]:
+            raise ValueError(f"typed_features: pos_type must be one of {allowed} and rot_type one of "
                              f"{ROT_TYPES[:2]}, got {pos_type!r}, {rot_type!r}")
         with torch.no_grad():
             c_p = self.pos_table[POS_TYPES.index(pos_type)].numpy().astype(np.float64)
@@ -240,10 +261,14 @@ class OPAPolicy(nn.Module):
             off = off / np.linalg.norm(off)
         return ObjectFeatures(c_p.copy(), c_r.copy(), off.copy())
 
+    def object_pos_types(self) -> Tuple[str, ...]:
+        """The position types an object can have in training (all but the goal)."""
+        return tuple(t for t in POS_TYPES[: self.config.n_pos_types] if t != "goal")
+
     def feature_bounds(self) -> Dict[str, Tuple[np.ndarray, np.ndarray]]:
-        """Learned range of the adaptable features: c_P between repel and attract, c_R between ignore and care."""
+        """Box of the learned object types: c_P over repel / attract (/ strong attract), c_R over ignore / care."""
         with torch.no_grad():
-            p = self.pos_table[[REPEL, ATTRACT]].numpy().astype(np.float64)
+            p = self.pos_table[[POS_TYPES.index(t) for t in self.object_pos_types()]].numpy().astype(np.float64)
             r = self.rot_table[[IGNORE, CARE]].numpy().astype(np.float64)
         return {"c_p": (p.min(0), p.max(0)), "c_r": (r.min(0), r.max(0))}
 

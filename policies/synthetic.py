@@ -3,7 +3,8 @@
 Position expert: an elastic band from start to goal. Bubbles are pulled toward their neighbours
 (contraction); a *repel* object pushes a bubble out while it is inside the object's reach
 (distance < s_i + s_r, i.e. size-relative distance < 1); an *attract* object pulls it toward the
-object's centre while inside that reach. The relaxed band is smoothed and resampled at the policy
+object's centre while inside that reach; a *strong attract* object pulls from STRONG_REACH reaches
+away, so paths that pass near the edge of an object's influence are drawn in too. The relaxed band is smoothed and resampled at the policy
 step; labels are the unit directions between consecutive points.
 
 Rotation expert: the desired orientation at a point x is the chordal interpolation of start and
@@ -22,8 +23,14 @@ from scipy.spatial.transform import Rotation
 
 from policies.units import DEFAULT_AGENT_RADIUS
 
-RADIUS_RANGE = (0.5, 1.5)
+RADIUS_RANGE = (0.5, 1.5)  # held-out eval and calibration scenes (5-15 cm)
 START_GOAL_DISTANCE_RANGE = (4.0, 8.0)
+# Pre-training covers the tasks' catalogue: radii of influence 3 cm .. 0.5 m (inspector 0.45 m,
+# scanner / tables 0.3 m, printer 0.25 m), drawn log-uniformly so small objects are not crowded out;
+# start-goal distances up to 1 m (the paper-scale new scenes move start and goal).
+TRAIN_RADIUS_RANGE = (0.3, 5.0)
+TRAIN_START_GOAL_DISTANCE_RANGE = (4.0, 10.0)
+STRONG_REACH = 2.0  # a strong-attract object pulls from this many reaches away (attract: 1)
 DEFAULT_STEP = 0.2  # policy step (units) the expert paths are resampled at (2 cm)
 CARE_FULL = 1.1
 CARE_ZERO = 1.4
@@ -36,7 +43,7 @@ TRUE_CARE_OFFSET_3D_ROTVEC = (2.0 * np.pi / 3.0) * np.array([1.0, 1.0, 1.0]) / n
 
 @dataclass(frozen=True)
 class BandObject:
-    """A sphere of influence in a synthetic scene: kind 'attract', 'repel' or 'none' (no pull/push)."""
+    """A sphere of influence in a synthetic scene: kind 'attract', 'strong_attract', 'repel' or 'none' (no pull/push)."""
 
     p: np.ndarray
     radius: float
@@ -48,46 +55,64 @@ def random_unit(rng: np.random.Generator, dim: int) -> np.ndarray:
     return v / np.linalg.norm(v)
 
 
-def sample_start_goal(rng: np.random.Generator, dim: int) -> Tuple[np.ndarray, np.ndarray]:
+def sample_start_goal(rng: np.random.Generator, dim: int,
+                      distance_range: Tuple[float, float] = START_GOAL_DISTANCE_RANGE) -> Tuple[np.ndarray, np.ndarray]:
     start = rng.uniform(-2.0, 2.0, size=dim)
-    goal = start + rng.uniform(*START_GOAL_DISTANCE_RANGE) * random_unit(rng, dim)
+    goal = start + rng.uniform(*distance_range) * random_unit(rng, dim)
     return start, goal
 
 
 def sample_object_near_path(rng: np.random.Generator, start: np.ndarray, goal: np.ndarray,
                             agent_radius: float = DEFAULT_AGENT_RADIUS, max_lateral: float = 0.8,
-                            along: Tuple[float, float] = (0.3, 0.7), min_lateral: float = 0.05) -> Tuple[np.ndarray, float]:
-    """An object between start and goal whose reach the straight line crosses (lateral offset < reach).
+                            along: Tuple[float, float] = (0.3, 0.7), min_lateral: float = 0.05,
+                            radius_range: Tuple[float, float] = RADIUS_RANGE, log_radius: bool = False,
+                            ends_clear: bool = False, tries: int = 20) -> Tuple[np.ndarray, float]:
+    """An object between start and goal, `min_lateral`..`max_lateral` reaches off the straight line.
 
     along: range of the object's position along start->goal, as a fraction; min_lateral/max_lateral:
-    range of its distance from the straight line, as a fraction of its reach."""
-    radius = rng.uniform(*RADIUS_RANGE)
+    range of its distance from the straight line, as a fraction of its reach (> 1: the line passes
+    outside the reach, near the edge of its influence). radius_range: uniform, or log-uniform with
+    `log_radius`. ends_clear: start and goal lie outside the reach (a large object is redrawn, up
+    to `tries` times, with a shrinking upper radius) - a band cannot leave a reach that holds its end."""
     axis = goal - start
     u = axis / np.linalg.norm(axis)
-    lat = random_unit(rng, len(start))
-    lat = lat - (lat @ u) * u
-    lat /= np.linalg.norm(lat) + 1e-12
-    p = start + rng.uniform(*along) * axis + lat * rng.uniform(min_lateral, max_lateral) * (radius + agent_radius)
+    lo, hi = radius_range
+    for _ in range(tries):
+        radius = float(np.exp(rng.uniform(np.log(lo), np.log(hi)))) if log_radius else float(rng.uniform(lo, hi))
+        lat = random_unit(rng, len(start))
+        lat = lat - (lat @ u) * u
+        lat /= np.linalg.norm(lat) + 1e-12
+        reach = radius + agent_radius
+        p = start + rng.uniform(*along) * axis + lat * rng.uniform(min_lateral, max_lateral) * reach
+        if not ends_clear or min(np.linalg.norm(p - start), np.linalg.norm(p - goal)) > 1.05 * reach:
+            break
+        hi = max(lo, 0.8 * hi)
     return p, radius
 
 
 def sample_two_objects(rng: np.random.Generator, start: np.ndarray, goal: np.ndarray,
-                       agent_radius: float = DEFAULT_AGENT_RADIUS, tries: int = 20) -> List[Tuple[np.ndarray, float]]:
-    """Two objects in the first and second half of the path (random order) whose reaches do not overlap."""
+                       agent_radius: float = DEFAULT_AGENT_RADIUS, tries: int = 20, **object_kw) -> List[Tuple[np.ndarray, float]]:
+    """Two objects in the first and second half of the path (random order) whose reaches do not
+    overlap (`object_kw` go to `sample_object_near_path`; large radii shrink until they fit)."""
+    kw = dict(object_kw)
     for _ in range(tries):
-        a = sample_object_near_path(rng, start, goal, agent_radius, along=(0.2, 0.45))
-        b = sample_object_near_path(rng, start, goal, agent_radius, along=(0.55, 0.8))
+        a = sample_object_near_path(rng, start, goal, agent_radius, along=(0.2, 0.45), **kw)
+        b = sample_object_near_path(rng, start, goal, agent_radius, along=(0.55, 0.8), **kw)
         if np.linalg.norm(a[0] - b[0]) > a[1] + b[1] + 2 * agent_radius:
             break
+        lo, hi = kw.get("radius_range", RADIUS_RANGE)
+        kw["radius_range"] = (lo, max(lo, 0.85 * hi))
     return [a, b] if rng.random() < 0.5 else [b, a]
 
 
 def elastic_band(start: np.ndarray, goal: np.ndarray, objects: Sequence[BandObject], step: float = DEFAULT_STEP,
                  agent_radius: float = DEFAULT_AGENT_RADIUS, n_bubbles: int = 24, iters: int = 500,
                  attract_gain: float = 0.3) -> np.ndarray:
-    """Relaxed, smoothed band resampled every `step` from start to goal (both included): (T, d)."""
+    """Relaxed, smoothed band resampled every `step` from start to goal (both included): (T, d).
+
+    kind 'strong_attract' pulls like 'attract' but from STRONG_REACH reaches away."""
     x = np.linspace(start, goal, n_bubbles)
-    active = [o for o in objects if o.kind in ("attract", "repel")]
+    active = [o for o in objects if o.kind in ("attract", "repel", "strong_attract")]
     for _ in range(iters):
         inner = x[1:-1]
         force = 0.5 * (0.5 * (x[:-2] + x[2:]) - inner)
@@ -95,7 +120,7 @@ def elastic_band(start: np.ndarray, goal: np.ndarray, objects: Sequence[BandObje
             rel = inner - o.p
             d = np.linalg.norm(rel, axis=1, keepdims=True) + 1e-9
             reach = o.radius + agent_radius
-            inside = d < reach
+            inside = d < reach * (STRONG_REACH if o.kind == "strong_attract" else 1.0)
             if o.kind == "repel":
                 force = force + inside * (reach - d) * rel / d
             else:

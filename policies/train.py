@@ -105,6 +105,10 @@ def train(cfg: TrainConfig, out: Union[str, Path], resume: Optional[Union[str, P
                              f"expected dim={cfg.dim} kind={kind!r}")
         data_meta[kind] = tr.pop("meta")
         te.pop("meta")
+        n_types = cfg.policy_config().n_pos_types if kind == "pos" else 4
+        if int(tr["node_type"].max()) >= n_types:
+            raise ValueError(f"{d}: data hold node type {int(tr['node_type'].max())} but the policy has {n_types} "
+                             f"{kind} types (pos_types={cfg.pos_types}); regenerate the data or set pos_types")
         data[kind] = (_tensors(tr), _tensors(te))
     t0 = time.perf_counter() - float(state["elapsed_s"])
     epochs = {"pos": cfg.pos_epochs, "rot": cfg.rot_epochs}

@@ -26,6 +26,8 @@ class TrainConfig:
     rot_feat_dim: int = 1
     changing_fraction: float = 0.5
     attn_warmup_epochs: int = 1  # epochs with uniform attention at the start of each phase (see RelationNetwork)
+    pos_types: int = 5  # learn the data's strong-attract and none position types (format 2; 3: the paper's)
+    goal_radius_scale: float = 1.0  # goal node radius = this x the goal distance, as the reference code
 
     def __post_init__(self) -> None:
         if self.dim not in (2, 3):
@@ -46,7 +48,8 @@ class TrainConfig:
         from policies.model import PolicyConfig
 
         return PolicyConfig(dim=self.dim, pos_feat_dim=self.pos_feat_dim, rot_feat_dim=self.rot_feat_dim,
-                            hidden=self.hidden, layers=self.layers)
+                            hidden=self.hidden, layers=self.layers, pos_types=self.pos_types,
+                            goal_radius_scale=self.goal_radius_scale)
 
     def to_dict(self) -> Dict[str, Any]:
         return asdict(self)

@@ -142,20 +142,28 @@ def test_adaptation_only_touches_the_adaptable_features(policy3):
     assert not np.array_equal(res.features["a"].c_r, b_before.c_r) or not np.array_equal(res.features["a"].offset, b_before.offset)
 
 
-def test_adapted_features_stay_finite_and_in_their_learned_ranges(policy):
+def test_adapted_features_stay_finite_and_within_the_generous_bound(policy):
+    """c_P is no longer clipped to [repel, attract] (that pinned it at "attract"); every feature stays
+    finite and within `feature_bound` spans of the learned types' box centre."""
+    from policies.adapt import AdaptConfig
+
     dim = policy.config.dim
     rng = np.random.default_rng(105)
     s, g, p, r, graph = _scene(rng, dim, policy)
     bounds = policy.feature_bounds()
-    # an absurd correction (far away, flipped orientation) pushes features toward their limits
-    far = _pose(p + 40.0, dim, Rotation.from_rotvec([0, 0, np.pi * 0.99]))
-    pert = Perturbation(poses=(_pose(s, dim), far), start_step=0, end_step=1)
-    res = adapt(policy, graph, pert, budget_s=0.5, start=_pose(s, dim), goal=_pose(g, dim))
+    reach = r + policy.config.agent_radius
+    # an absurd correction (through the object and far beyond it, flipped orientation) pushes features to their limits
+    u = (g - s) / np.linalg.norm(g - s)
+    far = _pose(p + 8.0 * reach * u, dim, Rotation.from_rotvec([0, 0, np.pi * 0.99]))
+    pert = Perturbation(poses=(_pose(p - reach * u, dim), far), start_step=0, end_step=1)
+    res = adapt(policy, graph, pert, budget_s=0.5, start=_pose(s, dim), goal=_pose(g, dim), names=["thing"])
     f = res.features["thing"]
     for v in (f.c_p, f.c_r, f.offset):
         assert np.isfinite(v).all()
-    assert np.all(f.c_p >= bounds["c_p"][0] - 1e-6) and np.all(f.c_p <= bounds["c_p"][1] + 1e-6)
-    assert np.all(f.c_r >= bounds["c_r"][0] - 1e-6) and np.all(f.c_r <= bounds["c_r"][1] + 1e-6)
+    k = AdaptConfig().feature_bound
+    for key, c in (("c_p", f.c_p), ("c_r", f.c_r)):
+        lo, hi = bounds[key]
+        assert np.linalg.norm(c - 0.5 * (lo + hi)) <= k * np.linalg.norm(hi - lo) + 1e-5
     if dim == 3:
         assert abs(np.linalg.norm(f.offset) - 1.0) < 1e-6
     assert np.isfinite(res.loss_history).all() and res.wall_time_s > 0

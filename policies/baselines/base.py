@@ -14,7 +14,7 @@ from __future__ import annotations
 import time
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
-from typing import ClassVar, Dict, Optional, Sequence, Tuple
+from typing import Any, ClassVar, Dict, Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -129,11 +129,12 @@ class AdaptReport:
     work_s: float
     units: Dict[str, int] = field(default_factory=dict)
     cpu_cost_s: Dict[str, float] = field(default_factory=dict)  # measured CPU seconds per unit
+    details: Dict[str, Any] = field(default_factory=dict)  # method-specific, JSON-able (OPA: attributed objects)
 
     def to_dict(self) -> dict:
         return {"objective": self.objective_name, "before": self.objective_before, "after": self.objective_after,
                 "iterations": self.iterations, "wall_s": self.wall_s, "work_s": self.work_s, "units": dict(self.units),
-                "cpu_cost_s": dict(self.cpu_cost_s)}
+                "cpu_cost_s": dict(self.cpu_cost_s), "details": dict(self.details)}
 
     @staticmethod
     def of(objective: str, before: float, after: float, iterations: int, budget: "Budget") -> "AdaptReport":

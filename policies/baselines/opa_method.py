@@ -51,17 +51,27 @@ class RolloutProjector:
 class OPAMethod(AdaptationMethod):
     """agent: an `OPAAgent` (its features are cleared at every `adapt`). planner: object with
     ``plan(graph, start_tcp, goal_tcp) -> [TCP Pose]`` using that agent (default `RolloutProjector`).
-    adapt_config: `policies.adapt.AdaptConfig` (its max_iters / seed are set from the budget / seed)."""
+    adapt_config: `policies.adapt.AdaptConfig` (its max_iters / seed are set from the budget / seed).
+    adapt_objects: the objects the correction is about (the paper's oracle attribution, adapted
+    jointly); None: adaptation attributes it itself. The report's `details` name the attributed
+    object(s), the candidates, their loss decreases and the stop reason."""
 
     name = "opa"
     n_perturbations: ClassVar[int] = 1
     # seconds per iteration of `adapt` (all restarts, one Adam step) on the reference machine
     WORK_COST_S: ClassVar[Dict[str, float]] = {"adapt_iter": 6.6e-3}
 
-    def __init__(self, seed: int = 0, preference=None, *, agent=None, planner=None, adapt_config=None) -> None:
+    def __init__(self, seed: int = 0, preference=None, *, agent=None, planner=None, adapt_config=None,
+                 adapt_objects: Optional[Sequence[str]] = None) -> None:
         super().__init__(seed, preference)  # the preference is not used: OPA learns it from the correction
         if agent is None:
             raise ValueError("method 'opa' needs agent= (an OPAAgent, e.g. opa.runner.load_agent('opa_3d'))")
+        if adapt_objects is not None:
+            if isinstance(adapt_objects, str) or not all(isinstance(n, str) and n for n in adapt_objects) or not adapt_objects:
+                raise ValueError(f"method 'opa' adapt_objects must be None or a non-empty sequence of object names, "
+                                 f"got {adapt_objects!r}")
+            adapt_objects = tuple(adapt_objects)
+        self.adapt_objects = adapt_objects
         self.agent = agent
         self.planner = planner
         self.adapt_config = adapt_config
@@ -92,11 +102,21 @@ class OPAMethod(AdaptationMethod):
             cfg, budget_s = replace(cfg, max_iters=iters, seed=self.seed), 1e9
         else:
             cfg, budget_s = replace(cfg, max_iters=10 ** 9, seed=self.seed), budget.seconds
-        res = adapt(self.agent, self._policy_graph(scene), carried, budget_s=budget_s, config=cfg)
+        graph = self._policy_graph(scene)
+        if self.adapt_objects is not None:
+            missing = [n for n in self.adapt_objects if n not in {m.name for m in graph.nodes}]
+            if missing:
+                raise ValueError(f"method 'opa' adapt_objects {missing} are not in scene {scene.name!r} "
+                                 f"(objects: {[m.name for m in graph.nodes]})")
+        res = adapt(self.agent, graph, carried, budget_s=budget_s, config=cfg, names=self.adapt_objects)
         budget.spend("adapt_iter", res.iterations, self.WORK_COST_S["adapt_iter"])
         self._adapted = True
         hist = res.loss_history or [float("nan")]
-        return AdaptReport.of("opa_adapt_loss", hist[0], min(hist), res.iterations, budget)
+        report = AdaptReport.of("opa_adapt_loss", hist[0], min(hist), res.iterations, budget)
+        details = {"attributed": list(res.attributed), "candidates": list(res.candidates), "mode": res.mode,
+                   "loss_decrease": {k: float(v) for k, v in res.loss_decrease.items()},
+                   "stop_reason": res.stop_reason, "converged": bool(res.converged)}
+        return replace(report, details=details)
 
     def plan(self, scene: PlanningScene) -> Trajectory:
         poses = self._planner(scene).plan(scene.graph, scene.start, scene.goal)

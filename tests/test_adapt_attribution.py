@@ -1,0 +1,166 @@
+"""Adaptation as the authors ran it, with the shipped opa_3d checkpoint: c_P is not pinned at the
+attract bound, the correction is attributed to the right object, rotation restarts cover SO(3),
+and a correction far from every object changes nothing (and says so)."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from scipy.spatial.transform import Rotation
+
+import checkpoints
+from opa_tasks.feedback import Perturbation
+from opa_tasks.poses import Pose
+from perception.scene_graph import ObjectNode, SceneGraph
+from policies import synthetic as syn
+from policies.adapt import AdaptConfig, adapt, random_offsets
+from policies.agent import OPAAgent
+from policies.units import to_metres, to_units
+
+STEP = syn.DEFAULT_STEP
+DIM = 3
+
+
+@pytest.fixture(scope="module")
+def policy():
+    torch.set_num_threads(1)
+    return checkpoints.load("opa_3d")
+
+
+def _pose(p_units, rot=None):
+    p = np.zeros(3)
+    p[:DIM] = to_metres(np.asarray(p_units, dtype=float))
+    return Pose.from_rotation(rot if rot is not None else Rotation.identity(), p)
+
+
+def _closest(poses, p):
+    return min(np.linalg.norm(to_units(q.p[:DIM]) - p) for q in poses)
+
+
+def _steps(s, g):
+    return int(1.6 * np.linalg.norm(g - s) / STEP) + 10
+
+
+def test_adaptation_recovers_a_distance_beyond_the_attract_bound(policy):
+    """The nominal line passes near the edge of a large object's influence; the human pulls the
+    agent to half the distance at which the attract type passes it. c_P clipped to [repel,
+    attract] (the old defect) cannot get there; the unclipped adaptation must, in most scenes."""
+    ra = policy.config.agent_radius
+    ok, n = 0, 6
+    for i in range(n):
+        rng = np.random.default_rng([11, i])
+        s = np.zeros(DIM)
+        g = np.array([8.0, 0.0, 0.0])
+        radius = rng.uniform(2.5, 4.0)
+        reach = radius + ra
+        side = syn.random_unit(rng, DIM) * np.array([0.0, 1.0, 1.0])
+        side /= np.linalg.norm(side)
+        p = np.array([4.0, 0.0, 0.0]) + 1.1 * reach * side  # the line passes 1.1 reaches off: the edge of influence
+        graph = SceneGraph(nodes=(ObjectNode(0, "big", _pose(p), float(to_metres(radius))),), source="synthetic")
+        agent = OPAAgent(policy, step_m=float(to_metres(STEP)))
+        agent.features["big"] = policy.typed_features("attract", "ignore")
+        d_attract = _closest(agent.rollout(_pose(s), _pose(g), graph, _steps(s, g)), p)
+        target = 0.5 * d_attract
+        agent = OPAAgent(policy, step_m=float(to_metres(STEP)))
+        before = agent.rollout(_pose(s), _pose(g), graph, _steps(s, g))
+        k = int(np.argmin([np.linalg.norm(to_units(q.p[:DIM]) - p) for q in before]))
+        i0 = max(0, k - int(1.0 * reach / STEP))
+        end = p - side * target  # on the line's side of the object, at the preferred distance
+        pert = Perturbation(poses=(before[i0], _pose(end)), start_step=i0, end_step=i0 + 1)
+        agent.reset(_pose(s), _pose(g))
+        res = adapt(agent, graph, pert, budget_s=1.0)
+        assert res.attributed == ("big",)
+        d_after = _closest(agent.rollout(_pose(s), _pose(g), graph, _steps(s, g)), p)
+        ok += abs(d_after - target) < 0.25 * reach and abs(d_after - target) < abs(d_attract - target) - 0.1 * reach
+    assert ok >= n - 1, ok
+
+
+def _four_object_scene(rng, policy):
+    """Start/goal 8 units apart; four objects in a 2 x 2 block around the middle of the line (both
+    sides, a reach off it), close enough that a correction toward one has all four as candidates."""
+    ra = policy.config.agent_radius
+    s, g = np.zeros(DIM), np.array([8.0, 0.0, 0.0])
+    objs = []
+    for j, (f, y) in enumerate(((0.42, 1.0), (0.42, -1.0), (0.58, 1.0), (0.58, -1.0))):
+        r = rng.uniform(0.7, 0.9)
+        side = np.array([0.0, y, rng.uniform(-0.3, 0.3)])
+        side /= np.linalg.norm(side)
+        objs.append((s + f * (g - s) + side * rng.uniform(0.9, 1.1) * (r + ra), r, Rotation.random(random_state=int(rng.integers(1 << 30)))))
+    graph = SceneGraph(nodes=tuple(ObjectNode(j, f"obj{j}", _pose(p, R), float(to_metres(r))) for j, (p, r, R) in enumerate(objs)),
+                       source="synthetic")
+    return s, g, objs, graph
+
+
+def test_attribution_picks_the_corrected_object_among_four_in_90_percent_of_seeds(policy):
+    ra = policy.config.agent_radius
+    hits, n = 0, 20
+    for seed in range(n):
+        rng = np.random.default_rng([23, seed])
+        s, g, objs, graph = _four_object_scene(rng, policy)
+        k = int(rng.integers(4))
+        p, r, R = objs[k]
+        reach = r + ra
+        agent = OPAAgent(policy, step_m=float(to_metres(STEP)))
+        before = agent.rollout(_pose(s), _pose(g), graph, _steps(s, g))
+        i = int(np.argmin([np.linalg.norm(to_units(q.p[:DIM]) - p) for q in before]))
+        i0 = max(0, i - int(1.2 * reach / STEP))
+        x_end = p + 0.6 * reach * (to_units(before[i].p[:DIM]) - p) / (np.linalg.norm(to_units(before[i].p[:DIM]) - p) + 1e-9)
+        desired = R * Rotation.random(random_state=int(rng.integers(1 << 30)))  # the object's frame times an arbitrary offset
+        pert = Perturbation(poses=(before[i0], _pose(x_end, desired)), start_step=i0, end_step=i0 + 1)
+        agent.reset(_pose(s), _pose(g))
+        res = adapt(agent, graph, pert, budget_s=1.0)
+        assert len(res.candidates) >= 4, res.candidates
+        hits += res.attributed == (f"obj{k}",)
+    assert hits / n >= 0.9, hits
+
+
+def test_rotation_restart_offsets_are_uniform_on_so3():
+    q = random_offsets(torch.Generator().manual_seed(0), (4000,), 3).numpy()
+    assert np.allclose(np.linalg.norm(q, axis=1), 1.0, atol=1e-5)
+    rots = Rotation.from_quat(q[:, [1, 2, 3, 0]])
+    # Haar measure: E[R] = 0 and the rotation angle has CDF (t - sin t) / pi on [0, pi]
+    assert np.abs(rots.as_matrix().mean(0)).max() < 0.05
+    ang = np.sort(rots.magnitude())
+    cdf = (ang - np.sin(ang)) / np.pi
+    ks = np.max(np.abs(cdf - np.arange(1, len(ang) + 1) / len(ang)))
+    assert ks < 0.03, ks
+    assert np.mean(ang > np.deg2rad(150)) > 0.03  # far from identity too, not a box around it
+    a = random_offsets(torch.Generator().manual_seed(0), (4000,), 2).numpy()[:, 0]
+    assert a.min() < -3.0 and a.max() > 3.0 and abs(a.mean()) < 0.1
+
+
+def test_a_correction_far_from_every_object_is_not_attributed_and_changes_nothing(policy):
+    rng = np.random.default_rng(5)
+    s, g, objs, graph = _four_object_scene(rng, policy)
+    agent = OPAAgent(policy, step_m=0.02)
+    agent.reset(_pose(s), _pose(g))
+    before = {n: f.copy() for n, f in zip([n.name for n in graph.nodes], agent.features_for([n.name for n in graph.nodes]))}
+    far = np.array([5.0, 30.0, 0.0])
+    pert = Perturbation(poses=(_pose(far), _pose(far + np.array([1.0, 0.0, 0.0]), Rotation.from_rotvec([0, 0, 2.0]))),
+                        start_step=0, end_step=1)
+    res = adapt(agent, graph, pert, budget_s=1.0)
+    assert res.stop_reason == "no_object" and res.attributed == () and not res.converged
+    for n, f in before.items():
+        for k in ("c_p", "c_r", "offset"):
+            assert np.array_equal(getattr(agent.features[n], k), getattr(f, k)), (n, k)
+            assert np.array_equal(getattr(res.features[n], k), getattr(f, k)), (n, k)
+    with pytest.raises(ValueError, match="finite|NaN"):
+        adapt(agent, graph, Perturbation(poses=(_pose(s), Pose(np.array([np.nan, 0, 0]), [1, 0, 0, 0])), start_step=0, end_step=1))
+    with pytest.raises(ValueError, match="names is empty"):
+        adapt(agent, graph, pert, names=[])
+
+
+def test_oracle_names_adapt_only_those_objects(policy):
+    rng = np.random.default_rng(6)
+    s, g, objs, graph = _four_object_scene(rng, policy)
+    agent = OPAAgent(policy, step_m=0.02)
+    agent.reset(_pose(s), _pose(g))
+    names = [n.name for n in graph.nodes]
+    before = {n: f.copy() for n, f in zip(names, agent.features_for(names))}
+    p = objs[1][0]
+    pert = Perturbation(poses=(_pose(p - np.array([2.0, 0, 0])), _pose(p, Rotation.from_rotvec([0, 2.0, 0]))), start_step=0, end_step=1)
+    res = adapt(agent, graph, pert, budget_s=0.5, names=["obj2"], config=AdaptConfig(seed=1))
+    assert res.mode == "oracle" and res.attributed == ("obj2",) and res.candidates == ("obj2",)
+    for n in ("obj0", "obj1", "obj3"):
+        assert np.array_equal(agent.features[n].offset, before[n].offset) and np.array_equal(agent.features[n].c_p, before[n].c_p)
+    assert not np.array_equal(agent.features["obj2"].offset, before["obj2"].offset)
