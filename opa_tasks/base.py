@@ -36,7 +36,7 @@ ROBOT_BASE = Pose(np.array([-0.615, 0.0, 0.0]), np.array([1.0, 0.0, 0.0, 0.0]))
 TCP_DOWN_Q = np.array([0.0, 1.0, 0.0, 0.0])
 SCENES = ("train", "new")
 _MANISKILL_KEYS = ("reconfigure", "env_idx", "reset_to_env_states")
-_OPA_KEYS = ("scene", "scene_seed", "preference", "randomize_preference")
+_OPA_KEYS = ("scene", "scene_seed", "layout", "preference", "randomize_preference")
 SEED_MAX = 2**31 - 1
 CAMERA_NAMES = ("cam_left", "cam_right", "cam_overhead")
 
@@ -75,6 +75,78 @@ def is_clear(xy: np.ndarray, radius: float, taken, margin: float = 0.02) -> bool
     return all(np.linalg.norm(np.asarray(xy) - np.asarray(o)) > radius + r + margin for o, r in taken)
 
 
+def clearance(spec, pose: Pose, points) -> np.ndarray:
+    """Distance (m) from each world point (N, 3) to the nearest primitive of `spec` posed at `pose` (0 inside).
+
+    The signed distance of `opa_tasks.collision` clipped at 0 (one geometry for the scene samplers
+    and the metrics' collision check)."""
+    from opa_tasks.collision import signed_distance
+
+    return np.maximum(signed_distance(np.atleast_2d(np.asarray(points, dtype=float)), spec, pose), 0.0)
+
+
+def segment_points(a, b, step: float = 0.02) -> np.ndarray:
+    """Points (N, 3) every `step` m along the straight segment a -> b, both ends included."""
+    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    n = max(int(np.ceil(np.linalg.norm(b - a) / step)), 1)
+    return a + np.linspace(0.0, 1.0, n + 1)[:, None] * (b - a)
+
+
+def segment_distance_2d(xy, a, b) -> float:
+    """Distance (m) in the xy plane from point `xy` to the segment a -> b."""
+    xy, a, b = (np.asarray(v, dtype=float)[:2] for v in (xy, a, b))
+    ab = b - a
+    t = np.clip(np.dot(xy - a, ab) / max(np.dot(ab, ab), 1e-12), 0.0, 1.0)
+    return float(np.linalg.norm(xy - (a + t * ab)))
+
+
+def rects_overlap(c1, yaw1: float, half1, c2, yaw2: float, half2, margin: float = 0.0) -> bool:
+    """True if two yawed rectangles (centre xy, yaw, half extents) overlap, each grown by `margin` (SAT test)."""
+    c1, c2 = np.asarray(c1, dtype=float)[:2], np.asarray(c2, dtype=float)[:2]
+    h1, h2 = np.asarray(half1, dtype=float) + margin, np.asarray(half2, dtype=float) + margin
+    ax1 = np.array([[np.cos(yaw1), np.sin(yaw1)], [-np.sin(yaw1), np.cos(yaw1)]])
+    ax2 = np.array([[np.cos(yaw2), np.sin(yaw2)], [-np.sin(yaw2), np.cos(yaw2)]])
+    d = c2 - c1
+    for axis in np.vstack([ax1, ax2]):
+        r1 = np.abs(ax1 @ axis) @ h1
+        r2 = np.abs(ax2 @ axis) @ h2
+        if abs(d @ axis) > r1 + r2:
+            return False
+    return True
+
+
+def displaced_xy(rng: np.random.Generator, centre, r_min: float, r_max: float) -> np.ndarray:
+    """`centre` (xy) moved by a distance uniform in [r_min, r_max] in a direction uniform in [-pi, pi)."""
+    r, a = rng.uniform(r_min, r_max), rng.uniform(-np.pi, np.pi)
+    return np.asarray(centre, dtype=float)[:2] + r * np.array([np.cos(a), np.sin(a)])
+
+
+def yaw_of(pose: Pose) -> float:
+    """Heading (rad) of the pose's x axis projected on the world xy plane."""
+    x = pose.R[:, 0]
+    return float(np.arctan2(x[1], x[0]))
+
+
+MAX_LAYOUT_TRIES = 200
+
+
+def draw_until(rng: np.random.Generator, draw, tries: int = 100):
+    """First non-None `draw(rng)` in `tries` draws, else None: cheap sub-draws of a layout rejected on their own."""
+    for _ in range(tries):
+        out = draw(rng)
+        if out is not None:
+            return out
+    return None
+
+
+def moves_start_goal(scene_seed: Optional[int], rng: np.random.Generator) -> bool:
+    """Whether a new scene moves the start and goal too: yes for every even `scene_seed`, so exactly half
+    of any run of consecutive seeds (a p = 0.5 draw from `rng` when there is no seed)."""
+    if isinstance(scene_seed, (int, np.integer)):
+        return int(scene_seed) % 2 == 0
+    return bool(rng.random() < 0.5)
+
+
 def look_at(eye: Sequence[float], target: Sequence[float]):
     return sapien_utils.look_at(eye=list(eye), target=list(target))
 
@@ -105,6 +177,56 @@ class OPATaskEnv(BaseEnv):
 
     def _sample_preference(self, rng: np.random.Generator) -> Preference:
         raise NotImplementedError
+
+    # named fixed sets of new scenes (e.g. "paper": the authors' test scenes), see `scene_set`
+    SCENE_SETS: ClassVar[Tuple[str, ...]] = ()
+    layout_tries: int = 0  # draws the last sampled new scene took (rejection sampling; 0 before any)
+
+    def _scene_set_layouts(self, name: str) -> Sequence[SceneLayout]:
+        raise NotImplementedError
+
+    def scene_set(self, name: str) -> Tuple[SceneLayout, ...]:
+        """The layouts of a named, fixed scene set; reset into one with options={"scene": "new", "layout": layout}."""
+        if name not in self.SCENE_SETS:
+            raise ValueError(f"{self.CATALOGUE.task_id}: unknown scene set {name!r}; allowed: {list(self.SCENE_SETS)}")
+        layouts = tuple(self._scene_set_layouts(name))
+        for layout in layouts:
+            self._check_layout(layout)
+        return layouts
+
+    def _reachable(self, tcp_world: Pose) -> bool:
+        """True if the Panda's IK reaches `tcp_world` (the same solver that places the arm at reset)."""
+        # cheap pre-test: the arm reaches 0.855 m from its shoulder to the wrist, plus 0.21 m of flange and hand
+        if np.linalg.norm(tcp_world.p - (ROBOT_BASE.p + [0.0, 0.0, 0.333])) > 1.07:
+            return False
+        try:
+            self._ik(tcp_world)
+        except ValueError:
+            return False
+        return True
+
+    def preferred_poses(self, layout: SceneLayout, preference: Optional[Preference] = None) -> Tuple[Pose, Pose]:
+        """(carried pose, TCP pose) of the preferred pose in `layout`: the carried object at the preferred
+        distance from the target, on the side nearest the straight start -> goal carry, in the preferred
+        relative orientation (`opa_tasks.human.preferred_carried_pose`)."""
+        from opa_tasks.human import preferred_carried_pose
+
+        pref = preference or self.DEFAULT_PREFERENCE
+        target = layout.object_poses[pref.target]
+        a, b = (layout.start_tcp * self.CARRIED_OFFSET), (layout.goal_tcp * self.CARRIED_OFFSET)
+        ab = b.p - a.p
+        t = np.clip(np.dot(target.p - a.p, ab) / max(np.dot(ab, ab), 1e-12), 0.0, 1.0)
+        carried = preferred_carried_pose(pref, target, Pose(a.p + t * ab, a.q))
+        return carried, carried * self.CARRIED_OFFSET.inv()
+
+    def _rejection_sample(self, rng: np.random.Generator, draw, max_tries: int = MAX_LAYOUT_TRIES) -> SceneLayout:
+        """First `draw(rng)` that returns a layout (None = rejected); records the count in `self.layout_tries`."""
+        for tries in range(1, max_tries + 1):
+            layout = draw(rng)
+            if layout is not None:
+                self.layout_tries = tries
+                return layout
+        raise ValueError(f"{self.CATALOGUE.task_id}: no admissible new scene in {max_tries} tries (scene_seed {self.scene_seed})")
 
     def _build_scenery(self) -> None:
         """Static decoration that is not a catalogue object (floor, tables, walls)."""
@@ -190,6 +312,13 @@ class OPATaskEnv(BaseEnv):
             if isinstance(scene_seed, bool) or not isinstance(scene_seed, (int, np.integer)) or not 0 <= int(scene_seed) <= SEED_MAX:
                 raise ValueError(f"reset option 'scene_seed' must be an int in [0, {SEED_MAX}], got {scene_seed!r}")
             scene_seed = int(scene_seed)
+        layout = options.get("layout")
+        if layout is not None:
+            if scene != "new" or scene_seed is not None:
+                raise ValueError("reset option 'layout' is only allowed with 'scene': 'new' and no 'scene_seed' (it is the scene)")
+            if not isinstance(layout, SceneLayout):
+                raise ValueError(f"reset option 'layout' must be an opa_tasks.base.SceneLayout (e.g. from env.scene_set(name)), got {type(layout).__name__}")
+            self._check_layout(layout)
         randomize = options.get("randomize_preference", False)
         if not isinstance(randomize, (bool, np.bool_)):
             raise ValueError(f"reset option 'randomize_preference' must be true or false, got {randomize!r}")
@@ -202,7 +331,7 @@ class OPATaskEnv(BaseEnv):
             elif not isinstance(pref, Preference):
                 raise ValueError(f"reset option 'preference' must be a dict or an opa_tasks.preference.Preference, got {type(pref).__name__}")
             self.check_preference(pref)
-        return {"scene": scene, "scene_seed": scene_seed, "preference": pref, "randomize_preference": bool(randomize)}
+        return {"scene": scene, "scene_seed": scene_seed, "layout": layout, "preference": pref, "randomize_preference": bool(randomize)}
 
     def check_preference(self, pref: Preference) -> None:
         names = [n for n in self.catalogue.names() if n != self.carried_name]
@@ -220,7 +349,10 @@ class OPATaskEnv(BaseEnv):
     def _initialize_episode(self, env_idx: torch.Tensor, options: dict):
         opts = self._opts or self._parse_options({})
         rng = np.random.default_rng(int(self._episode_seed[0]))  # ManiSkill's per-episode seed
-        if opts["scene"] == "new":
+        if opts["layout"] is not None:
+            self.scene_seed = None
+            layout = opts["layout"]
+        elif opts["scene"] == "new":
             self.scene_seed = opts["scene_seed"] if opts["scene_seed"] is not None else int(rng.integers(0, SEED_MAX))
             layout = self._sample_layout(np.random.default_rng(self.scene_seed))
         else:
@@ -317,10 +449,7 @@ class OPATaskEnv(BaseEnv):
     def evaluate(self) -> dict:
         carried = self.carried_pose()
         target = Pose.from_sapien(self.objects[self.preference.target].pose)
-        desired = self.preference.desired_orientation(target)
-        distance = carried.distance_to(target)
-        angle = carried.angle_to(desired)
-        dist_err = abs(distance - self.preference.distance)
+        distance, dist_err, angle = (float(v[0]) for v in self.preference.errors(carried.p, carried.R, target))
         met = dist_err < self.DISTANCE_TOLERANCE and (angle < self.ANGLE_TOLERANCE or not self.preference.care_orientation)
         goal_dist = carried.distance_to(self.goal_carried_pose)
         if not hasattr(self, "_pref_met_ever"):
