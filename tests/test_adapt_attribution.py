@@ -164,3 +164,38 @@ def test_oracle_names_adapt_only_those_objects(policy):
     for n in ("obj0", "obj1", "obj3"):
         assert np.array_equal(agent.features[n].offset, before[n].offset) and np.array_equal(agent.features[n].c_p, before[n].c_p)
     assert not np.array_equal(agent.features["obj2"].offset, before["obj2"].offset)
+
+
+def test_opa_method_reports_the_attributed_object_and_takes_oracle_names():
+    from opa.evaluation.perturbations import kinematic_trials
+    from opa.evaluation.scenes import build_scenes
+    from opa.runner import load_agent
+    from policies.baselines import Budget, make_method
+
+    task = "OPA-CanInspection-v1"
+    (train,), _ = build_scenes(task, 0, 0, "gt", None, steps=16)
+    perts = kinematic_trials(train, 1, 0, task)[0]
+    for objects, mode in ((None, "auto"), (("inspector",), "oracle")):
+        m = make_method("opa", seed=0, agent=load_agent("opa_3d"), adapt_objects=objects)
+        rep = m.adapt(train.planning, perts, Budget(1.0))
+        d = rep.to_dict()["details"]
+        assert d["mode"] == mode and d["attributed"] == ["inspector"], d
+        assert "inspector" in d["candidates"] and d["stop_reason"] in ("converged", "budget", "max_iters")
+    with pytest.raises(ValueError, match="adapt_objects"):
+        make_method("opa", seed=0, agent=load_agent("opa_3d"), adapt_objects="inspector")
+    with pytest.raises(ValueError, match="not in scene"):
+        make_method("opa", seed=0, agent=load_agent("opa_3d"), adapt_objects=["nobody"]).adapt(train.planning, perts, Budget(0.2))
+
+
+def test_demo_prints_and_records_the_attributed_object(tmp_path, capsys):
+    import json
+
+    from opa.cli import main
+
+    assert main(["demo", "--no-perception", "--new-scenes", "1", "--no-video", "--out", str(tmp_path),
+                 "--adapt-objects", "inspector"]) == 0
+    printed = capsys.readouterr().out
+    assert "correction about: inspector (given by --adapt-objects" in printed
+    table = json.loads((tmp_path / "demo.json").read_text())
+    assert table["adapt_mode"] == "oracle" and table["adapt_attributed"] == ["inspector"]
+    assert main(["demo", "--no-perception", "--new-scenes", "1", "--no-video", "--out", str(tmp_path), "--adapt-objects", " , "]) == 2
