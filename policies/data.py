@@ -50,10 +50,9 @@ def _check(dim: int, kind: str) -> None:
 
 POS_KINDS = ("repel", "attract", "strong_attract", "none")
 POS_TYPE_ID = {"repel": 0, "attract": 1, "strong_attract": 3, "none": 4}  # policies.model POS_TYPES indices (2 = goal)
-# Objects of the pre-training scenes: the tasks' radii (log-uniform 3 cm .. 0.5 m), lines that cross
-# the reach or pass up to 1.6 reaches off (the edge of influence); start / goal may lie inside an
-# attracting object's reach (the tasks' inspector can hold the goal) but never inside a repel one's.
-OBJECT_KW = dict(radius_range=syn.TRAIN_RADIUS_RANGE, log_radius=True, max_lateral=1.6)
+# Objects of the pre-training scenes: the tasks' radii (log-uniform 3 cm .. 0.5 m), start and goal
+# outside every reach, lines that cross the reach or pass up to 1.6 reaches off (the edge of influence).
+OBJECT_KW = dict(radius_range=syn.TRAIN_RADIUS_RANGE, log_radius=True, ends_clear=True, max_lateral=1.6)
 
 
 def position_trajectory(dim: int, seed: int, index: int, step: float = syn.DEFAULT_STEP) -> Dict[str, np.ndarray]:
@@ -61,10 +60,8 @@ def position_trajectory(dim: int, seed: int, index: int, step: float = syn.DEFAU
     attract, strong attract and none (the expert ignores it: the neutral type new objects start at)."""
     rng = np.random.default_rng([seed, index])
     start, goal = syn.sample_start_goal(rng, dim, syn.TRAIN_START_GOAL_DISTANCE_RANGE)
-    (pa, ra), (pb, rb) = syn.sample_two_objects(rng, start, goal, along=syn.TRAIN_ALONG, **OBJECT_KW)
+    (pa, ra), (pb, rb) = syn.sample_two_objects(rng, start, goal, **OBJECT_KW)
     kinds = [str(k) for k in rng.choice(POS_KINDS, size=2, replace=False)]
-    ra = syn.clear_ends(pa, ra, start, goal) if kinds[0] == "repel" else ra
-    rb = syn.clear_ends(pb, rb, start, goal) if kinds[1] == "repel" else rb
     objs = [syn.BandObject(pa, ra, kinds[0]), syn.BandObject(pb, rb, kinds[1])]
     path = syn.elastic_band(start, goal, objs, step=step)
     states, nxt = path[:-1], path[1:]
@@ -89,11 +86,10 @@ def rotation_trajectory(dim: int, seed: int, index: int, step: float = syn.DEFAU
     """One rotation expert trajectory: one care or ignore object, start/goal orientation matching."""
     rng = np.random.default_rng([seed, index])
     start, goal = syn.sample_start_goal(rng, dim, syn.TRAIN_START_GOAL_DISTANCE_RANGE)
-    po, ro = syn.sample_object_near_path(rng, start, goal, along=(syn.TRAIN_ALONG[0][0], syn.TRAIN_ALONG[1][1]), **OBJECT_KW)
+    po, ro = syn.sample_object_near_path(rng, start, goal, **OBJECT_KW)
     # The path near the object is attract-, strong-attract-, repel- or un-shaped, so the network sees
     # all the distances at which the eval and the tasks pass objects.
     path_kind = ["attract", "strong_attract", "repel", "none"][int(rng.integers(4))]
-    ro = syn.clear_ends(po, ro, start, goal) if path_kind == "repel" else ro
     path = syn.elastic_band(start, goal, [syn.BandObject(po, ro, path_kind)], step=step)
     care = bool(rng.random() < 0.5)
     rs = syn.random_orientation(rng, dim)

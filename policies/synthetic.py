@@ -31,16 +31,6 @@ START_GOAL_DISTANCE_RANGE = (4.0, 8.0)
 TRAIN_RADIUS_RANGE = (0.3, 5.0)
 TRAIN_START_GOAL_DISTANCE_RANGE = (4.0, 10.0)
 STRONG_REACH = 2.0  # a strong-attract object pulls from this many reaches away (attract: 1)
-# Where along start->goal pre-training objects sit (fractions): beside the start and beyond the goal
-# too, as in the paper-scale new scenes (their inspector sits at -0.1 .. 1.1 of the motion).
-TRAIN_ALONG = ((-0.15, 0.45), (0.55, 1.15))
-
-
-def clear_ends(p: np.ndarray, radius: float, start: np.ndarray, goal: np.ndarray, agent_radius: float = DEFAULT_AGENT_RADIUS,
-               min_radius: float = TRAIN_RADIUS_RANGE[0]) -> float:
-    """The radius shrunk so that start and goal lie outside the reach (a repel band cannot end inside it)."""
-    d = min(np.linalg.norm(p - start), np.linalg.norm(p - goal))
-    return float(max(min(radius, 0.95 * d - agent_radius), min_radius))
 DEFAULT_STEP = 0.2  # policy step (units) the expert paths are resampled at (2 cm)
 CARE_FULL = 1.1
 CARE_ZERO = 1.4
@@ -101,15 +91,13 @@ def sample_object_near_path(rng: np.random.Generator, start: np.ndarray, goal: n
 
 
 def sample_two_objects(rng: np.random.Generator, start: np.ndarray, goal: np.ndarray,
-                       agent_radius: float = DEFAULT_AGENT_RADIUS, tries: int = 20,
-                       along: Tuple[Tuple[float, float], Tuple[float, float]] = ((0.2, 0.45), (0.55, 0.8)),
-                       **object_kw) -> List[Tuple[np.ndarray, float]]:
-    """Two objects in the first and second part of the path (`along`, random order) whose reaches
-    do not overlap (`object_kw` go to `sample_object_near_path`; large radii shrink until they fit)."""
+                       agent_radius: float = DEFAULT_AGENT_RADIUS, tries: int = 20, **object_kw) -> List[Tuple[np.ndarray, float]]:
+    """Two objects in the first and second half of the path (random order) whose reaches do not
+    overlap (`object_kw` go to `sample_object_near_path`; large radii shrink until they fit)."""
     kw = dict(object_kw)
     for _ in range(tries):
-        a = sample_object_near_path(rng, start, goal, agent_radius, along=along[0], **kw)
-        b = sample_object_near_path(rng, start, goal, agent_radius, along=along[1], **kw)
+        a = sample_object_near_path(rng, start, goal, agent_radius, along=(0.2, 0.45), **kw)
+        b = sample_object_near_path(rng, start, goal, agent_radius, along=(0.55, 0.8), **kw)
         if np.linalg.norm(a[0] - b[0]) > a[1] + b[1] + 2 * agent_radius:
             break
         lo, hi = kw.get("radius_range", RADIUS_RANGE)
