@@ -110,9 +110,10 @@ def segment_distance_2d(xy, a, b) -> float:
 
 
 def rects_overlap(c1, yaw1: float, half1, c2, yaw2: float, half2, margin: float = 0.0) -> bool:
-    """True if two yawed rectangles (centre xy, yaw, half extents) overlap, each grown by `margin` (SAT test)."""
+    """True if two yawed rectangles (centre xy, yaw, half extents) are closer than `margin` (m) (SAT test on
+    the rectangles grown by margin / 2 each)."""
     c1, c2 = np.asarray(c1, dtype=float)[:2], np.asarray(c2, dtype=float)[:2]
-    h1, h2 = np.asarray(half1, dtype=float) + margin, np.asarray(half2, dtype=float) + margin
+    h1, h2 = np.asarray(half1, dtype=float) + margin / 2, np.asarray(half2, dtype=float) + margin / 2
     ax1 = np.array([[np.cos(yaw1), np.sin(yaw1)], [-np.sin(yaw1), np.cos(yaw1)]])
     ax2 = np.array([[np.cos(yaw2), np.sin(yaw2)], [-np.sin(yaw2), np.cos(yaw2)]])
     d = c2 - c1

@@ -223,9 +223,10 @@ class CanInspectionEnv(OPATaskEnv):
     **Randomizations:** (``options={"scene": "new", "scene_seed": s}``; ``"train"`` is fixed)
     - inspector: torso centre moved from its training spot (0.42, 0) by a distance uniform in
       [0.2, 0.6] m in a direction uniform in [-pi, pi), facing yaw pi + U(-pi, pi), leaning
-      U(-20, 20) deg forward / backward (pivoting about the soles, which stay on the floor); kept only
-      where the legs cross the bench top outside the bench (the inspector stands beyond its far edge
-      x = 0.10 and may lean over it)
+      U(-20, 20) deg forward / backward (pivoting about the soles, which stay on the floor); kept
+      only where the legs cross the bench top 6 cm or more outside it (the inspector stands beyond
+      its far edge x = 0.10 and may lean over it). Accepted turns are mostly towards or away from
+      the carry: a sideways inspector's arm is usually where the preferred pose would be (rejected)
     - start and goal: for every even ``scene_seed`` (half of any run of consecutive seeds), each
       TCP uniform in x [-0.45, 0.0], y [-0.65, 0.65], z [0.15, 0.40] (pointing down, can yaw
       U(-pi, pi)), at least 0.3 m from its training pose, 0.3-0.8 m (xy) from the robot base, the two
@@ -325,7 +326,7 @@ class CanInspectionEnv(OPATaskEnv):
         s = inspector.p[2] / axis[2]  # along the body axis down to the bench top (z = 0)
         legs_xy = inspector.p[:2] - s * axis[:2]
         bench = ((BENCH_X[0] + BENCH_X[1]) / 2, 0.0), 0.0, ((BENCH_X[1] - BENCH_X[0]) / 2, BENCH_Y)
-        return not rects_overlap(legs_xy, yaw_of(inspector), LEGS_HALF, *bench, margin=0.03)
+        return not rects_overlap(legs_xy, yaw_of(inspector), LEGS_HALF, *bench, margin=0.06)
 
     def _distractor_taken(self, corridor):
         """Footprints a distractor keeps off: the robot's base column and the two zones."""

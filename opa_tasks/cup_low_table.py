@@ -62,10 +62,10 @@ def _draw_tables(rng, train: SceneLayout):
     for i, (x, y, yaw) in enumerate(tables):
         if not TABLE_REACH[0] <= np.hypot(x - ROBOT_BASE.p[0], y - ROBOT_BASE.p[1]) <= TABLE_REACH[1]:
             return None
-        if rects_overlap((x, y), yaw, half, ROBOT_BASE.p[:2], 0.0, PEDESTAL_HALF, margin=0.02):
+        if rects_overlap((x, y), yaw, half, ROBOT_BASE.p[:2], 0.0, PEDESTAL_HALF, margin=0.04):
             return None
         for (x2, y2, yaw2) in tables[:i]:
-            if rects_overlap((x, y), yaw, half, (x2, y2), yaw2, half, margin=0.02):
+            if rects_overlap((x, y), yaw, half, (x2, y2), yaw2, half, margin=0.04):
                 return None
     return tables, start_z, start_yaw, goal_z, goal_yaw
 
@@ -120,7 +120,7 @@ class CupLowTableEnv(OPATaskEnv):
       centres uniform in x [-0.75, 0.15], y [-0.75, 0.75], yaw U(-pi, pi); the start / goal TCP above
       their centres at z [0.05, 0.25], cup yaw U(-pi, pi), each at least 0.3 m from its training
       pose, the two at least 0.4 m apart (xy)
-    - every table centre 0.4-0.8 m (xy) from the robot base, the tops 2 cm clear of each other and
+    - every table centre 0.4-0.8 m (xy) from the robot base, the tops 4 cm clear of each other and
       of the robot's pedestal
     - a draw is rejected and redrawn (at most 200, then ``ValueError`` naming the task and seed;
       ``layout_tries`` = draws used) if the start, the goal or the default preference's preferred

@@ -171,7 +171,7 @@ def _draw_fixtures(rng, train: SceneLayout):
     if not all(ARM_CLEAR[0] <= np.linalg.norm(p[:2] - ROBOT_BASE.p[:2]) <= ARM_CLEAR[1] for p in (start, goal)):
         return None
     pr, br = _rect(printer, PRINTER_RECT), _rect(bin_, BIN_RECT)
-    if not (_on_bench(pr) and _on_bench(br)) or rects_overlap(*pr, *br, margin=0.03):
+    if not (_on_bench(pr) and _on_bench(br)) or rects_overlap(*pr, *br, margin=0.06):
         return None
     return printer, bin_, start_z, start_yaw, goal_z, goal_yaw
 
@@ -184,7 +184,7 @@ def _draw_scanner(rng, printer: Pose, bin_: Pose) -> Optional[Pose]:
     if not _on_bench(foot):
         return None
     for other in (_rect(printer, PRINTER_RECT), _rect(bin_, BIN_RECT), (np.array(PEDESTAL[0]), 0.0, PEDESTAL[1])):
-        if rects_overlap(*foot, *other, margin=0.03):
+        if rects_overlap(*foot, *other, margin=0.06):
             return None
     return scanner
 
@@ -203,9 +203,9 @@ class ScanItemEnv(OPATaskEnv):
     - scanner (with its gantry): moved from its training spot (0, 0) by a distance uniform in
       [0.2, 0.6] m in a direction uniform in [-pi, pi), yaw U(-pi, pi) (the post turns with it), height
       fixed (the post stands on the bench; no tilt: a gantry stands upright); kept only where the
-      gantry foot is on the bench and 3 cm clear of the printer, the bin and the robot's base
+      gantry foot is on the bench and 6 cm clear of the printer, the bin and the robot's base
     - start and goal: for every even ``scene_seed`` (half of any run of consecutive seeds), the
-      printer and the bin each at a centre uniform in x [-0.45, 0.25], y [-0.6, 0.6] (on the bench, 3 cm
+      printer and the bin each at a centre uniform in x [-0.45, 0.25], y [-0.6, 0.6] (on the bench, 6 cm
       apart); the printer faces away from the robot within +-0.6 rad (its frame never stands in the
       arm's way), the bin any yaw; the start TCP is over the print bed at z [0.20, 0.34], the goal
       over the bin at z [0.24, 0.36], item yaw U(-pi, pi) about the TCP z each, each at least 0.3 m

@@ -89,6 +89,9 @@ def scene_stats(task: str, n: int = 50, seed: int = 0) -> Dict[str, object]:
     for k in ("preference_displacement_m", "preference_yaw_change_deg", "start_displacement_m", "goal_displacement_m",
               "tries", "min_gap_m"):
         stats[f"median_{k}"] = float(np.median(out[k]))
+    moved = [i for i, m in enumerate(out["start_goal_moved"]) if m]
+    for k in ("start_displacement_m", "goal_displacement_m"):  # over the scenes that move them (nan if none)
+        stats[f"median_{k}_when_moved"] = float(np.median([out[k][i] for i in moved])) if moved else float("nan")
     stats["fraction_start_goal_moved"] = float(np.mean(out["start_goal_moved"]))
     stats["mean_tries"] = float(np.mean(out["tries"]))
     stats["all_reachable"] = bool(all(out["reachable"]))
