@@ -138,6 +138,9 @@ def yaw_of(pose: Pose) -> float:
 
 
 MAX_LAYOUT_TRIES = 200
+# a moved goal's carried-object yaw is drawn within this of the start's (each is still uniform in
+# [-pi, pi)), so no carry has to turn the wrist by more than 90 deg on the way
+MAX_CARRY_TURN = np.pi / 2
 
 
 def draw_until(rng: np.random.Generator, draw, tries: int = 100):
@@ -147,6 +150,11 @@ def draw_until(rng: np.random.Generator, draw, tries: int = 100):
         if out is not None:
             return out
     return None
+
+
+def wrap_angle(a: float) -> float:
+    """`a` (rad) wrapped into [-pi, pi)."""
+    return float((a + np.pi) % (2 * np.pi) - np.pi)
 
 
 def moves_start_goal(scene_seed: Optional[int], rng: np.random.Generator) -> bool:

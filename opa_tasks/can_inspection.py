@@ -6,6 +6,7 @@ import numpy as np
 from typing import Optional
 
 from opa_tasks.base import (
+    MAX_CARRY_TURN,
     ROBOT_BASE,
     TCP_DOWN_Q,
     OPATaskEnv,
@@ -18,9 +19,9 @@ from opa_tasks.base import (
     is_clear,
     moves_start_goal,
     rects_overlap,
-    segment_distance_2d,
     segment_points,
     tcp_down,
+    wrap_angle,
     yaw_of,
     yaw_pose,
 )
@@ -118,17 +119,17 @@ CARRY_Z = 0.22  # TCP height of the nominal carry
 LABEL_YAW = -np.pi / 2  # nominal carry: the can's label (+x) faces -y, away from the inspector
 
 # nominal (training-scene) resting positions of the distractors: (x, y, yaw)
-# (three were moved towards the robot when the bench's far edge came in from x = 0.28 to 0.10)
 DISTRACTOR_XY = {
     "toolbox": (-0.37, -0.55, 0.2),
-    "parts_bin": (-0.02, -0.62, 0.0),
-    "bottle": (0.03, 0.58, 0.0),
+    "parts_bin": (0.12, -0.62, 0.0),
+    "bottle": (0.12, 0.56, 0.0),
     "tape_roll": (-0.34, 0.52, 0.0),
-    "gauge_block": (-0.22, 0.08, 0.4),
+    "gauge_block": (0.14, 0.06, 0.4),
 }
-# workbench extent in x: its far edge is close enough to the carry that the inspector, who stands
-# beyond it, can come within the arm's reach (the preferred pose is 0.35 m from their torso)
-BENCH_X = (-0.8, 0.10)
+# workbench extent in x: its far edge (0.28 before the paper-scale scenes) is as close to the carry
+# as the training distractors allow (the gauge block's corner is at x = 0.196), so that the inspector,
+# who stands beyond it, can come within the arm's reach (the preferred pose is 0.35 m from their torso)
+BENCH_X = (-0.8, 0.20)
 BENCH_Y = 0.8  # and half its extent in y
 
 # --- new scenes (see the class docstring) ---
@@ -136,6 +137,7 @@ INSPECTOR_XY = (0.42, 0.0)  # training pose of the inspector's torso centre
 PREF_MOVE = (0.2, 0.6)  # m, range of the inspector's displacement from its training pose
 MAX_LEAN = np.deg2rad(20.0)  # forward / backward lean of the whole body, about the feet
 LEGS_HALF = (0.09, 0.17)  # half extents of the legs box in the inspector frame
+LEGS_GAP = 0.03  # m, the legs stand at least this far off the bench's edge
 FEET_BELOW = TORSO_Z + TABLE_HEIGHT  # torso centre to the soles, along the body axis
 CARRY_BOX = ((-0.45, 0.0), (-0.65, 0.65), (0.15, 0.40))  # x, y, z ranges of a moved start / goal TCP
 MIN_MOVE = 0.3  # a moved start / goal is at least this far from its training pose
@@ -150,34 +152,35 @@ DISTRACTOR_TRIES = 30
 # poses in their Panda base frame), mapped onto this bench: each scene's change *relative to their
 # training scene* (index 0) is mirrored in y (their carry runs +y -> -y, ours -y -> +y) and applied to
 # our training scene, then adjusted as little as needed to be reachable and collision-free here:
-# - inspector: their horizontal displacement is applied to the torso centre (their height change is
-#   dropped: our inspector stands on the floor); their orientation change is split into a turn about
-#   the vertical (kept as the facing change) and a tilt, whose forward part becomes the lean, clipped
-#   to +-20 deg (the sideways part is dropped); then the torso moves to the nearest admissible spot
-#   (1 cm grid) where the legs clear the bench and the start / goal / preferred pose rules hold.
 # - start / goal (scenes 3-5 move them): displacements applied, clamped into CARRY_BOX and pushed
 #   out to 0.3 m from the robot base; the can stays upright and takes the turn about the vertical of
 #   their start orientation change (their grasps are arbitrary rotations, ours is a top grasp).
-# - distractors (they have none): our training spots; one blocking a carry line moves to the
-#   nearest free spot.
+# - inspector: their horizontal displacement is applied to the torso centre (their height change is
+#   dropped: our inspector stands on the floor); their orientation change is split into a turn about
+#   the vertical (the facing change) and a tilt, whose forward part becomes the lean, clipped to
+#   +-20 deg (the sideways part is dropped); then the nearest admissible pose is taken: torso shifted
+#   on a 2 cm grid and facing turned in 10 deg steps, cost = shift + 0.2 m per 45 deg of turn, where
+#   the legs clear the bench and the reach / clearance rules of `_carry_ok` hold.
+# - distractors (they have none): our training spots; one breaking a rule moves to the nearest
+#   (2 cm grid) spot that does not.
 # Rows: start TCP xyz, goal TCP xyz, can label yaw (deg), inspector torso xy, facing yaw (deg),
-# lean (deg), distractors moved from DISTRACTOR_XY. Raw mapped values and adjustments in docs/tasks.md.
+# lean (deg), distractors moved from DISTRACTOR_XY. Mapped values and adjustments: docs/tasks.md.
 PAPER_SCENES = (
     # 1: inspector +0.30 y, turned +21.9 deg, lean +48.9 -> +20
     ((0.0, -0.32, 0.22), (0.0, 0.32, 0.22), -90.0, (0.42, 0.30), -158.1, 20.0, {}),
-    # 2: inspector -0.10 y, turned -16.5 deg, lean -8.3
-    ((0.0, -0.32, 0.22), (0.0, 0.32, 0.22), -90.0, (0.42, -0.10), 163.5, -8.3, {}),
+    # 2: inspector -0.10 y -> shifted +0.02 x, turned -16.5 deg, lean -8.3
+    ((0.0, -0.32, 0.22), (0.0, 0.32, 0.22), -90.0, (0.44, -0.10), 163.5, -8.3, {}),
     # 3: start (0.40, 0.43, 0.40) -> x clamped to 0; goal (-0.30, -0.155, 0.82) -> z clamped to 0.40;
-    #    inspector (0.32, 0.20) -> shifted +0.05 x, turned +99.9 deg, lean +84.9 -> +20
-    ((0.0, 0.43, 0.40), (-0.30, -0.155, 0.40), 30.8, (0.37, 0.20), -80.1, 20.0,
-     {"bottle": (0.03, 0.63, 0.0), "gauge_block": (-0.30, 0.11, 0.4)}),
-    # 4: start / goal as 3; inspector (-0.18, 0.10) -> shifted +0.34 x, turned -7.8 deg, lean +117.6 -> +20
-    ((0.0, 0.43, 0.40), (-0.30, -0.155, 0.40), 118.1, (0.16, 0.10), 172.2, 20.0,
-     {"bottle": (0.03, 0.63, 0.0), "gauge_block": (-0.33, 0.11, 0.4)}),
+    #    inspector (0.32, 0.20) -> shifted (+0.10, -0.10), turned +99.9 -> +89.9 deg, lean +84.9 -> +20
+    ((0.0, 0.43, 0.40), (-0.30, -0.155, 0.40), 30.8, (0.42, 0.10), -90.1, 20.0,
+     {"bottle": (0.14, 0.58, 0.0), "gauge_block": (0.12, 0.04, 0.4)}),
+    # 4: start / goal as 3; inspector (-0.18, 0.10) -> shifted +0.42 x, turned -7.8 deg, lean +117.6 -> +20
+    ((0.0, 0.43, 0.40), (-0.30, -0.155, 0.40), 118.1, (0.24, 0.10), 172.2, 20.0,
+     {"bottle": (0.14, 0.58, 0.0), "gauge_block": (0.12, 0.06, 0.4)}),
     # 5: start (-0.80, -0.17, 0.50) -> clamped to x -0.45, z 0.40, then out to 0.3 m from the base;
     #    goal (-0.10, -0.155, -0.28) -> z clamped to 0.15; inspector (0.02, -0.05) -> shifted
-    #    (+0.36, +0.16), turned -77.9 deg, lean -23.8 -> -20
-    ((-0.406, -0.215, 0.40), (-0.10, -0.155, 0.15), 94.7, (0.38, 0.11), 102.1, -20.0, {}),
+    #    (+0.40, +0.08), turned -77.9 -> -87.9 deg, lean -23.8 -> -20
+    ((-0.406, -0.215, 0.40), (-0.10, -0.155, 0.15), 94.7, (0.42, 0.03), 92.1, -20.0, {"gauge_block": (0.04, 0.02, 0.4)}),
 )
 
 
@@ -190,19 +193,29 @@ def inspector_pose(x: float, y: float, yaw: float, lean: float = 0.0) -> Pose:
     return Pose(np.array([x, y, FEET_BELOW * np.cos(lean) - TABLE_HEIGHT]), rot.q)
 
 
+def _half_extents(spec, yaw: float):
+    """Half extents (x, y) in the world of an object's main body turned `yaw` about z (a cylinder: its radius)."""
+    hx, hy = spec.size[0] / 2, spec.size[1] / 2
+    if spec.shape == "cylinder":
+        return hx, hx
+    c, s = abs(np.cos(yaw)), abs(np.sin(yaw))
+    return c * hx + s * hy, s * hx + c * hy
+
+
 def _carry_pair(rng, train: SceneLayout):
     """A moved (start, goal) TCP pair, or None if the two are too close or either breaks a rule."""
-    start, goal = _carry_pose(rng, train.start_tcp), _carry_pose(rng, train.goal_tcp)
+    start_yaw = rng.uniform(-np.pi, np.pi)
+    goal_yaw = wrap_angle(start_yaw + rng.uniform(-MAX_CARRY_TURN, MAX_CARRY_TURN))
+    start, goal = _carry_pose(rng, train.start_tcp, start_yaw), _carry_pose(rng, train.goal_tcp, goal_yaw)
     if start is None or goal is None or np.linalg.norm(start.p[:2] - goal.p[:2]) < MIN_CARRY:
         return None
     return start, goal
 
 
-def _carry_pose(rng, train: Pose) -> Optional[Pose]:
-    """A start / goal TCP drawn uniformly in CARRY_BOX, >= MIN_MOVE from `train`, any can yaw; None if it breaks a rule."""
+def _carry_pose(rng, train: Pose, yaw: float) -> Optional[Pose]:
+    """A start / goal TCP drawn uniformly in CARRY_BOX, >= MIN_MOVE from `train`, can yaw `yaw`; None if it breaks a rule."""
     (x0, x1), (y0, y1), (z0, z1) = CARRY_BOX
     p = np.array([rng.uniform(x0, x1), rng.uniform(y0, y1), rng.uniform(z0, z1)])
-    yaw = rng.uniform(-np.pi, np.pi)
     r = np.linalg.norm(p[:2] - ROBOT_BASE.p[:2])
     if np.linalg.norm(p - train.p) < MIN_MOVE or not ARM_CLEAR[0] <= r <= ARM_CLEAR[1]:
         return None
@@ -224,12 +237,13 @@ class CanInspectionEnv(OPATaskEnv):
     - inspector: torso centre moved from its training spot (0.42, 0) by a distance uniform in
       [0.2, 0.6] m in a direction uniform in [-pi, pi), facing yaw pi + U(-pi, pi), leaning
       U(-20, 20) deg forward / backward (pivoting about the soles, which stay on the floor); kept
-      only where the legs cross the bench top 6 cm or more outside it (the inspector stands beyond
-      its far edge x = 0.10 and may lean over it). Accepted turns are mostly towards or away from
+      only where the legs cross the bench top 3 cm or more outside it (the inspector stands beyond
+      its far edge x = 0.20 and may lean over it). Accepted turns are mostly towards or away from
       the carry: a sideways inspector's arm is usually where the preferred pose would be (rejected)
     - start and goal: for every even ``scene_seed`` (half of any run of consecutive seeds), each
-      TCP uniform in x [-0.45, 0.0], y [-0.65, 0.65], z [0.15, 0.40] (pointing down, can yaw
-      U(-pi, pi)), at least 0.3 m from its training pose, 0.3-0.8 m (xy) from the robot base, the two
+      TCP uniform in x [-0.45, 0.0], y [-0.65, 0.65], z [0.15, 0.40], pointing down, can yaw
+      U(-pi, pi) at the start and within +-90 deg of it at the goal (so uniform too; no carry turns
+      the wrist by more), at least 0.3 m from its training pose, 0.3-0.8 m (xy) from the robot base, the two
       at least 0.35 m apart; odd seeds keep the training start and goal. The pick-up / drop-off
       zones lie under them
     - distractors: each at a uniformly drawn free spot of the bench, yaw U(-pi, pi): off the robot's
@@ -326,7 +340,7 @@ class CanInspectionEnv(OPATaskEnv):
         s = inspector.p[2] / axis[2]  # along the body axis down to the bench top (z = 0)
         legs_xy = inspector.p[:2] - s * axis[:2]
         bench = ((BENCH_X[0] + BENCH_X[1]) / 2, 0.0), 0.0, ((BENCH_X[1] - BENCH_X[0]) / 2, BENCH_Y)
-        return not rects_overlap(legs_xy, yaw_of(inspector), LEGS_HALF, *bench, margin=0.06)
+        return not rects_overlap(legs_xy, yaw_of(inspector), LEGS_HALF, *bench, margin=LEGS_GAP)
 
     def _distractor_taken(self, corridor):
         """Footprints a distractor keeps off: the robot's base column and the two zones."""
@@ -334,14 +348,18 @@ class CanInspectionEnv(OPATaskEnv):
         return [(np.array(ROBOT_BASE.p[:2]), BASE_CLEAR), (np.asarray(a)[:2], footprint(CATALOGUE.get("pickup_zone"))),
                 (np.asarray(b)[:2], footprint(CATALOGUE.get("dropoff_zone")))]
 
-    def _distractor_ok(self, name: str, xy, taken, corridor, inspector: Pose) -> bool:
-        """A distractor at `xy` is on the bench, clear of `taken`, off the straight carry lines and not under the inspector."""
+    def _distractor_ok(self, name: str, xy, yaw: float, taken, corridor, inspector: Pose) -> bool:
+        """A distractor at `xy` turned `yaw` stands on the bench, clear of `taken`, off the straight carry lines and not under the inspector."""
         spec = CATALOGUE.get(name)
         r, h = footprint(spec), spec.size[2]
-        if not (BENCH_X[0] + r <= xy[0] <= BENCH_X[1] - r and abs(xy[1]) <= BENCH_Y - r) or not is_clear(xy, r, taken):
+        ex, ey = _half_extents(spec, yaw)
+        if not (BENCH_X[0] + ex <= xy[0] <= BENCH_X[1] - ex and abs(xy[1]) <= BENCH_Y - ey) or not is_clear(xy, r, taken):
             return False
+        # off the straight carry lines wherever the can would come down to the distractor's height
         a, b, pref = corridor
-        if min(segment_distance_2d(xy, p, q) for p, q in ((a, b), (a, pref), (pref, b))) < r + CAN_D / 2 + 0.02:
+        line = np.vstack([segment_points(a, b), segment_points(a, pref), segment_points(pref, b)])
+        low = line[line[:, 2] - CAN_H / 2 < h + 0.02]
+        if len(low) and np.linalg.norm(low[:, :2] - xy, axis=1).min() < r + CAN_D / 2 + 0.02:
             return False
         column = segment_points([xy[0], xy[1], 0.0], [xy[0], xy[1], h], step=0.03)
         return clearance(CATALOGUE.get("inspector"), inspector, column).min() >= r + 0.02
@@ -353,12 +371,13 @@ class CanInspectionEnv(OPATaskEnv):
             r = footprint(CATALOGUE.get(name))
             for _ in range(DISTRACTOR_TRIES):
                 xy = np.array([rng.uniform(BENCH_X[0] + r, BENCH_X[1] - r), rng.uniform(-BENCH_Y + r, BENCH_Y - r)])
-                if self._distractor_ok(name, xy, taken, corridor, inspector):
+                yaw = rng.uniform(-np.pi, np.pi)
+                if self._distractor_ok(name, xy, yaw, taken, corridor, inspector):
                     break
             else:
                 return None
             taken.append((xy, r))
-            out[name] = (float(xy[0]), float(xy[1]), float(rng.uniform(-np.pi, np.pi)))
+            out[name] = (float(xy[0]), float(xy[1]), float(yaw))
         return out
 
     SCENE_SETS = ("paper",)

@@ -6,6 +6,7 @@ import numpy as np
 from typing import Optional
 
 from opa_tasks.base import (
+    MAX_CARRY_TURN,
     ROBOT_BASE,
     OPATaskEnv,
     SceneLayout,
@@ -16,6 +17,7 @@ from opa_tasks.base import (
     rects_overlap,
     segment_points,
     tcp_down,
+    wrap_angle,
     yaw_pose,
 )
 from opa_tasks.building import build_scenery, floor_parts, table_parts, wall_parts
@@ -52,7 +54,8 @@ def _draw_tables(rng, train: SceneLayout):
     (x0, x1), (y0, y1) = TABLE_BOX
     middle = displaced_xy(rng, (TABLE_X, TABLE_Y[1]), *MIDDLE_MOVE)
     tables = [(u(x0, x1), u(y0, y1), u(-np.pi, np.pi)), (middle[0], middle[1], u(-np.pi, np.pi)), (u(x0, x1), u(y0, y1), u(-np.pi, np.pi))]
-    start_z, start_yaw, goal_z, goal_yaw = u(*CARRY_ZS), u(-np.pi, np.pi), u(*CARRY_ZS), u(-np.pi, np.pi)
+    start_yaw = u(-np.pi, np.pi)
+    start_z, goal_z, goal_yaw = u(*CARRY_ZS), u(*CARRY_ZS), wrap_angle(start_yaw + u(-MAX_CARRY_TURN, MAX_CARRY_TURN))
     start, goal = np.array([*tables[0][:2], start_z]), np.array([*tables[2][:2], goal_z])
     if np.linalg.norm(start - train.start_tcp.p) < MIN_MOVE or np.linalg.norm(goal - train.goal_tcp.p) < MIN_MOVE:
         return None
@@ -118,7 +121,8 @@ class CupLowTableEnv(OPATaskEnv):
     - start and goal move in *every* new scene (the three 0.34 m tables fill the arm's reachable
       arc: the middle table cannot move 0.2 m with the other two in place): the start / end table
       centres uniform in x [-0.75, 0.15], y [-0.75, 0.75], yaw U(-pi, pi); the start / goal TCP above
-      their centres at z [0.05, 0.25], cup yaw U(-pi, pi), each at least 0.3 m from its training
+      their centres at z [0.05, 0.25], cup yaw U(-pi, pi) at the start and within +-90 deg of it at
+      the goal (so uniform too; no carry turns the wrist by more), each at least 0.3 m from its training
       pose, the two at least 0.4 m apart (xy)
     - every table centre 0.4-0.8 m (xy) from the robot base, the tops 4 cm clear of each other and
       of the robot's pedestal

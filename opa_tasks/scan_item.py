@@ -6,6 +6,7 @@ import numpy as np
 from typing import Optional
 
 from opa_tasks.base import (
+    MAX_CARRY_TURN,
     ROBOT_BASE,
     OPATaskEnv,
     SceneLayout,
@@ -17,6 +18,7 @@ from opa_tasks.base import (
     rects_overlap,
     segment_points,
     tcp_down,
+    wrap_angle,
     yaw_pose,
 )
 from opa_tasks.building import build_scenery, floor_parts, table_parts, wall_parts
@@ -161,7 +163,8 @@ def _draw_fixtures(rng, train: SceneLayout):
     away = np.arctan2(pxy[1] - ROBOT_BASE.p[1], pxy[0] - ROBOT_BASE.p[0])
     printer = yaw_pose(pxy[0], pxy[1], PRINTER_BASE[2] / 2, away + u(-PRINTER_YAW, PRINTER_YAW))
     bin_ = yaw_pose(u(x0, x1), u(y0, y1), 0.006, u(-np.pi, np.pi))
-    start_z, start_yaw, goal_z, goal_yaw = u(*START_Z), u(-np.pi, np.pi), u(*GOAL_Z), u(-np.pi, np.pi)
+    start_yaw = u(-np.pi, np.pi)
+    start_z, goal_z, goal_yaw = u(*START_Z), u(*GOAL_Z), wrap_angle(start_yaw + u(-MAX_CARRY_TURN, MAX_CARRY_TURN))
     bed = (printer * at(BED_X, 0.0, 0.0)).p
     start, goal = np.array([bed[0], bed[1], start_z]), np.array([bin_.p[0], bin_.p[1], goal_z])
     if np.linalg.norm(start - train.start_tcp.p) < MIN_MOVE or np.linalg.norm(goal - train.goal_tcp.p) < MIN_MOVE:
@@ -208,7 +211,8 @@ class ScanItemEnv(OPATaskEnv):
       printer and the bin each at a centre uniform in x [-0.45, 0.25], y [-0.6, 0.6] (on the bench, 6 cm
       apart); the printer faces away from the robot within +-0.6 rad (its frame never stands in the
       arm's way), the bin any yaw; the start TCP is over the print bed at z [0.20, 0.34], the goal
-      over the bin at z [0.24, 0.36], item yaw U(-pi, pi) about the TCP z each, each at least 0.3 m
+      over the bin at z [0.24, 0.36], item yaw about the TCP z U(-pi, pi) at the start and within
+      +-90 deg of it at the goal (so uniform too; no carry turns the wrist by more), each at least 0.3 m
       from its training pose and 0.3-0.8 m (xy) from the robot base, the two at least 0.4 m apart;
       odd seeds keep the training printer, bin, start and goal
     - a draw is rejected and redrawn (at most 200, then ``ValueError`` naming the task and seed;
