@@ -101,14 +101,6 @@ def segment_points(a, b, step: float = 0.02) -> np.ndarray:
     return a + np.linspace(0.0, 1.0, n + 1)[:, None] * (b - a)
 
 
-def segment_distance_2d(xy, a, b) -> float:
-    """Distance (m) in the xy plane from point `xy` to the segment a -> b."""
-    xy, a, b = (np.asarray(v, dtype=float)[:2] for v in (xy, a, b))
-    ab = b - a
-    t = np.clip(np.dot(xy - a, ab) / max(np.dot(ab, ab), 1e-12), 0.0, 1.0)
-    return float(np.linalg.norm(xy - (a + t * ab)))
-
-
 def rects_overlap(c1, yaw1: float, half1, c2, yaw2: float, half2, margin: float = 0.0) -> bool:
     """True if two yawed rectangles (centre xy, yaw, half extents) are closer than `margin` (m) (SAT test on
     the rectangles grown by margin / 2 each)."""
@@ -214,7 +206,8 @@ class OPATaskEnv(BaseEnv):
 
     def _reachable(self, tcp_world: Pose) -> bool:
         """True if the Panda's IK reaches `tcp_world` (the same solver that places the arm at reset)."""
-        # cheap pre-test: the arm reaches 0.855 m from its shoulder to the wrist, plus 0.21 m of flange and hand
+        # cheap pre-test before the IK: the Panda reaches 0.855 m; 1.07 m from its shoulder is past that
+        # even with the flange and the hand (0.21 m) stretched out
         if np.linalg.norm(tcp_world.p - (ROBOT_BASE.p + [0.0, 0.0, 0.333])) > 1.07:
             return False
         try:
