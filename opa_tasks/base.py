@@ -94,18 +94,11 @@ def segment_points(a, b, step: float = 0.02) -> np.ndarray:
     return a + np.linspace(0.0, 1.0, n + 1)[:, None] * (b - a)
 
 
-def segment_distance_2d(xy, a, b) -> float:
-    """Distance (m) in the xy plane from point `xy` to the segment a -> b."""
-    xy, a, b = (np.asarray(v, dtype=float)[:2] for v in (xy, a, b))
-    ab = b - a
-    t = np.clip(np.dot(xy - a, ab) / max(np.dot(ab, ab), 1e-12), 0.0, 1.0)
-    return float(np.linalg.norm(xy - (a + t * ab)))
-
-
 def rects_overlap(c1, yaw1: float, half1, c2, yaw2: float, half2, margin: float = 0.0) -> bool:
-    """True if two yawed rectangles (centre xy, yaw, half extents) overlap, each grown by `margin` (SAT test)."""
+    """True if two yawed rectangles (centre xy, yaw, half extents) are closer than `margin` (m) (SAT test on
+    the rectangles grown by margin / 2 each)."""
     c1, c2 = np.asarray(c1, dtype=float)[:2], np.asarray(c2, dtype=float)[:2]
-    h1, h2 = np.asarray(half1, dtype=float) + margin, np.asarray(half2, dtype=float) + margin
+    h1, h2 = np.asarray(half1, dtype=float) + margin / 2, np.asarray(half2, dtype=float) + margin / 2
     ax1 = np.array([[np.cos(yaw1), np.sin(yaw1)], [-np.sin(yaw1), np.cos(yaw1)]])
     ax2 = np.array([[np.cos(yaw2), np.sin(yaw2)], [-np.sin(yaw2), np.cos(yaw2)]])
     d = c2 - c1
@@ -130,6 +123,9 @@ def yaw_of(pose: Pose) -> float:
 
 
 MAX_LAYOUT_TRIES = 200
+# a moved goal's carried-object yaw is drawn within this of the start's (each is still uniform in
+# [-pi, pi)), so no carry has to turn the wrist by more than 90 deg on the way
+MAX_CARRY_TURN = np.pi / 2
 
 
 def draw_until(rng: np.random.Generator, draw, tries: int = 100):
@@ -139,6 +135,11 @@ def draw_until(rng: np.random.Generator, draw, tries: int = 100):
         if out is not None:
             return out
     return None
+
+
+def wrap_angle(a: float) -> float:
+    """`a` (rad) wrapped into [-pi, pi)."""
+    return float((a + np.pi) % (2 * np.pi) - np.pi)
 
 
 def moves_start_goal(scene_seed: Optional[int], rng: np.random.Generator) -> bool:
@@ -215,7 +216,8 @@ class OPATaskEnv(BaseEnv):
 
     def _reachable(self, tcp_world: Pose) -> bool:
         """True if the Panda's IK reaches `tcp_world` (the same solver that places the arm at reset)."""
-        # cheap pre-test: the arm reaches 0.855 m from its shoulder to the wrist, plus 0.21 m of flange and hand
+        # cheap pre-test before the IK: the Panda reaches 0.855 m; 1.07 m from its shoulder is past that
+        # even with the flange and the hand (0.21 m) stretched out
         if np.linalg.norm(tcp_world.p - (ROBOT_BASE.p + [0.0, 0.0, 0.333])) > 1.07:
             return False
         try:

@@ -6,6 +6,7 @@ import numpy as np
 from typing import Optional
 
 from opa_tasks.base import (
+    MAX_CARRY_TURN,
     ROBOT_BASE,
     OPATaskEnv,
     SceneLayout,
@@ -17,6 +18,7 @@ from opa_tasks.base import (
     rects_overlap,
     segment_points,
     tcp_down,
+    wrap_angle,
     yaw_pose,
 )
 from opa_tasks.building import build_scenery, floor_parts, table_parts, wall_parts
@@ -161,7 +163,8 @@ def _draw_fixtures(rng, train: SceneLayout):
     away = np.arctan2(pxy[1] - ROBOT_BASE.p[1], pxy[0] - ROBOT_BASE.p[0])
     printer = yaw_pose(pxy[0], pxy[1], PRINTER_BASE[2] / 2, away + u(-PRINTER_YAW, PRINTER_YAW))
     bin_ = yaw_pose(u(x0, x1), u(y0, y1), 0.006, u(-np.pi, np.pi))
-    start_z, start_yaw, goal_z, goal_yaw = u(*START_Z), u(-np.pi, np.pi), u(*GOAL_Z), u(-np.pi, np.pi)
+    start_yaw = u(-np.pi, np.pi)
+    start_z, goal_z, goal_yaw = u(*START_Z), u(*GOAL_Z), wrap_angle(start_yaw + u(-MAX_CARRY_TURN, MAX_CARRY_TURN))
     bed = (printer * at(BED_X, 0.0, 0.0)).p
     start, goal = np.array([bed[0], bed[1], start_z]), np.array([bin_.p[0], bin_.p[1], goal_z])
     if np.linalg.norm(start - train.start_tcp.p) < MIN_MOVE or np.linalg.norm(goal - train.goal_tcp.p) < MIN_MOVE:
@@ -171,7 +174,7 @@ def _draw_fixtures(rng, train: SceneLayout):
     if not all(ARM_CLEAR[0] <= np.linalg.norm(p[:2] - ROBOT_BASE.p[:2]) <= ARM_CLEAR[1] for p in (start, goal)):
         return None
     pr, br = _rect(printer, PRINTER_RECT), _rect(bin_, BIN_RECT)
-    if not (_on_bench(pr) and _on_bench(br)) or rects_overlap(*pr, *br, margin=0.03):
+    if not (_on_bench(pr) and _on_bench(br)) or rects_overlap(*pr, *br, margin=0.06):
         return None
     return printer, bin_, start_z, start_yaw, goal_z, goal_yaw
 
@@ -184,7 +187,7 @@ def _draw_scanner(rng, printer: Pose, bin_: Pose) -> Optional[Pose]:
     if not _on_bench(foot):
         return None
     for other in (_rect(printer, PRINTER_RECT), _rect(bin_, BIN_RECT), (np.array(PEDESTAL[0]), 0.0, PEDESTAL[1])):
-        if rects_overlap(*foot, *other, margin=0.03):
+        if rects_overlap(*foot, *other, margin=0.06):
             return None
     return scanner
 
@@ -203,12 +206,13 @@ class ScanItemEnv(OPATaskEnv):
     - scanner (with its gantry): moved from its training spot (0, 0) by a distance uniform in
       [0.2, 0.6] m in a direction uniform in [-pi, pi), yaw U(-pi, pi) (the post turns with it), height
       fixed (the post stands on the bench; no tilt: a gantry stands upright); kept only where the
-      gantry foot is on the bench and 3 cm clear of the printer, the bin and the robot's base
+      gantry foot is on the bench and 6 cm clear of the printer, the bin and the robot's base
     - start and goal: for every even ``scene_seed`` (half of any run of consecutive seeds), the
-      printer and the bin each at a centre uniform in x [-0.45, 0.25], y [-0.6, 0.6] (on the bench, 3 cm
+      printer and the bin each at a centre uniform in x [-0.45, 0.25], y [-0.6, 0.6] (on the bench, 6 cm
       apart); the printer faces away from the robot within +-0.6 rad (its frame never stands in the
       arm's way), the bin any yaw; the start TCP is over the print bed at z [0.20, 0.34], the goal
-      over the bin at z [0.24, 0.36], item yaw U(-pi, pi) about the TCP z each, each at least 0.3 m
+      over the bin at z [0.24, 0.36], item yaw about the TCP z U(-pi, pi) at the start and within
+      +-90 deg of it at the goal (so uniform too; no carry turns the wrist by more), each at least 0.3 m
       from its training pose and 0.3-0.8 m (xy) from the robot base, the two at least 0.4 m apart;
       odd seeds keep the training printer, bin, start and goal
     - a draw is rejected and redrawn (at most 200, then ``ValueError`` naming the task and seed;
