@@ -415,13 +415,22 @@ def test_4_resume_compares_files_by_content_and_normalises_equivalent_options(tm
         rc = main(base + extra)
         cap = capsys.readouterr()
         assert rc == 0 and "1 of 1 cells already in" in cap.out, (extra, cap.err)
-    # different weights under the same path: refused, file untouched
+    # the checkpoint decides only OPA's cells: a file of baseline cells takes other weights ...
     shutil.copyfile(ROOT / "checkpoints" / "opa_2d.pt", own)
-    before = out.read_bytes()
     rc = main(base + ["--checkpoint", str(own)])
+    assert rc == 0 and "1 of 1 cells already in" in capsys.readouterr().out
+    # ... a file with OPA cells refuses different weights under the same path, untouched
+    out3 = tmp_path / "r3.json"
+    shutil.copyfile(ROOT / "checkpoints" / "opa_3d.pt", own)
+    with_opa = [*EVAL[:3], "opa", *EVAL[4:], "--trials", "1", "--json", str(out3), "--checkpoint", str(own)]
+    assert main(with_opa) == 0
+    capsys.readouterr()
+    shutil.copyfile(ROOT / "checkpoints" / "opa_2d.pt", own)
+    before = out3.read_bytes()
+    rc = main(with_opa)
     err = capsys.readouterr().err
     assert rc == 2 and "another configuration" in err and "checkpoint" in err and "sha256" in err, err
-    assert out.read_bytes() == before
+    assert out3.read_bytes() == before
     # a dataset replaced under the same path: refused too
     ds = tmp_path / "d.h5"
     shutil.copyfile(SHIPPED_H5, ds)
