@@ -17,11 +17,12 @@ Losses, per candidate and random restart (the two parts are separate problems wi
 
 Attribution (which object the correction is about): the candidates are the objects the correction
 passes within NEAR_SRD size-relative distances of. Each candidate is adapted *alone* (all candidates
-x restarts in one batch); its score is the relative decrease of the object-agnostic losses
-(waypoint position error and L_R) over the unadapted features, and the best-scoring candidate is the
-attributed object — the authors' inspector-only graph is the special case of one candidate.
-`names=` (the paper's oracle attribution) adapts exactly those objects, jointly. No candidate →
-stop_reason "no_object"; no candidate that lowers the losses → "no_improvement"; both leave every
+x restarts in one batch; the authors' inspector-only graph is the case of one candidate). A
+candidate explains the correction when each part's decrease of its own loss is at least
+`explain_fraction` of the best candidate's; of those, the correction is attributed to the one it
+ends nearest to (size-relative). Only that object's features change. `names=` (the paper's oracle
+attribution) adapts exactly those objects, jointly. No candidate -> stop_reason "no_object"; a
+winner that lowers neither loss by `min_score` (relative) -> "no_improvement"; both leave every
 feature unchanged and converged False.
 
 Restarts: position: current, "ignore", then uniform over the learned position types' box widened by
@@ -88,8 +89,8 @@ class AdaptResult:
     """features: adapted features per object name; loss_history: best total loss after each
     iteration (position phase, then rotation phase); converged: every phase stopped because its loss
     stopped improving; attributed: the object(s) the correction was attributed to (() when none);
-    candidates: the objects considered; loss_decrease: per candidate, the relative decrease of the
-    position + rotation losses when that candidate alone is adapted (oracle mode: the given group)."""
+    candidates: the objects considered; loss_decrease: per candidate, the sum over position and
+    rotation of its loss decrease divided by the best candidate's (oracle mode: the given group)."""
 
     features: Dict[str, ObjectFeatures]
     loss_history: List[float]
@@ -183,23 +184,21 @@ class _Problem:
         f = torch.where(self.mask[:, None, :, None], own, self.fixed[k][None, None])
         return f.reshape(G * R, self.N, -1)
 
-    def position_losses(self, c_p: torch.Tensor):
-        """Rollout from x*_0; returns (distance-profile loss, waypoint error), each (G, R)."""
+    def position_losses(self, c_p: torch.Tensor) -> torch.Tensor:
+        """Rollout from x*_0; the distance-profile loss of each group's own object(s), (G, R)."""
         G, R = c_p.shape[:2]
         nt = node_tensors(self.policy, self.scene, *self.nt_args, batch=G * R)
         fp, _, _ = node_features(self.policy, self.full(0, c_p), self.fixed[1][None].expand(G * R, -1, -1),
                                  self.fixed[2][None].expand(G * R, -1, -1))
         x = self.xs[0][None].expand(G * R, -1)
-        prof, wp = 0.0, 0.0
+        prof = 0.0
         for t in range(1, len(self.xs)):  # open-loop, differentiable rollout: every object acts on every step
             v, _ = self.policy.position_action(x, nt.pos_p, nt.pos_r, fp, nt.goal)
             x = x + self.step * v
             d = (x[:, None] - self.obj_p[None]).norm(dim=-1)  # (B, N)
             prof = prof + (d - self.gt_dist[t - 1][None]).abs()
-            wp = wp + (x - self.xs[t][None]).norm(dim=-1)
         m = self.mask.float()[:, None].expand(G, R, self.N).reshape(G * R, self.N)
-        prof = (prof * m).sum(-1) / m.sum(-1) / (len(self.xs) - 1)
-        return prof.reshape(G, R), (wp / (len(self.xs) - 1)).reshape(G, R)
+        return ((prof * m).sum(-1) / m.sum(-1) / (len(self.xs) - 1)).reshape(G, R)
 
     def rotation_losses(self, c_r: torch.Tensor, off: torch.Tensor) -> torch.Tensor:
         """Desired orientation at x*_0..x*_{T-2} vs the final orientation; (G, R)."""
@@ -298,7 +297,11 @@ def _position_phase(pb: _Problem, current: Dict[str, ObjectFeatures], ign: Objec
         c_p[:, 1] = torch.tensor(ign.c_p, dtype=torch.float32)
     c_p.requires_grad_(True)
     proj = lambda: c_p.copy_(_bounded(c_p, centre, cfg.feature_bound * radius))
-    return _descend([c_p], [cfg.lr * float(span.mean())], lambda: pb.position_losses(c_p), proj, deadline, cfg)
+    def losses():
+        lp = pb.position_losses(c_p)
+        return lp, lp
+
+    return _descend([c_p], [cfg.lr * float(span.mean())], losses, proj, deadline, cfg)
 
 
 def _rotation_phase(pb: _Problem, deadline: float, gen):
@@ -392,7 +395,7 @@ def adapt(agent_or_policy: Union[OPAAgent, OPAPolicy], graph: SceneGraph, pertur
     try:
         with torch.no_grad():
             own = lambda k: pb.fixed[k][None, None].expand(pb.G, 1, -1, -1)
-            base_p = pb.position_losses(own(0))[0][:, 0] if moved else torch.zeros(pb.G)  # own-object profile per group
+            base_p = pb.position_losses(own(0))[:, 0] if moved else torch.zeros(pb.G)  # own-object profile per group
             base_r = float(pb.rotation_losses(own(1), own(2))[0, 0])
         pos = None
         if moved:
