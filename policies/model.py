@@ -17,9 +17,12 @@ that scales the modified orientation (edges are weighted rotations), so the lear
 MLP, carries the relative rotation: a free MLP output absorbs a fixed rotation (in 2-D it is linear)
 and leaves the offset meaningless.
 
-Learned per-type tables are used in training (position: repel / attract / goal; rotation:
-ignore / care / start / goal, plus one learned care offset). At test time every object gets its
+Learned per-type tables are used in training (position: repel / attract / goal, and with
+config.pos_types = 5 strong attract / none; rotation: ignore / care / start / goal, plus one learned
+care offset). The goal is the last position node; with config.goal_radius_scale > 0 its radius is
+that times the current goal distance (as the reference code). At test time every object gets its
 own adaptable (c_P, c_R, offset), initialised by `ignore_features()`:
+    c_P = c_none when the table has the learned neutral type (pos_types = 5), else
     c_P = (1 - lambda_p) c_repel + lambda_p c_attract. The paper (sec. V-B) takes lambda_p = 0.5; the
     midpoint of a trained network is not neutral, though (it attracts or repels), so training ends by
     calibrating lambda_p (stored in the checkpoint) to the value whose rollouts pass an object like
