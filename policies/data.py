@@ -63,7 +63,7 @@ def position_trajectory(dim: int, seed: int, index: int, step: float = syn.DEFAU
     (pa, ra), (pb, rb) = syn.sample_two_objects(rng, start, goal, **OBJECT_KW)
     kinds = [str(k) for k in rng.choice(POS_KINDS, size=2, replace=False)]
     objs = [syn.BandObject(pa, ra, kinds[0]), syn.BandObject(pb, rb, kinds[1])]
-    path = syn.elastic_band(start, goal, objs, step=step)
+    path = syn.elastic_band(start, goal, objs, step=step, shells=True)
     states, nxt = path[:-1], path[1:]
     d = nxt - states
     label = d / np.linalg.norm(d, axis=1, keepdims=True)
@@ -90,7 +90,7 @@ def rotation_trajectory(dim: int, seed: int, index: int, step: float = syn.DEFAU
     # The path near the object is attract-, strong-attract-, repel- or un-shaped, so the network sees
     # all the distances at which the eval and the tasks pass objects.
     path_kind = ["attract", "strong_attract", "repel", "none"][int(rng.integers(4))]
-    path = syn.elastic_band(start, goal, [syn.BandObject(po, ro, path_kind)], step=step)
+    path = syn.elastic_band(start, goal, [syn.BandObject(po, ro, path_kind)], step=step, shells=True)
     care = bool(rng.random() < 0.5)
     rs = syn.random_orientation(rng, dim)
     rg = syn.perturb_orientation(rng, rs, dim)

@@ -31,6 +31,12 @@ START_GOAL_DISTANCE_RANGE = (4.0, 8.0)
 TRAIN_RADIUS_RANGE = (0.3, 5.0)
 TRAIN_START_GOAL_DISTANCE_RANGE = (4.0, 10.0)
 STRONG_REACH = 2.0  # a strong-attract object pulls from this many reaches away (attract: 1)
+# Pre-training's attracting objects pull (and push) a bubble to a shell (fraction of the reach), not
+# into their centre: the objects of the tasks are solid bodies one passes *at a distance*, and the
+# shells of attract (0.5) and strong attract (0.25) with repel (>= 1) give a continuum of passing
+# distances for adaptation to interpolate (with centre-seeking attraction an adapted c_P that
+# matches a correction ending at the preferred distance goes on into the object).
+ATTRACT_SHELL = {"attract": 0.5, "strong_attract": 0.25}
 DEFAULT_STEP = 0.2  # policy step (units) the expert paths are resampled at (2 cm)
 CARE_FULL = 1.1
 CARE_ZERO = 1.4
@@ -107,10 +113,11 @@ def sample_two_objects(rng: np.random.Generator, start: np.ndarray, goal: np.nda
 
 def elastic_band(start: np.ndarray, goal: np.ndarray, objects: Sequence[BandObject], step: float = DEFAULT_STEP,
                  agent_radius: float = DEFAULT_AGENT_RADIUS, n_bubbles: int = 24, iters: int = 500,
-                 attract_gain: float = 0.3) -> np.ndarray:
+                 attract_gain: float = 0.3, shells: bool = False) -> np.ndarray:
     """Relaxed, smoothed band resampled every `step` from start to goal (both included): (T, d).
 
-    kind 'strong_attract' pulls like 'attract' but from STRONG_REACH reaches away."""
+    kind 'strong_attract' pulls like 'attract' but from STRONG_REACH reaches away. shells: attracting
+    objects spring bubbles to ATTRACT_SHELL of their reach (pre-training); else pull to their centre."""
     x = np.linspace(start, goal, n_bubbles)
     active = [o for o in objects if o.kind in ("attract", "repel", "strong_attract")]
     for _ in range(iters):
@@ -124,7 +131,8 @@ def elastic_band(start: np.ndarray, goal: np.ndarray, objects: Sequence[BandObje
             if o.kind == "repel":
                 force = force + inside * (reach - d) * rel / d
             else:
-                force = force - inside * attract_gain * rel
+                shell = ATTRACT_SHELL[o.kind] * reach if shells else 0.0
+                force = force - inside * attract_gain * (d - shell) * rel / d  # a spring to the shell
         x[1:-1] = inner + force
         for o in active:
             if o.kind == "repel":  # hard constraint: no bubble inside a repel object's reach
