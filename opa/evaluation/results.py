@@ -157,7 +157,11 @@ class ResultsFile:
         self.cells[cell_key(record["method"], record["budget"], record["trial"])] = record
 
     def aggregate(self) -> dict:
-        return aggregate(self.cells.values(), self.config.methods, self.config.budgets, self.config.trials)
+        """The table of every cell in the file (this run's methods and budgets first, then those of
+        earlier runs resumed into it), over this run's trials."""
+        methods = list(dict.fromkeys([*self.config.methods, *(c["method"] for c in self.cells.values())]))
+        budgets = list(dict.fromkeys([*map(float, self.config.budgets), *(float(c["budget"]) for c in self.cells.values())]))
+        return aggregate(self.cells.values(), methods, sorted(budgets), self.config.trials)
 
     def save(self) -> None:
         doc = {"format": FORMAT, "config": self.identity, "run": self.config.to_dict(),
