@@ -192,8 +192,12 @@ class OPATaskEnv(BaseEnv):
     def _train_layout(self) -> SceneLayout:
         raise NotImplementedError
 
-    def _sample_layout(self, rng: np.random.Generator) -> SceneLayout:
+    def _draw_layout(self, rng: np.random.Generator) -> Optional[SceneLayout]:
+        """One draw of a new scene; None when it breaks a rule (drawn again, `_rejection_sample`)."""
         raise NotImplementedError
+
+    def _sample_layout(self, rng: np.random.Generator) -> SceneLayout:
+        return self._rejection_sample(rng, self._draw_layout)
 
     def _sample_preference(self, rng: np.random.Generator) -> Preference:
         raise NotImplementedError

@@ -292,9 +292,6 @@ class CanInspectionEnv(OPATaskEnv):
             yaw_pose(0.42, 0.0, TORSO_Z, np.pi), DISTRACTOR_XY,
         )
 
-    def _sample_layout(self, rng) -> SceneLayout:
-        return self._rejection_sample(rng, self._draw_layout)
-
     def _draw_layout(self, rng) -> Optional[SceneLayout]:
         """One draw of a new scene; None when it breaks a rule (the caller draws again)."""
         train = self._train_layout()

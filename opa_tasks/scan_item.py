@@ -252,9 +252,6 @@ class ScanItemEnv(OPATaskEnv):
             CARRY_Z, 0.0, CARRY_Z, 0.0,
         )
 
-    def _sample_layout(self, rng) -> SceneLayout:
-        return self._rejection_sample(rng, self._draw_layout)
-
     def _draw_layout(self, rng) -> Optional[SceneLayout]:
         """One draw of a new scene; None when it breaks a rule (the caller draws again)."""
         train = self._train_layout()
