@@ -84,7 +84,11 @@ class EpisodeResult:
 
     @property
     def position_loss_m(self) -> float:
-        return float(min(self.distance_error))
+        """|closest approach - preferred distance| (the protocol's metric, opa.evaluation.metrics):
+        the distance error at the step of closest approach, so crossing the preferred shell on the
+        way in does not count."""
+        k = min(range(len(self.distance_to_preference)), key=self.distance_to_preference.__getitem__)
+        return float(self.distance_error[k])
 
     @property
     def rotation_loss_rad(self) -> float:
