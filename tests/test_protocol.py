@@ -6,7 +6,7 @@ import pytest
 
 from opa.cli import main
 from opa.evaluation.config import EvalConfig
-from opa.evaluation.metrics import METRICS, Tolerances, executable_plan, per_scene_values, trajectory_metrics
+from opa.evaluation.metrics import METRICS, Tolerances, per_scene_values, score_executed, trajectory_metrics
 from opa.evaluation.results import ResultsFile
 from opa.evaluation.scenes import build_scenes, feasible, task_class
 from opa_tasks.poses import Pose
@@ -30,9 +30,12 @@ def ik(train):
 
 
 def _score(train, ik, tcp: Trajectory, project: bool = True):
-    plan, moved = executable_plan(tcp, ik, train.planning.steps, train.start_qpos) if project else (tcp, 0)
-    m = trajectory_metrics(plan, train.planning.carried_offset, train.gt_poses, train.preference, train.goal_carried,
-                           CLS.CATALOGUE, Tolerances.of_task(CLS), unreachable=moved)
+    """The protocol's score (executable plan), or with project=False the plan scored as drawn."""
+    if project:
+        m = score_executed(tcp, train, ik, CLS.CATALOGUE, Tolerances.of_task(CLS))
+    else:
+        m = trajectory_metrics(tcp, train.planning.carried_offset, train.gt_poses, train.preference,
+                               train.goal_carried, CLS.CATALOGUE, Tolerances.of_task(CLS))
     return m, per_scene_values([m.to_dict()])
 
 

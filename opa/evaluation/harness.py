@@ -95,13 +95,10 @@ def _scoring(work: Workload):
 
 def score_plan(traj, sc, work: Workload) -> dict:
     """One plan made executable (same waypoint count and IK projection for every method), then scored."""
-    from opa.evaluation.metrics import executable_plan, trajectory_metrics
+    from opa.evaluation.metrics import score_executed
 
     ik, catalogue, tol, probe = _scoring(work)
-    plan, moved = executable_plan(traj, ik, work.config.steps, sc.start_qpos)
-    met = trajectory_metrics(plan, sc.planning.carried_offset, sc.gt_poses, sc.preference, sc.goal_carried,
-                             catalogue, tol, probe, unreachable=moved)
-    return met.to_dict()
+    return score_executed(traj, sc, ik, catalogue, tol, probe).to_dict()
 
 
 def run_cell(method: str, budget: float, trial: int, work: Optional[Workload] = None) -> dict:

@@ -120,6 +120,15 @@ def executable_plan(tcp: Trajectory, ik, steps: int, q_start=None) -> tuple:
     return Trajectory.from_poses(out), moved
 
 
+def score_executed(tcp: Trajectory, scene, ik, catalogue: TaskCatalogue, tolerances: Tolerances,
+                   probe: Optional[CollisionProbe] = None) -> TrajectoryMetrics:
+    """The protocol's score of a method's plan in an `opa.evaluation.scenes.EvalScene`: made
+    executable (the scene's waypoint count, from the arm's joints at reset), then measured."""
+    plan, moved = executable_plan(tcp, ik, scene.planning.steps, scene.start_qpos)
+    return trajectory_metrics(plan, scene.planning.carried_offset, scene.gt_poses, scene.preference,
+                              scene.goal_carried, catalogue, tolerances, probe, unreachable=moved)
+
+
 def combined(record: dict) -> float:
     """position + rotation loss of one scene record (position only when orientation does not matter)."""
     rot = record.get("rotation_loss_rad")

@@ -125,13 +125,11 @@ def feasible(scene: EvalScene, ik, catalogue, tolerances) -> Tuple[bool, dict]:
     """Whether a plan meeting the preference exists in `scene` (see the module doc): the first of
     `oracle_plans` whose executable version reaches `preference_success`, and its metrics (else the
     metrics of the last candidate)."""
-    from opa.evaluation.metrics import executable_plan, trajectory_metrics
+    from opa.evaluation.metrics import score_executed
 
     met = None
     for plan in oracle_plans(scene):
-        plan, moved = executable_plan(plan, ik, scene.planning.steps, scene.start_qpos)
-        met = trajectory_metrics(plan, scene.planning.carried_offset, scene.gt_poses, scene.preference,
-                                 scene.goal_carried, catalogue, tolerances, unreachable=moved)
+        met = score_executed(plan, scene, ik, catalogue, tolerances)
         if met.preference_success:
             break
     return met.preference_success, met.to_dict()
