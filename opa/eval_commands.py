@@ -102,9 +102,11 @@ def _run(args: argparse.Namespace) -> int:
     json_path = Path(args.json)
     tasks = list(TASKS) if args.task == "all" else [args.task]
     configs = [_config(args, t) for t in tasks]  # every argument checked before any work
-    paths = [task_results_path(json_path, t) for t in tasks] if args.task == "all" else [json_path]
-    for path in (paths if args.task == "all" else []):
-        check_output_file(path, "--json (its per-task results file)")
+    paths = [json_path]  # checked with the other arguments
+    if args.task == "all":
+        paths = [task_results_path(json_path, t) for t in tasks]
+        for path in paths:
+            check_output_file(path, "--json (its per-task results file)")
     docs, wall = {}, 0.0
     for cfg, path in zip(configs, paths):
         res = run(cfg, path, progress=not args.no_progress)
