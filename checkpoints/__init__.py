@@ -11,7 +11,7 @@ from typing import Any, Optional
 
 from checkpoints.download import CacheNotWritable, ChecksumError, DownloadError, RetryPolicy
 from checkpoints.manifest import CheckpointEntry, Manifest, ManifestError
-from checkpoints.registry import DEFAULT_MANIFEST, Registry, default_cache_dir
+from checkpoints.resolution import DEFAULT_MANIFEST, Registry, default_cache_dir
 
 __all__ = ["load", "path", "resolve", "add_checkpoint_argument", "Registry", "RetryPolicy", "CheckpointEntry", "Manifest", "ManifestError",
            "DownloadError", "ChecksumError", "CacheNotWritable", "DEFAULT_MANIFEST", "default_cache_dir"]
@@ -33,7 +33,7 @@ def resolve(name_or_file: str, registry: Optional[Registry] = None) -> Path:
 
 def load(name: str, registry: Optional[Registry] = None) -> Any:
     """A ready policy built from checkpoint `name` (or a file path, see `resolve`)."""
-    from policies.checkpoint_io import load_policy  # torch is heavy: import only when a policy is wanted
+    from policies.opa.checkpoint_io import load_policy  # torch is heavy: import only when a policy is wanted
 
     return load_policy(resolve(name, registry))
 

@@ -26,7 +26,7 @@ from typing import Dict, List, Optional, Sequence
 
 import numpy as np
 
-from opa.commands import write_json
+from opa.cli.framework import write_json
 from opa.runner import EpisodeResult, RunnerConfig
 from opa_tasks.feedback import Perturbation
 from opa_tasks.poses import Pose
@@ -123,7 +123,7 @@ def _carried_frame(pert: Perturbation) -> Perturbation:
 
 def replay_perturbation_frames(env, dataset_path: Path, index: int, frames: _Frames):
     """Restore the shipped episode's recorded states over the correction and render them."""
-    from opa.dataset import load_dataset, load_env_states, state_at
+    from opa.dataset.format import load_dataset, load_env_states, state_at
 
     ds = load_dataset(dataset_path, env.unwrapped.spec.id)
     if not 0 <= index < len(ds.episodes):
@@ -143,12 +143,12 @@ def run_demo(cfg: DemoConfig, agent=None) -> DemoResult:
     import torch
     from tqdm import tqdm
 
-    from opa.dataset_record import make_env
+    from opa.dataset.record import make_env
     from opa.planner import Planner
     from opa.runner import gripper_action, load_agent, run_episode
     from opa_tasks.human import SimulatedHuman
-    from policies.adapt import adapt
-    from policies.ik import PandaIK
+    from policies.opa.adapt import adapt
+    from policies.planning.ik import PandaIK
     from perception.pipeline import ground_truth_scene_graph
 
     torch.set_num_threads(1)
@@ -166,7 +166,7 @@ def run_demo(cfg: DemoConfig, agent=None) -> DemoResult:
     pref_opts = {} if pref is None else {"preference": pref.to_dict()}
     dataset = Path(cfg.dataset) if cfg.dataset else shipped_dataset(cfg.task)
     if cfg.dataset:  # a user-given dataset is validated (task, perturbation group, workspace) before any episode runs
-        from opa.dataset import load_dataset
+        from opa.dataset.format import load_dataset
 
         load_dataset(dataset, cfg.task)
     n_new = len(cfg.new_scene_seeds)
@@ -202,7 +202,7 @@ def run_demo(cfg: DemoConfig, agent=None) -> DemoResult:
     start_c, goal_c = u.carried_pose(), u.goal_carried_pose
     shipped_pref = None
     if dataset.is_file():
-        from opa.dataset import load_dataset
+        from opa.dataset.format import load_dataset
 
         shipped_pref = load_dataset(dataset, cfg.task).episodes[0].perturbation.preference
     if pref is None or (shipped_pref is not None and shipped_pref == pref):

@@ -52,7 +52,7 @@ class Planner:
 
         q_start: the arm's joints now (7 or 9 values); the rollout is projected onto what the arm
         can reach from there (default: the IK solution of `start_tcp` from the rest pose)."""
-        from policies.trajopt import StepLimits, Trajectory, project_to_goal
+        from policies.planning.trajopt import StepLimits, Trajectory, project_to_goal
 
         start, goal = start_tcp * self.offset, goal_tcp * self.offset
         nominal = self.nominal(graph, start, goal)
@@ -82,7 +82,7 @@ class Planner:
     def _reachable(self, knots: List[Pose], q_start) -> List[Pose]:
         """Every knot the arm cannot reach replaced by the nearest pose it can (the policy's rollout
         may leave the workspace, the plan must not); start and goal stay as they are."""
-        from policies.ik import reachable_poses
+        from policies.planning.ik import reachable_poses
 
         tcp, _ = reachable_poses(self.ik, [k * self.offset_inv for k in knots], q_start)
         return [knots[0]] + [t * self.offset for t in tcp[1:-1]] + [knots[-1]]

@@ -6,7 +6,7 @@ One episode (`run_episode`):
    (`RunnerConfig.perception=False`, a ground-truth graph flagged ``source="ground_truth"``);
 2. plan: the OPA agent rolls its policy out open loop from the current TCP pose (step size in metres
    set once on the agent), the rollout is projected onto what the arm can reach (IK), and
-   `policies.trajopt.project_to_goal` returns the trajectory closest to it that ends exactly at the
+   `policies.planning.trajopt.project_to_goal` returns the trajectory closest to it that ends exactly at the
    task's goal with per-step translation/rotation limits (the paper's goal guarantee);
 3. every control step: the next waypoint -> mink IK -> ``pd_joint_pos`` action -> env.step;
    perception runs every `perception_every` steps and the plan is redone from the current pose when
@@ -115,7 +115,7 @@ STEP_M = 0.02  # the OPA agent's step (set once, here); its rollout is resampled
 def load_agent(checkpoint: str = "opa_3d", step_m: float = STEP_M):
     """The pretrained OPA policy from `checkpoints.load` wrapped in an `OPAAgent` (step size set once here)."""
     import checkpoints
-    from policies.agent import OPAAgent
+    from policies.opa.agent import OPAAgent
 
     return OPAAgent(checkpoints.load(checkpoint), step_m=step_m)
 
@@ -188,7 +188,7 @@ def joint_path_to(ik, q_from: np.ndarray, target: Pose, seeds, dt: float, speed:
     Joint limits are a box, so the line stays within them: this is how the loop gets past a
     Cartesian stretch it cannot follow on the current joint branch (typically the wrist at its
     limit). Returns (joint waypoints, whether the target was reached)."""
-    from policies.panda_model import VELOCITY_LIMITS
+    from policies.planning.panda_model import VELOCITY_LIMITS
 
     sols = [ik.solve(target, s, 200) for s in seeds]
     reached = [r for r in sols if r.reached]

@@ -16,14 +16,11 @@ shape (``ActorBuilder._procedural_shapes``, ManiSkill's hook for generated meshe
 from __future__ import annotations
 
 from functools import lru_cache
-from typing import TYPE_CHECKING
 
 import numpy as np
 
 from opa_tasks.poses import Pose
 
-if TYPE_CHECKING:  # heavy imports only where used
-    from opa_tasks.catalogue import MarkerSpec
 
 TAG_FAMILY = "tag36h11"
 TAG_CELLS = 8  # 6x6 data cells + a 1-cell black border on each side
@@ -88,15 +85,16 @@ def marker_material(tag_id: int):
     return mat
 
 
-def marker_render_shape(spec: "MarkerSpec"):
-    """A SAPIEN render shape of `spec`, posed in its object's frame (lifted slightly off the surface)."""
+def marker_render_shape(tag_id: int, size_m: float, pose_in_object: Pose):
+    """A SAPIEN render shape of one marker, posed in its object's frame (lifted slightly off the surface).
+    Takes the catalogue's MarkerSpec fields, not the spec: the catalogue imports this module."""
     import sapien
 
-    v, t, n, uv = quad_mesh(quad_side(spec.size_m))
-    shape = sapien.render.RenderShapeTriangleMesh(v, t, n, uv, marker_material(spec.tag_id))
-    lifted = spec.pose_in_object * Pose(np.array([0.0, 0.0, SURFACE_OFFSET_M]), np.array([1.0, 0.0, 0.0, 0.0]))
+    v, t, n, uv = quad_mesh(quad_side(size_m))
+    shape = sapien.render.RenderShapeTriangleMesh(v, t, n, uv, marker_material(tag_id))
+    lifted = pose_in_object * Pose(np.array([0.0, 0.0, SURFACE_OFFSET_M]), np.array([1.0, 0.0, 0.0, 0.0]))
     shape.local_pose = lifted.to_sapien()
-    shape.name = f"marker_{spec.tag_id}"
+    shape.name = f"marker_{tag_id}"
     return shape
 
 
@@ -107,4 +105,4 @@ def add_markers(builder, markers) -> None:
     (the task suite's CPU simulation).
     """
     for spec in markers:
-        builder._procedural_shapes.append(marker_render_shape(spec))
+        builder._procedural_shapes.append(marker_render_shape(spec.tag_id, spec.size_m, spec.pose_in_object))

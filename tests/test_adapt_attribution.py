@@ -12,9 +12,9 @@ import checkpoints
 from opa_tasks.feedback import Perturbation
 from opa_tasks.poses import Pose
 from perception.scene_graph import ObjectNode, SceneGraph
-from policies import synthetic as syn
-from policies.adapt import AdaptConfig, adapt, random_offsets
-from policies.agent import OPAAgent
+from policies.opa import synthetic as syn
+from policies.opa.adapt import AdaptConfig, adapt, random_offsets
+from policies.opa.agent import OPAAgent
 from policies.units import to_metres, to_units
 
 STEP = syn.DEFAULT_STEP

@@ -9,7 +9,7 @@ from opa.evaluation.metrics import trajectory_metrics
 from opa.evaluation.perturbations import kinematic_trials
 from opa.evaluation.scenes import build_scenes
 from policies.baselines import METHODS, Budget, make_method
-from policies.trajopt import carried_poses_torch, straight_line
+from policies.planning.trajopt import carried_poses_torch, straight_line
 
 TASK = "OPA-CanInspection-v1"
 

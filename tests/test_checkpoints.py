@@ -23,7 +23,7 @@ import pytest
 
 from checkpoints import CacheNotWritable, ChecksumError, DownloadError, ManifestError, Registry, RetryPolicy
 from checkpoints.manifest import REQUIRED_FIELDS, read_manifest
-from checkpoints.register import register
+from checkpoints.entry_from_training import register
 from opa.cli import main
 
 REPO = Path(__file__).resolve().parents[1]
@@ -388,7 +388,7 @@ def test_register_writes_a_verifiable_entry(tmp_path):
     assert e.trained_on["data_seed"] == 3 and e.trained_on["wall_time_s"] == 12.5
     assert e.urls == ("${OPA_CHECKPOINT_BASE_URL}/w.pt",)
     assert Registry(manifest_path=manifest, cache_dir=tmp_path / "c").path("w") == repo / "w.pt"
-    # as policies/train.py writes it: the seed inside config, a per-epoch history among the metrics
+    # as policies/opa/train.py writes it: the seed inside config, a per-epoch history among the metrics
     meta.write_text(json.dumps({"config": {"dim": 2, "data_seed": {"pretrain": 1}},
                                 "metrics": {"test_loss": 0.2, "history": {"pretrain": [{"loss": 1}] * 50},
                                             "care_offset": [0.1, 0.2]}}))
@@ -396,7 +396,7 @@ def test_register_writes_a_verifiable_entry(tmp_path):
     (e,) = read_manifest(manifest).entries
     assert e.trained_on["data_seed"] == {"pretrain": 1}
     assert e.metrics == {"test_loss": 0.2, "care_offset": [0.1, 0.2]}
-    # as policies.train.write_train_record writes it: results as top-level keys, no `metrics`
+    # as policies.opa.train.write_train_record writes it: results as top-level keys, no `metrics`
     meta.write_text(json.dumps({"name": "w", "file": "w.pt", "config": {"lr": 0.002}, "data_seed": {"pos": 1},
                                 "final_losses": {"pos_test_loss": 0.05}, "train_wall_time_s": 79.0,
                                 "ignore_calibration": {"lambda_p": 0.35, "n_scenes": 48},

@@ -20,7 +20,7 @@ from pathlib import Path
 import pytest
 
 from checkpoints.manifest import ManifestError, read_manifest
-from checkpoints.registry import DEFAULT_MANIFEST
+from checkpoints.resolution import DEFAULT_MANIFEST
 
 REPO = "opa-lab/opa-checkpoints"
 COMMIT = "0123456789abcdef0123456789abcdef01234567"
@@ -130,7 +130,7 @@ def test_download_from_the_hub_then_offline(hub, tmp_path):
     hub.shutdown()
     hub.server_close()
     off = _env(tmp_path, hub.endpoint, HF_HUB_OFFLINE="1")
-    load = ("import sys, checkpoints; from checkpoints.registry import Registry; "
+    load = ("import sys, checkpoints; from checkpoints.resolution import Registry; "
             "reg = Registry(manifest_path=sys.argv[1], cache_dir=sys.argv[2]); "
             "p = checkpoints.load('opa_3d', reg); print(type(p).__name__, reg.path('opa_3d'))")
     for _ in range(2):

@@ -26,8 +26,8 @@ def test_shipped_checkpoint_verifies_offline(name, tmp_path):
     assert all(c.ok for c in reg.verify(name) if c.present)
 
 
-@pytest.mark.skipif(not ENTRIES or importlib.util.find_spec("policies.checkpoint_io") is None,
-                    reason="needs registered checkpoints and policies.checkpoint_io")
+@pytest.mark.skipif(not ENTRIES or importlib.util.find_spec("policies.opa.checkpoint_io") is None,
+                    reason="needs registered checkpoints and policies.opa.checkpoint_io")
 @pytest.mark.parametrize("name", [e.name for e in ENTRIES])
 def test_load_builds_a_policy_offline(name, tmp_path):
     reg = _offline(tmp_path)

@@ -6,7 +6,7 @@ import shutil
 import h5py
 import pytest
 
-from opa.dataset import load_dataset
+from opa.dataset.format import load_dataset
 from opa.demo import shipped_dataset
 
 TASK = "OPA-CanInspection-v1"
@@ -19,9 +19,9 @@ def recorded(tmp_path_factory):
     is a fixed-seed OPA network (any driver will do: the file format is under test here)."""
     import torch
 
-    from opa.dataset_record import record_dataset
-    from policies.agent import OPAAgent
-    from policies.model import OPAPolicy, PolicyConfig
+    from opa.dataset.record import record_dataset
+    from policies.opa.agent import OPAAgent
+    from policies.opa.model import OPAPolicy, PolicyConfig
 
     torch.manual_seed(0)
     out = tmp_path_factory.mktemp("ds") / "can.h5"
@@ -41,7 +41,7 @@ def _sha(p):
 
 
 def test_record_then_replay_reproduces_states(recorded):
-    from opa.dataset_record import replay_dataset
+    from opa.dataset.record import replay_dataset
 
     ds = load_dataset(recorded, TASK)
     assert len(ds.episodes) == 2 and ds.env_id == TASK
@@ -66,7 +66,7 @@ def test_maniskill_reads_the_file(recorded):
 
 
 def test_replay_detects_a_tampered_action(recorded, tmp_path):
-    from opa.dataset_record import replay_dataset
+    from opa.dataset.record import replay_dataset
 
     bad = _copy(recorded, tmp_path)
     with h5py.File(bad, "a") as f:
@@ -87,7 +87,7 @@ def test_truncated_or_corrupted_files_are_refused(recorded, tmp_path):
 
 
 def test_record_never_overwrites_without_permission(recorded, tmp_path):
-    from opa.dataset_record import record_dataset
+    from opa.dataset.record import record_dataset
 
     target = _copy(recorded, tmp_path, "keep.h5")
     before = (_sha(target), _sha(target.with_suffix(".json")))
@@ -131,7 +131,7 @@ def test_shipped_dataset(task):
 
 
 def test_shipped_dataset_replays():
-    from opa.dataset_record import replay_dataset
+    from opa.dataset.record import replay_dataset
 
     rep = replay_dataset(shipped_dataset(TASK), TASK)
     assert rep.ok, rep.to_dict()
@@ -154,10 +154,10 @@ def test_record_with_a_custom_preference(tmp_path, capsys):
     import torch
 
     from opa.cli import main
-    from opa.dataset_record import record_dataset
+    from opa.dataset.record import record_dataset
     from opa_tasks.preference import Preference
-    from policies.agent import OPAAgent
-    from policies.model import OPAPolicy, PolicyConfig
+    from policies.opa.agent import OPAAgent
+    from policies.opa.model import OPAPolicy, PolicyConfig
 
     out = tmp_path / "pref.h5"
     assert main(["dataset", "record", "--task", TASK, "--n", "1", "--out", str(out), "--preference", '{"distanse": 0.25}']) == 2

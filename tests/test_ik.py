@@ -3,8 +3,8 @@ import numpy as np
 import pytest
 
 from opa_tasks.poses import Pose
-from policies.ik import PandaIK
-from policies.panda_model import REST_QPOS
+from policies.planning.ik import PandaIK
+from policies.planning.panda_model import REST_QPOS
 
 
 def _random_arm_q(ik: PandaIK, rng: np.random.Generator) -> np.ndarray:

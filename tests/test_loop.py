@@ -14,8 +14,8 @@ NEW_SCENES = (101, 102, 103, 104, 105)
 def loop():
     import torch
 
-    from opa.dataset_record import make_env
-    from policies.ik import PandaIK
+    from opa.dataset.record import make_env
+    from policies.planning.ik import PandaIK
 
     torch.set_num_threads(1)
     env = make_env(TASK)
@@ -63,11 +63,11 @@ def test_unadapted_policy_reaches_the_goal_in_every_new_scene(loop):
 
 
 def test_adapting_from_a_shipped_perturbation_helps_in_training_and_new_scenes(loop):
-    from opa.dataset import load_dataset
+    from opa.dataset.format import load_dataset
     from opa.demo import _carried_frame, shipped_dataset
     from opa.planner import Planner
     from perception.pipeline import ground_truth_scene_graph
-    from policies.adapt import adapt
+    from policies.opa.adapt import adapt
 
     env, ik = loop
     u = env.unwrapped
@@ -138,8 +138,8 @@ def test_demo_with_a_custom_preference_uses_a_fresh_correction(tmp_path, capsys)
 
 def test_joint_space_reconfiguration_reaches_the_target_within_limits():
     from opa.runner import joint_path_to
-    from policies.ik import PandaIK
-    from policies.panda_model import REST_QPOS, VELOCITY_LIMITS
+    from policies.planning.ik import PandaIK
+    from policies.planning.panda_model import REST_QPOS, VELOCITY_LIMITS
 
     ik = PandaIK()
     q_from = np.array(REST_QPOS)

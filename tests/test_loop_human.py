@@ -9,7 +9,7 @@ from opa_tasks.preference import Preference
 
 @pytest.fixture(scope="module")
 def env():
-    from opa.dataset_record import make_env
+    from opa.dataset.record import make_env
 
     e = make_env("OPA-CanInspection-v1")
     yield e
@@ -18,7 +18,7 @@ def env():
 
 @pytest.fixture(scope="module")
 def ik(env):
-    from policies.ik import PandaIK
+    from policies.planning.ik import PandaIK
 
     return PandaIK(Pose.from_sapien(env.unwrapped.agent.robot.pose))
 

@@ -318,8 +318,8 @@ def test_old_format_datasets_still_load_and_replay_newer_ones_are_refused(tmp_pa
     format this code does not know is refused with the version named."""
     import h5py
 
-    from opa.dataset import load_dataset
-    from opa.dataset_record import replay_dataset
+    from opa.dataset.format import load_dataset
+    from opa.dataset.record import replay_dataset
 
     h5, meta = _copy_shipped("OPA-CupLowTable-v1", tmp_path, count=1)
     with h5py.File(h5, "a") as f:

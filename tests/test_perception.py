@@ -8,7 +8,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from perception.bench import _to_numpy
+from opa.bench.perception import _to_numpy
 from perception.camera import camera_views
 from perception.marker_detection import detect_markers
 from perception.evaluation import make_env, occluding_postures, render_with_qpos, visible_tags

@@ -10,7 +10,7 @@ import warnings
 import numpy as np
 import pytest
 
-from perception.bench import _to_numpy
+from opa.bench.perception import _to_numpy
 from perception.evaluation import make_env
 from perception.metrics import translation_error_mm
 from perception.pipeline import PerceptionWarning, scene_graph_from_observation

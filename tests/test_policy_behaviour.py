@@ -12,10 +12,10 @@ from scipy.spatial.transform import Rotation
 from opa_tasks.feedback import Perturbation
 from opa_tasks.poses import Pose
 from perception.scene_graph import ObjectNode, SceneGraph
-from policies import synthetic as syn
-from policies.adapt import adapt
-from policies.agent import OPAAgent
-from policies.model import ATTRACT, REPEL
+from policies.opa import synthetic as syn
+from policies.opa.adapt import adapt
+from policies.opa.agent import OPAAgent
+from policies.opa.model import ATTRACT, REPEL
 import checkpoints
 from policies.units import to_metres, to_units
 
@@ -145,7 +145,7 @@ def test_adaptation_only_touches_the_adaptable_features(policy3):
 def test_adapted_features_stay_finite_and_within_the_generous_bound(policy):
     """c_P is no longer clipped to [repel, attract] (that pinned it at "attract"); every feature stays
     finite and within `feature_bound` spans of the learned types' box centre."""
-    from policies.adapt import AdaptConfig
+    from policies.opa.adapt import AdaptConfig
 
     dim = policy.config.dim
     rng = np.random.default_rng(105)

@@ -10,11 +10,11 @@ import torch
 from opa_tasks.feedback import Perturbation
 from opa_tasks.poses import Pose
 from perception.scene_graph import ObjectNode, SceneGraph
-from policies import data as pdata
-from policies.adapt import adapt
-from policies.checkpoint_io import load_policy, read_checkpoint, save_policy
-from policies.model import OPAPolicy, PolicyConfig
-from policies.train import TrainConfig, train
+from policies.opa import data as pdata
+from policies.opa.adapt import adapt
+from policies.opa.checkpoint_io import load_policy, read_checkpoint, save_policy
+from policies.opa.model import OPAPolicy, PolicyConfig
+from policies.opa.train import TrainConfig, train
 
 
 def _graph():

@@ -11,8 +11,8 @@ from opa.evaluation.results import ResultsFile
 from opa.evaluation.scenes import build_scenes, feasible, task_class
 from opa_tasks.poses import Pose
 from policies.baselines.base import resample
-from policies.ik import PandaIK
-from policies.trajopt import Trajectory, straight_line
+from policies.planning.ik import PandaIK
+from policies.planning.trajopt import Trajectory, straight_line
 
 TASK = "OPA-CanInspection-v1"
 CLS = task_class(TASK)
@@ -119,7 +119,7 @@ def test_bad_protocol_options_are_clear_errors_and_write_nothing(argv, message, 
 
 
 def test_task_all_runs_every_task_and_writes_one_combined_table(tmp_path, capsys):
-    from opa.eval_commands import task_results_path
+    from opa.cli.evaluation import task_results_path
     from opa_tasks.registration import TASKS
 
     out = tmp_path / "all.json"

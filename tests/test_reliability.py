@@ -87,7 +87,7 @@ def test_6_plots_under_a_file_refused_before_work(tmp_path, capsys):
 
 
 def test_6_write_json_names_the_users_path(tmp_path):
-    from opa.commands import write_json
+    from opa.cli.framework import write_json
 
     (tmp_path / "adir").mkdir()
     with pytest.raises(ValueError, match=r"--json .*adir: is a directory"):
@@ -150,7 +150,7 @@ def test_8_bounds_are_checked_before_any_work(argv, message, tmp_path, capsys):
 
 # --- 12: a sidecar json listing fewer episodes than the h5 ------------------------------------
 def test_12_sidecar_with_fewer_episodes_than_the_h5_is_an_error(tmp_path):
-    from opa.dataset import load_dataset
+    from opa.dataset.format import load_dataset
 
     h5 = tmp_path / SHIPPED_H5.name
     shutil.copyfile(SHIPPED_H5, h5)
@@ -317,7 +317,7 @@ def test_1_train_stops_on_ctrl_c_and_says_how_to_resume(tmp_path):
     _, err = _finish(proc, 20)
     assert proc.returncode == 130 and "Traceback" not in err, err
     assert f"--resume {ckpt}" in err
-    from policies.checkpoint_io import load_policy
+    from policies.opa.checkpoint_io import load_policy
 
     load_policy(ckpt)  # whole
     _no_orphans(proc.pid)

@@ -1,11 +1,11 @@
-"""policies.trajopt: goal-reaching projection and reward maximisation with SLSQP."""
+"""policies.planning.trajopt: goal-reaching projection and reward maximisation with SLSQP."""
 import numpy as np
 import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
 from opa_tasks.poses import Pose
-from policies.trajopt import (StepLimits, Trajectory, _quat_to_matrix_torch, optimise_reward, project_to_goal,
+from policies.planning.trajopt import (StepLimits, Trajectory, _quat_to_matrix_torch, optimise_reward, project_to_goal,
                               straight_line)
 
 START = Pose.from_rotation(Rotation.from_euler("x", np.pi), [0.0, -0.3, 0.2])

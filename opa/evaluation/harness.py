@@ -59,9 +59,9 @@ def _make_method(name: str, seed: int, work: Workload):
         return make_method(name, seed=seed, preference=train.preference)
     global _OPA_POLICY
     from opa.runner import STEP_M, Planner
-    from policies.agent import OPAAgent
-    from policies.checkpoint_io import load_policy
-    from policies.ik import PandaIK
+    from policies.opa.agent import OPAAgent
+    from policies.opa.checkpoint_io import load_policy
+    from policies.planning.ik import PandaIK
 
     if work.checkpoint_path is None:
         raise ValueError("method 'opa' needs a policy checkpoint (--checkpoint)")
@@ -85,7 +85,7 @@ def _scoring(work: Workload):
         from opa.evaluation.metrics import Tolerances
         from opa.evaluation.scenes import task_class
         from opa_tasks.collision import CollisionProbe
-        from policies.ik import PandaIK
+        from policies.planning.ik import PandaIK
 
         cls = task_class(work.config.task)
         _SCORING = (work.config, PandaIK(work.scenes[0].robot_base), cls.CATALOGUE, Tolerances.of_task(cls),
@@ -170,7 +170,7 @@ def verify_checkpoint(path: Path, shown: Optional[Path] = None) -> None:
     (the user's file, not a private copy) and the tensor."""
     import torch
 
-    from policies.checkpoint_io import load_policy
+    from policies.opa.checkpoint_io import load_policy
 
     shown = Path(shown or path)
     try:
@@ -244,12 +244,12 @@ def run(config: EvalConfig, json_path: Path, *, progress: bool = True, log=print
 
     The results file is locked for the whole run (a second run on it is refused); the checkpoint
     is copied into a temporary folder that is removed on every exit path. On the first SIGINT /
-    SIGTERM (`opa.commands.Interrupted`, raised by the CLI's handlers) pending cells are cancelled,
+    SIGTERM (`opa.cli.framework.Interrupted`, raised by the CLI's handlers) pending cells are cancelled,
     the workers terminated, the finished cells written, and Interrupted is re-raised saying so."""
     import tempfile
 
     json_path = Path(json_path)
-    from opa.commands import remove_stale_temp_dirs
+    from opa.cli.framework import remove_stale_temp_dirs
 
     remove_stale_temp_dirs(Path(tempfile.gettempdir()), "opa-eval-")
     with results_lock(json_path), tempfile.TemporaryDirectory(prefix=f"opa-eval-{os.getpid()}-") as tmp:
@@ -257,7 +257,7 @@ def run(config: EvalConfig, json_path: Path, *, progress: bool = True, log=print
 
 
 def _run_locked(config: EvalConfig, json_path: Path, progress: bool, log, work: Optional[Workload], tmp: Path) -> ResultsFile:
-    from opa.commands import Interrupted
+    from opa.cli.framework import Interrupted
 
     in_process = work is not None  # a prepared workload (tests): run here; the CLI: worker processes
     ckpt_copy = None
@@ -321,7 +321,7 @@ def _run_pool(config: EvalConfig, work: Workload, todo, results: ResultsFile, ba
     interrupt) cancels what is pending and terminates the workers before it propagates."""
     import multiprocessing as mp
 
-    from opa.commands import on_second_signal
+    from opa.cli.framework import on_second_signal
 
     # single-threaded BLAS in the workers (set before they start): the same summation order
     # on every run, so a seed gives bit-identical numbers

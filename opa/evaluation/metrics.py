@@ -30,7 +30,7 @@ from opa_tasks.catalogue import TaskCatalogue
 from opa_tasks.collision import CollisionProbe, check_path
 from opa_tasks.poses import Pose
 from opa_tasks.preference import Preference
-from policies.trajopt import Trajectory
+from policies.planning.trajopt import Trajectory
 
 METRICS = ("preference_success", "position_loss_m", "rotation_loss_rad", "rotation_at_closest_rad",
            "rotation_loss_half_angle_rad", "collision_rate", "goal_reached_rate")
@@ -110,10 +110,10 @@ def trajectory_metrics(tcp: Trajectory, carried_offset: Pose, gt_poses: Dict[str
 
 def executable_plan(tcp: Trajectory, ik, steps: int, q_start=None) -> tuple:
     """The plan as the arm can execute it: resampled to `steps` waypoints (arc length), each
-    waypoint the arm cannot reach replaced by the pose it reaches (`policies.ik.reachable_poses`).
+    waypoint the arm cannot reach replaced by the pose it reaches (`policies.planning.ik.reachable_poses`).
     Returns (Trajectory, number of waypoints moved)."""
     from policies.baselines.base import resample
-    from policies.ik import reachable_poses
+    from policies.planning.ik import reachable_poses
 
     poses = list(resample(tcp.poses(), steps).poses()) if len(tcp) != steps else list(tcp.poses())
     out, moved = reachable_poses(ik, poses, q_start, project_ends=True, retry_iters=300)

@@ -2,7 +2,7 @@
 
 Sources (`--perturbations`):
 
-* a dataset file (``PATH.h5``, the perturbation-replay format of `opa.dataset`), or "auto": the
+* a dataset file (``PATH.h5``, the perturbation-replay format of `opa.dataset.format`), or "auto": the
   shipped dataset of the task in ``opa_tasks/data/`` when there is one and its preference is the
   evaluated one. Trial t uses episodes t, t+1, ..., t+K-1 (cyclically), K = the most any method
   needs (10); a method that needs fewer takes the first ones (so with the 10 shipped episodes,
@@ -51,7 +51,7 @@ def resolve_source(source: str, task: str, preference: Preference) -> str:
         path = shipped_dataset(task)
         if path is None:
             return "kinematic"
-        from opa.dataset import load_dataset
+        from opa.dataset.format import load_dataset
 
         ds = load_dataset(path, task)
         prefs = [p.preference for p in ds.perturbations() if p.preference is not None]
@@ -66,7 +66,7 @@ def resolve_source(source: str, task: str, preference: Preference) -> str:
 
 
 def dataset_trials(path: str, task: str, trials: int, preference: Preference) -> Dict[int, List[Perturbation]]:
-    from opa.dataset import load_dataset
+    from opa.dataset.format import load_dataset
 
     if not Path(path).is_file() and (REPO / path).is_file():
         path = str(REPO / path)
@@ -83,7 +83,7 @@ def dataset_trials(path: str, task: str, trials: int, preference: Preference) ->
 def kinematic_trials(train_scene, trials: int, seed: int, task: str) -> Dict[int, List[Perturbation]]:
     """PER_TRIAL simulated-human corrections per trial in the training scene (see module doc)."""
     from opa_tasks.human import SimulatedHuman, preferred_carried_pose
-    from policies.trajopt import straight_line
+    from policies.planning.trajopt import straight_line
 
     sc = train_scene.planning
     pref = train_scene.preference

@@ -96,8 +96,8 @@ def oracle_plans(scene: EvalScene):
     from opa_tasks.human import preferred_carried_pose
     from policies.baselines.base import resample
     from policies.baselines.features import true_features
-    from policies.ik import PANDA_SHOULDER_HEIGHT_M
-    from policies.trajopt import carried_poses_torch, optimise_reward, straight_line
+    from policies.planning.ik import PANDA_SHOULDER_HEIGHT_M
+    from policies.planning.trajopt import carried_poses_torch, optimise_reward, straight_line
 
     sc, pref = scene.planning, scene.preference
     off = sc.carried_offset
@@ -155,9 +155,9 @@ def build_scenes(task: str, n_new: int, seed: int, poses: str, preference: Optio
     (and kept out of the list) instead of replaced (`opa tasks stats`); with
     poses="perception" every scene graph comes from one RGB-D frame of the task's cameras at reset
     (the robot at its start pose)."""
-    from opa.dataset_record import make_env
+    from opa.dataset.record import make_env
     from opa.evaluation.metrics import Tolerances
-    from policies.ik import PandaIK
+    from policies.planning.ik import PandaIK
 
     check_scene_set(task, scene_set)
     env = make_env(task, obs_mode="rgbd" if poses == "perception" else "state")

@@ -5,7 +5,7 @@ within a `Budget`, then plans a TCP trajectory for any scene (the training scene
 
     method = make_method("online_star", seed=0, preference=pref)
     report = method.adapt(train_scene, perturbations, Budget(1.0))
-    traj = method.plan(new_scene)            # policies.trajopt.Trajectory of TCP poses
+    traj = method.plan(new_scene)            # policies.planning.trajopt.Trajectory of TCP poses
 
 The budget bounds adaptation (learning); the final `plan` is not counted, for every method alike.
 """
@@ -22,7 +22,7 @@ from opa_tasks.feedback import Perturbation
 from opa_tasks.poses import Pose
 from opa_tasks.preference import Preference
 from perception.scene_graph import SceneGraph
-from policies.trajopt import StepLimits, Trajectory
+from policies.planning.trajopt import StepLimits, Trajectory
 
 CLOCKS = ("work", "wall")
 
@@ -213,7 +213,7 @@ def corrected_trajectory(scene: PlanningScene, perturbation: Perturbation, steps
 
 
 def retarget(traj: Trajectory, start: Pose, goal: Pose) -> Trajectory:
-    """`traj` bent onto a scene's start and goal (`policies.trajopt.bend_to_ends`)."""
-    from policies.trajopt import bend_to_ends
+    """`traj` bent onto a scene's start and goal (`policies.planning.trajopt.bend_to_ends`)."""
+    from policies.planning.trajopt import bend_to_ends
 
     return bend_to_ends(traj, start, goal)

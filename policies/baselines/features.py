@@ -13,7 +13,7 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from opa_tasks.poses import Pose
-from policies.trajopt import Trajectory
+from policies.planning.trajopt import Trajectory
 
 
 def _t(x) -> torch.Tensor:

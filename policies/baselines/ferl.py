@@ -22,7 +22,7 @@ from policies.baselines.base import AdaptationMethod, AdaptReport, Budget, Plann
 from policies.baselines.features import FeatureSet, candidate_features, object_state, raw_state
 from policies.baselines.mlp import Standardiser, mlp
 from policies.baselines.online import LinearRewardPlanner, match_features
-from policies.trajopt import Trajectory, straight_line
+from policies.planning.trajopt import Trajectory, straight_line
 
 
 def _t(x) -> torch.Tensor:

@@ -28,7 +28,7 @@ from opa_tasks.feedback import Perturbation
 from policies.baselines.base import (AdaptationMethod, AdaptReport, Budget, PlanningScene, corrected_trajectory,
                                      resample, retarget)
 from policies.baselines.features import FeatureSet, candidate_features, true_features
-from policies.trajopt import TrajOptResult, Trajectory, carried_poses_torch, optimise_reward, straight_line
+from policies.planning.trajopt import TrajOptResult, Trajectory, carried_poses_torch, optimise_reward, straight_line
 
 
 class LinearRewardPlanner:

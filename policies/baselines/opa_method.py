@@ -1,8 +1,8 @@
 """OPA (the paper's method) behind the shared method interface.
 
-Adaptation is `policies.adapt.adapt` on the carried object's frame (only per-object features
+Adaptation is `policies.opa.adapt.adapt` on the carried object's frame (only per-object features
 change); planning is the policy's open-loop rollout followed by the goal-reaching projection
-(`policies.trajopt.project_to_goal`). The harness passes the closed-loop runner's planner
+(`policies.planning.trajopt.project_to_goal`). The harness passes the closed-loop runner's planner
 (`opa.runner.Planner`, which also keeps the rollout inside the arm's workspace) so the evaluated
 trajectory is exactly what the robot would execute; without one, a plain rollout + projection is used.
 """
@@ -16,7 +16,7 @@ from opa_tasks.feedback import Perturbation
 from opa_tasks.poses import Pose
 from perception.scene_graph import SceneGraph
 from policies.baselines.base import AdaptationMethod, AdaptReport, Budget, PlanningScene
-from policies.trajopt import StepLimits, Trajectory, project_to_goal, straight_line
+from policies.planning.trajopt import StepLimits, Trajectory, project_to_goal, straight_line
 
 
 class RolloutProjector:
@@ -51,7 +51,7 @@ class RolloutProjector:
 class OPAMethod(AdaptationMethod):
     """agent: an `OPAAgent` (its features are cleared at every `adapt`). planner: object with
     ``plan(graph, start_tcp, goal_tcp) -> [TCP Pose]`` using that agent (default `RolloutProjector`).
-    adapt_config: `policies.adapt.AdaptConfig` (its max_iters / seed are set from the budget / seed).
+    adapt_config: `policies.opa.adapt.AdaptConfig` (its max_iters / seed are set from the budget / seed).
     adapt_objects: the objects the correction is about (the paper's oracle attribution, adapted
     jointly); None: adaptation attributes it itself. The report's `details` name the attributed
     object(s), the candidates, their loss decreases and the stop reason."""
@@ -87,7 +87,7 @@ class OPAMethod(AdaptationMethod):
     def adapt(self, scene: PlanningScene, perturbations: Sequence[Perturbation], budget: Budget) -> AdaptReport:
         from dataclasses import replace
 
-        from policies.adapt import AdaptConfig, adapt
+        from policies.opa.adapt import AdaptConfig, adapt
 
         (pert,) = self._check_perturbations(perturbations)[:1]
         budget.restart()

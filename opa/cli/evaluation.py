@@ -5,7 +5,7 @@ import argparse
 import json
 from pathlib import Path
 
-from opa.commands import MAX_SEED, Command, check_int, check_output_dir, check_output_file
+from opa.cli.framework import MAX_SEED, Command, check_int, check_output_dir, check_output_file
 
 
 def _args(p: argparse.ArgumentParser) -> None:
@@ -94,7 +94,7 @@ def _run(args: argparse.Namespace) -> int:
     import torch
 
     torch.set_num_threads(1)
-    from opa.commands import write_json
+    from opa.cli.framework import write_json
     from opa.evaluation.harness import run
     from opa.evaluation.report import markdown_table, write_outputs
     from opa_tasks.registration import TASKS
@@ -142,7 +142,7 @@ def _stats_args(p: argparse.ArgumentParser) -> None:
 
 
 def _stats_run(args: argparse.Namespace) -> int:
-    from opa.commands import write_json
+    from opa.cli.framework import write_json
     from opa.evaluation.scenes import build_scenes, new_scene_seeds, task_class
     from opa_tasks.registration import TASKS
     from opa_tasks.scene_stats import scene_stats
@@ -174,9 +174,40 @@ def _stats_run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _calibrate_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--task", default="OPA-CanInspection-v1", help="task whose training scene is adapted in (default OPA-CanInspection-v1)")
+    p.add_argument("--methods", default="online_star,online,ferl,unified,opa", help="comma-separated method names")
+    p.add_argument("--budget", type=float, default=3.0, help="work budget per adaptation, seconds (default 3)")
+    p.add_argument("--repeats", type=int, default=3, help="repeats per method; the smallest cost per unit is kept (default 3)")
+    p.add_argument("--steps", type=int, default=30, help="plan waypoints (default 30)")
+    p.add_argument("--checkpoint", default="opa_3d", help="OPA checkpoint name or file (default opa_3d)")
+    p.add_argument("--json", default=None, help="also write the measured costs to this JSON file")
+
+
+def _calibrate_run(args: argparse.Namespace) -> int:
+    from opa.cli.framework import write_json
+    from opa.evaluation.config import parse_methods
+    from opa.evaluation.scenes import task_class
+    from opa.evaluation.work_costs import measure_work_costs
+
+    task_class(args.task)
+    methods = parse_methods(args.methods)
+    check_int(args.repeats, "--repeats", 1, 100)
+    check_int(args.steps, "--steps", 2, MAX_STEPS)
+    if not 0 < args.budget <= 600:
+        raise ValueError(f"--budget {args.budget}: expected seconds in (0, 600]")
+    check_output_file(args.json, "--json")
+    out = measure_work_costs(args.task, methods, args.budget, args.repeats, args.steps, args.checkpoint)
+    if args.json:
+        write_json(args.json, out)
+    return 0
+
+
 COMMANDS = [
     Command("tasks", "stats", "how far the new scenes of each task move (preference object, start/goal) and whether "
             "each admits a plan meeting the preference", _stats_args, _stats_run),
     Command("eval", "adaptation", "compare adaptation methods (OPA, Online*, Online, Unified, FERL) across budgets and scenes",
             _args, _run),
+    Command("eval", "calibrate", "measure the work-clock unit costs (WORK_COST_S) of every method on this machine",
+            _calibrate_args, _calibrate_run),
 ]

@@ -9,7 +9,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from opa.commands import MAX_SEED, Command, Interrupted, check_int, check_output_dir, check_output_file, write_json
+from opa.cli.framework import MAX_SEED, Command, Interrupted, check_int, check_output_dir, check_output_file, write_json
 
 
 def _data_args(p: argparse.ArgumentParser) -> None:
@@ -25,7 +25,7 @@ def _data_args(p: argparse.ArgumentParser) -> None:
 
 
 def _data_run(args: argparse.Namespace) -> int:
-    from policies.data import DEFAULT_N, DEFAULT_SEED, default_data_dir, generate
+    from policies.opa.data import DEFAULT_N, DEFAULT_SEED, default_data_dir, generate
 
     check_int(args.n, "--n", 1, 1_000_000)
     check_int(args.seed, "--seed", 0, MAX_SEED - 1)
@@ -53,7 +53,7 @@ def _data_run(args: argparse.Namespace) -> int:
 
 
 def _train_args(p: argparse.ArgumentParser) -> None:
-    from policies.train_config import TrainConfig
+    from policies.opa.train_config import TrainConfig
 
     d = TrainConfig()
     p.add_argument("--dim", type=int, choices=(2, 3), default=3)
@@ -70,8 +70,8 @@ def _train_args(p: argparse.ArgumentParser) -> None:
 
 
 def _train_run(args: argparse.Namespace) -> int:
-    from policies.paths import default_checkpoint
-    from policies.train import TrainConfig, train, write_train_record
+    from policies.opa.paths import default_checkpoint
+    from policies.opa.train import TrainConfig, train, write_train_record
 
     check_output_file(args.out, "--out")
     check_int(args.seed, "--seed", 0, MAX_SEED)
@@ -107,7 +107,7 @@ def _eval_args(p: argparse.ArgumentParser) -> None:
 def _eval_run(args: argparse.Namespace) -> int:
     import torch
 
-    from policies.eval_synthetic import evaluate
+    from policies.opa.eval_synthetic import evaluate
     import checkpoints
 
     check_output_file(args.json, "--json")  # before the scenes are run, not after
@@ -137,7 +137,7 @@ def _bench_args(p: argparse.ArgumentParser) -> None:
 
 
 def _bench_run(args: argparse.Namespace) -> int:
-    from policies.bench import run_bench
+    from opa.bench.policy import run_bench
     import checkpoints
 
     check_output_file(args.json, "--json")
@@ -161,7 +161,7 @@ def _viz_args(p: argparse.ArgumentParser) -> None:
 
 def _viz_run(args: argparse.Namespace) -> int:
     import checkpoints
-    from policies.viz import write_all
+    from policies.opa.viz import write_all
 
     check_output_dir(args.out, "--out")
     for path in write_all(checkpoints.load(args.checkpoint), args.out, seed=args.seed):

@@ -16,7 +16,7 @@ from typing import Any, Dict, Optional, Union
 
 import torch
 
-from policies.model import OPAPolicy, PolicyConfig
+from policies.opa.model import OPAPolicy, PolicyConfig
 
 CHECKPOINT_FORMAT = 1
 _ARCH_FIELDS = ("dim", "pos_feat_dim", "rot_feat_dim", "hidden", "layers")

@@ -15,9 +15,9 @@ import torch
 
 from opa_tasks.poses import Pose
 from perception.scene_graph import SceneGraph
-from policies.inputs import node_features, node_tensors
-from policies.model import ObjectFeatures, OPAPolicy
-from policies.scene import SceneTensors, encoding_to_pose, pose_position, pose_rotation
+from policies.opa.node_tensors import node_features, node_tensors
+from policies.opa.model import ObjectFeatures, OPAPolicy
+from policies.opa.encoding import SceneTensors, encoding_to_pose, pose_position, pose_rotation
 from policies.units import to_units
 
 

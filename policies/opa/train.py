@@ -4,7 +4,7 @@ Adam; position loss 1 - <v, v*>, rotation loss 2 - <x,x*> - <y,y*> (2-D: 1 - <w,
 batches are balanced: half of every batch is drawn from steps under a care object's influence
 (`changing`), half from the others, so the rare care steps are not drowned. Train/test loss is
 logged per epoch; training ends by calibrating where "ignore" sits between repel and attract
-(`policies.calibrate`). The checkpoint (with optimizer state) is written after every epoch, so
+(`policies.opa.ignore_calibration`). The checkpoint (with optimizer state) is written after every epoch, so
 `resume` continues exactly where a run stopped. Shuffles are seeded per (seed, phase, epoch).
 """
 from __future__ import annotations
@@ -17,12 +17,12 @@ from typing import Any, Callable, Dict, List, Optional, Union
 import numpy as np
 import torch
 
-from policies.calibrate import calibrate_ignore
-from policies.checkpoint_io import read_checkpoint, save_policy
-from policies.data import load
+from policies.opa.ignore_calibration import calibrate_ignore
+from policies.opa.checkpoint_io import read_checkpoint, save_policy
+from policies.opa.data import load
 from policies.geometry import rotation_loss, translation_loss
-from policies.model import OPAPolicy
-from policies.train_config import TrainConfig
+from policies.opa.model import OPAPolicy
+from policies.opa.train_config import TrainConfig
 
 PHASES = ("pos", "rot")
 

@@ -11,7 +11,7 @@ import sys
 import time
 from pathlib import Path
 
-from opa.commands import MAX_SEED, Command, Interrupted, check_int, check_output_dir, check_output_file, write_json
+from opa.cli.framework import MAX_SEED, Command, Interrupted, check_int, check_output_dir, check_output_file, write_json
 
 DEFAULT_TASK = "OPA-CanInspection-v1"
 DEFAULT_CHECKPOINT = "opa_3d"
@@ -132,7 +132,7 @@ def _record_run(args) -> int:
     _single_thread()
     from tqdm import tqdm
 
-    from opa.dataset_record import record_dataset
+    from opa.dataset.record import record_dataset
     from opa.runner import load_agent
     from opa_tasks.preference import Preference
     from opa_tasks.registration import load_task_module
@@ -161,7 +161,7 @@ def _info_args(p: argparse.ArgumentParser) -> None:
 
 
 def _info_run(args) -> int:
-    from opa.dataset import load_dataset
+    from opa.dataset.format import load_dataset
 
     s = load_dataset(args.file, args.task).summary()
     if args.json:
@@ -186,7 +186,7 @@ def _replay_args(p: argparse.ArgumentParser) -> None:
 def _replay_run(args) -> int:
     check_output_file(args.json, "--json")
     _single_thread()
-    from opa.dataset_record import replay_dataset
+    from opa.dataset.record import replay_dataset
 
     r = replay_dataset(args.file, args.task)
     print(f"{r.file}: replayed {r.episodes} episodes, {r.steps} steps")
@@ -210,7 +210,7 @@ def _bench_args(p: argparse.ArgumentParser) -> None:
 def _bench_run(args) -> int:
     check_output_file(args.json, "--json")
     _single_thread()
-    from opa.bench_episode import run_bench
+    from opa.bench.episode import run_bench
     from opa.runner import load_agent
 
     res = run_bench(args.task, load_agent(args.checkpoint), perception_episodes=args.perception_episodes)

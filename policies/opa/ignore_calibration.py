@@ -13,8 +13,8 @@ from typing import Dict
 import numpy as np
 import torch
 
-from policies import synthetic as syn
-from policies.model import ATTRACT, POS_GOAL, REPEL, OPAPolicy
+from policies.opa import synthetic as syn
+from policies.opa.model import ATTRACT, POS_GOAL, REPEL, OPAPolicy
 
 CALIBRATION_STREAM = 11
 

@@ -1,7 +1,7 @@
 """Differential inverse kinematics for the Panda TCP with mink (QP solver: daqp).
 
 `PandaIK.solve(target, q_init)` iterates mink's QP-based differential IK on the MuJoCo model of
-ManiSkill's own URDF (see `policies.panda_model`), so the joint solution drives ManiSkill's
+ManiSkill's own URDF (see `policies.planning.panda_model`), so the joint solution drives ManiSkill's
 ``panda_hand_tcp`` to `target`. Each iteration respects joint position limits and joint speed
 limits over one iteration period, and a light posture task keeps the redundant elbow near the
 ManiSkill rest pose. Targets that cannot be reached come back as the best effort with
@@ -17,7 +17,7 @@ from typing import Optional, Sequence
 import numpy as np
 
 from opa_tasks.poses import Pose
-from policies.panda_model import ARM_JOINTS, REST_QPOS, TCP_BODY, VELOCITY_LIMITS, load_panda_model
+from policies.planning.panda_model import ARM_JOINTS, REST_QPOS, TCP_BODY, VELOCITY_LIMITS, load_panda_model
 
 
 @dataclass(frozen=True)

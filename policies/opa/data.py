@@ -30,8 +30,8 @@ from typing import Dict, List, Optional, Union
 
 import numpy as np
 
-from policies import synthetic as syn
-from policies.paths import default_data_dir  # noqa: F401 (part of this module's API)
+from policies.opa import synthetic as syn
+from policies.opa.paths import default_data_dir  # noqa: F401 (part of this module's API)
 from policies.units import DEFAULT_AGENT_RADIUS, DEFAULT_GOAL_RADIUS, UNITS_PER_METRE
 
 DATA_FORMAT = 2  # 2: strong-attract and none objects (node_type 3, 4), task-scale radii
@@ -49,7 +49,7 @@ def _check(dim: int, kind: str) -> None:
 
 
 POS_KINDS = ("repel", "attract", "strong_attract", "none")
-POS_TYPE_ID = {"repel": 0, "attract": 1, "strong_attract": 3, "none": 4}  # policies.model POS_TYPES indices (2 = goal)
+POS_TYPE_ID = {"repel": 0, "attract": 1, "strong_attract": 3, "none": 4}  # policies.opa.model POS_TYPES indices (2 = goal)
 # Objects of the pre-training scenes: the tasks' radii (log-uniform 3 cm .. 0.5 m), start and goal
 # outside every reach, lines that cross the reach or pass up to 1.6 reaches off (the edge of influence).
 OBJECT_KW = dict(radius_range=syn.TRAIN_RADIUS_RANGE, log_radius=True, ends_clear=True, max_lateral=1.6)

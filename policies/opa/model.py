@@ -26,7 +26,7 @@ own adaptable (c_P, c_R, offset), initialised by `ignore_features()`:
     c_P = (1 - lambda_p) c_repel + lambda_p c_attract. The paper (sec. V-B) takes lambda_p = 0.5; the
     midpoint of a trained network is not neutral, though (it attracts or repels), so training ends by
     calibrating lambda_p (stored in the checkpoint) to the value whose rollouts pass an object like
-    rollouts without it (`policies.calibrate`),
+    rollouts without it (`policies.opa.ignore_calibration`),
     c_R = (1 - LAMBDA_R) c_ignore + LAMBDA_R c_care with LAMBDA_R = 0 (the learned ignore value),
     offset = identity.
 """
@@ -178,7 +178,7 @@ class OPAPolicy(nn.Module):
         # Starts at identity: the offset is then pulled straight toward the true one (no 180-deg saddle).
         self.care_offset = nn.Parameter(torch.tensor([0.0] if c.dim == 2 else [1.0, 0.0, 0.0, 0.0]))
         # Where "ignore" sits between repel (0) and attract (1); calibrated after training (see
-        # `policies.calibrate`), 0.5 (the paper's midpoint) until then.
+        # `policies.opa.ignore_calibration`), 0.5 (the paper's midpoint) until then.
         self.register_buffer("lambda_p", torch.tensor(LAMBDA_P))
         self.register_buffer("identity_offset", torch.tensor([0.0] if c.dim == 2 else [1.0, 0.0, 0.0, 0.0]))
 

@@ -1,6 +1,6 @@
 """Add or update a manifest entry from a checkpoint file and its ``*.train.json``.
 
-The ``*.train.json`` (``policies.train.write_train_record``) must hold ``config`` (the training
+The ``*.train.json`` (``policies.opa.train.write_train_record``) must hold ``config`` (the training
 configuration), ``data_seed`` (top level, as ``seed``, or inside ``config``) and results: a
 ``metrics`` object and/or ``final_losses``, ``train_wall_time_s``, ... (``RESULT_KEYS``). Results
 go to the entry's ``metrics``; every other key is kept under ``trained_on``.
@@ -20,7 +20,7 @@ DEFAULT_LICENCE = "MIT"  # the project's licence; the weights are trained by thi
 
 
 # Top-level keys of a ``*.train.json`` that report results rather than how the file was made
-# (``policies.train.write_train_record`` writes these; a plain ``metrics`` object works too).
+# (``policies.opa.train.write_train_record`` writes these; a plain ``metrics`` object works too).
 RESULT_KEYS = ("metrics", "final_losses", "train_wall_time_s", "learned_care_offset", "ignore_calibration")
 
 

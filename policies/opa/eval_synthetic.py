@@ -31,10 +31,10 @@ from scipy.spatial.transform import Rotation
 from opa_tasks.feedback import Perturbation
 from opa_tasks.poses import Pose
 from perception.scene_graph import ObjectNode, SceneGraph
-from policies import synthetic as syn
-from policies.adapt import AdaptConfig, adapt
-from policies.agent import OPAAgent
-from policies.model import OPAPolicy
+from policies.opa import synthetic as syn
+from policies.opa.adapt import AdaptConfig, adapt
+from policies.opa.agent import OPAAgent
+from policies.opa.model import OPAPolicy
 from policies.units import to_metres, to_units
 
 EVAL_STREAM = 7

@@ -62,11 +62,11 @@ def control_step_times(env, agent, ik, planner, graph, steps: int = 40, ik_iters
 def run_bench(task: str, agent, seeds: Sequence[int] = BENCH_SCENE_SEEDS, perception_episodes: int = 1) -> dict:
     import torch
 
-    from opa.dataset_record import make_env
+    from opa.dataset.record import make_env
     from opa.planner import Planner
     from opa.runner import RunnerConfig, run_episode
     from perception.pipeline import ground_truth_scene_graph
-    from policies.ik import PandaIK
+    from policies.planning.ik import PandaIK
 
     torch.set_num_threads(1)
     env = make_env(task)

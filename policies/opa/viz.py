@@ -16,9 +16,9 @@ import numpy as np
 
 from opa_tasks.poses import Pose
 from perception.scene_graph import ObjectNode, SceneGraph
-from policies import synthetic as syn
-from policies.agent import OPAAgent
-from policies.model import ObjectFeatures, OPAPolicy
+from policies.opa import synthetic as syn
+from policies.opa.agent import OPAAgent
+from policies.opa.model import ObjectFeatures, OPAPolicy
 from policies.units import to_metres, to_units
 
 _COLORS = {"repel": "tab:red", "attract": "tab:green", "goal": "tab:blue", "object": "tab:gray"}

@@ -47,11 +47,11 @@ import torch
 from opa_tasks.feedback import Perturbation
 from opa_tasks.poses import Pose
 from perception.scene_graph import SceneGraph
-from policies.agent import OPAAgent
+from policies.opa.agent import OPAAgent
 from policies.geometry import rotation_loss
-from policies.inputs import node_features, node_tensors
-from policies.model import ObjectFeatures, OPAPolicy
-from policies.scene import SceneTensors, encode_pose_rotation, pose_position, pose_rotation
+from policies.opa.node_tensors import node_features, node_tensors
+from policies.opa.model import ObjectFeatures, OPAPolicy
+from policies.opa.encoding import SceneTensors, encode_pose_rotation, pose_position, pose_rotation
 from policies.units import to_units
 
 NEAR_SRD = 2.0

@@ -1,4 +1,4 @@
-"""Recording and replaying the perturbation dataset (the file format is `opa.dataset`).
+"""Recording and replaying the perturbation dataset (the file format is `opa.dataset.format`).
 
 Recording: each episode resets the task's training scene, runs the pretrained OPA policy in the
 closed loop (ground-truth scene graph) and, at a random early step, the simulated human drags the
@@ -27,8 +27,8 @@ from typing import Callable, List, Optional
 
 import numpy as np
 
-from opa.commands import remove_stale_temp_dirs
-from opa.dataset import (PerturbationDataset, atomic_move, load_actions, load_dataset, load_env_states, refuse_overwrite,
+from opa.cli.framework import remove_stale_temp_dirs
+from opa.dataset.format import (PerturbationDataset, atomic_move, load_actions, load_dataset, load_env_states, refuse_overwrite,
                          split_state, state_at, write_fail_labels, write_perturbation)
 from opa_tasks.poses import Pose
 
@@ -63,7 +63,7 @@ def record_dataset(task: str, n: int, seed: int, out, *, agent, overwrite: bool 
 
     from opa.runner import RunnerConfig, gripper_action, run_episode
     from opa_tasks.human import SimulatedHuman
-    from policies.ik import PandaIK
+    from policies.planning.ik import PandaIK
 
     out = Path(out)
     if out.suffix != ".h5":

@@ -4,7 +4,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from opa.commands import Command, write_json
+from opa.cli.framework import Command, write_json
 
 
 def _task_ids(names):
@@ -59,7 +59,7 @@ def _bench_args(p: argparse.ArgumentParser) -> None:
 
 
 def _bench_run(args: argparse.Namespace) -> int:
-    from opa_tasks.bench import bench_task
+    from opa.bench.tasks import bench_task
 
     if args.runs < 1 or args.seeds < 0:
         raise ValueError("--runs must be >= 1 and --seeds >= 0")

@@ -165,7 +165,7 @@ def _read_perturbation(h5_path: Path, traj: str, g, env_id: str) -> Tuple[Pertur
             carried_offset=Pose.from_list(attrs["carried_offset"]), task=task or env_id)
     except ValueError as exc:
         raise ValueError(f"{where}: {exc}") from exc
-    from policies.ik import in_workspace
+    from policies.planning.ik import in_workspace
 
     outside = [i for i, p in enumerate(pert.poses) if not in_workspace(p, base)]
     if outside:

@@ -6,7 +6,7 @@ import sys
 from pathlib import Path
 from typing import Any, Dict, List
 
-from opa.commands import Command
+from opa.cli.framework import Command
 
 
 def _common(p: argparse.ArgumentParser) -> None:
@@ -19,7 +19,7 @@ def _common(p: argparse.ArgumentParser) -> None:
 
 
 def _registry(args: argparse.Namespace):
-    from checkpoints.registry import Registry
+    from checkpoints.resolution import Registry
 
     return Registry(manifest_path=getattr(args, "manifest", None), cache_dir=getattr(args, "cache", None))
 
@@ -158,8 +158,8 @@ def _add_register(p: argparse.ArgumentParser) -> None:
 
 
 def _run_register(args: argparse.Namespace) -> int:
-    from checkpoints.register import DEFAULT_LICENCE, default_name, register
-    from checkpoints.registry import DEFAULT_MANIFEST
+    from checkpoints.entry_from_training import DEFAULT_LICENCE, default_name, register
+    from checkpoints.resolution import DEFAULT_MANIFEST
 
     manifest = args.manifest or DEFAULT_MANIFEST
     name = args.name or default_name(args.meta, args.file)
@@ -290,7 +290,7 @@ def _run_export(args: argparse.Namespace) -> int:
     card = [_hub_front_matter(entries)] + [_facts(reg, e) + "\n" for e in entries] + [_card_text()]
     (out / "README.md").write_text("\n".join(card))
     # the exported folder must verify on its own: its manifest against its files
-    from checkpoints.registry import Registry
+    from checkpoints.resolution import Registry
 
     check = Registry(manifest_path=out / "manifest.json", cache_dir=out / ".no-cache")
     bad = [e.name for e in check.manifest().entries if not check.check(e, "shipped").ok]

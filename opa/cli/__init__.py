@@ -7,16 +7,16 @@ import sys
 from collections import defaultdict
 from typing import Iterable, List, Optional
 
-from opa.commands import Command, interrupt_handlers, interrupt_message
+from opa.cli.framework import Command, interrupt_handlers, interrupt_message
 
 # Packages whose `commands` module contributes sub-commands; missing ones are skipped.
 COMMAND_MODULES = (
-    "opa_tasks.commands",
-    "perception.commands",
-    "policies.commands",
-    "checkpoints.commands",
-    "opa.loop_commands",
-    "opa.eval_commands",
+    "opa.cli.tasks",
+    "opa.cli.perception",
+    "opa.cli.policy",
+    "opa.cli.checkpoints",
+    "opa.cli.loop",
+    "opa.cli.evaluation",
 )
 
 

@@ -3,7 +3,7 @@
 Single-threaded torch (the project's machines share their cores). Forward = both relation networks
 (position + rotation) on prepared tensors, batch 1, under `torch.inference_mode`; agent step adds the
 SceneGraph -> tensor conversion and the pose output. Adaptation times come from the synthetic eval
-scenes (`policies.eval_synthetic`) with the default AdaptConfig except the number of restarts.
+scenes (`policies.opa.eval_synthetic`) with the default AdaptConfig except the number of restarts.
 """
 from __future__ import annotations
 
@@ -17,12 +17,12 @@ import torch
 
 from opa_tasks.poses import Pose
 from perception.scene_graph import ObjectNode, SceneGraph
-from policies.adapt import AdaptConfig
-from policies.agent import OPAAgent
-from policies.eval_synthetic import eval_scene
-from policies.inputs import node_features, node_tensors
-from policies.model import OPAPolicy
-from policies.scene import SceneTensors
+from policies.opa.adapt import AdaptConfig
+from policies.opa.agent import OPAAgent
+from policies.opa.eval_synthetic import eval_scene
+from policies.opa.node_tensors import node_features, node_tensors
+from policies.opa.model import OPAPolicy
+from policies.opa.encoding import SceneTensors
 from policies.units import to_metres
 
 OBJECT_COUNTS = (1, 4, 8, 16)

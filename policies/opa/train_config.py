@@ -5,7 +5,7 @@ from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Any, Dict, Mapping
 
-from policies.paths import default_data_dir
+from policies.opa.paths import default_data_dir
 
 
 @dataclass(frozen=True)
@@ -45,7 +45,7 @@ class TrainConfig:
         return Path(given) if given else default_data_dir(self.dim, kind)
 
     def policy_config(self):
-        from policies.model import PolicyConfig
+        from policies.opa.model import PolicyConfig
 
         return PolicyConfig(dim=self.dim, pos_feat_dim=self.pos_feat_dim, rot_feat_dim=self.rot_feat_dim,
                             hidden=self.hidden, layers=self.layers, pos_types=self.pos_types,

@@ -11,8 +11,8 @@ from typing import Tuple
 
 import torch
 
-from policies.model import POS_GOAL, ROT_GOAL, ROT_START, OPAPolicy
-from policies.scene import SceneTensors
+from policies.opa.model import POS_GOAL, ROT_GOAL, ROT_START, OPAPolicy
+from policies.opa.encoding import SceneTensors
 
 
 @dataclass

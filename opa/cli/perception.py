@@ -4,7 +4,7 @@ from __future__ import annotations
 import argparse
 import os
 
-from opa.commands import MAX_SEED, Command, check_int, check_output_file, write_json
+from opa.cli.framework import MAX_SEED, Command, check_int, check_output_file, write_json
 
 DEFAULT_TASK = "OPA-CanInspection-v1"
 
@@ -88,7 +88,7 @@ def _bench_run(args) -> int:
     _check_scene_args(args)
     check_int(args.reps, "--reps", 1, 10_000)
     _single_thread()
-    from perception.bench import bench
+    from opa.bench.perception import bench
 
     out = bench(args.task, args.seed, args.reps, args.width, args.height, _cameras(args), _perception_config(args), args.scene)
     for k, v in out["stages_ms_median"].items():

@@ -1,0 +1,1 @@
+"""The perturbation-replay dataset: the file format (`format`) and recording / replaying episodes (`record`)."""
