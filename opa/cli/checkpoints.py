@@ -170,9 +170,6 @@ def _run_register(args: argparse.Namespace) -> int:
     return 0
 
 
-MODEL_CARD = Path(__file__).resolve().parent / "MODEL_CARD.md"
-
-
 def _facts(reg, e) -> str:
     """The named entry as text: what the card's numbers refer to."""
     import json
@@ -205,10 +202,13 @@ def _facts(reg, e) -> str:
 
 
 def _card_text() -> str:
+    from checkpoints.resolution import DEFAULT_MANIFEST
+
+    card = DEFAULT_MANIFEST.parent / "MODEL_CARD.md"  # shipped beside the manifest (package data)
     try:
-        return MODEL_CARD.read_text()
+        return card.read_text()
     except FileNotFoundError:
-        raise ValueError(f"model card {MODEL_CARD} is missing") from None
+        raise ValueError(f"model card {card} is missing") from None
 
 
 def _add_info(p: argparse.ArgumentParser) -> None:
