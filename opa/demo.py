@@ -18,7 +18,6 @@ and ``adapt_loss_decrease`` (per candidate).
 """
 from __future__ import annotations
 
-import dataclasses
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -114,11 +113,6 @@ class _Frames:
         cv2.rectangle(img, (0, 0), (img.shape[1], 34), (0, 0, 0), -1)
         cv2.putText(img, self.caption, (10, 24), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (255, 255, 255), 2, cv2.LINE_AA)
         self.frames.append(img)
-
-
-def _carried_frame(pert: Perturbation) -> Perturbation:
-    """The perturbation as carried-object poses (the OPA agent acts on the carried object)."""
-    return dataclasses.replace(pert, poses=tuple(p * pert.carried_offset for p in pert.poses))
 
 
 def replay_perturbation_frames(env, dataset_path: Path, index: int, frames: _Frames):
@@ -220,7 +214,7 @@ def run_demo(cfg: DemoConfig, agent=None) -> DemoResult:
 
     bar.set_postfix_str("adapting")
     ta = time.perf_counter()
-    adapt_res = adapt(agent, train_graph, _carried_frame(pert), budget_s=cfg.budget_s, start=start_c, goal=goal_c,
+    adapt_res = adapt(agent, train_graph, pert.in_carried_frame(), cfg.budget_s, start=start_c, goal=goal_c,
                       names=None if cfg.adapt_objects is None else list(cfg.adapt_objects))
     adapt_time = time.perf_counter() - ta
     bar.update(1)

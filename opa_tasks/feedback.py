@@ -1,7 +1,7 @@
 """Typed records of physical human feedback (what crosses from the simulated human to the policies)."""
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Dict, Optional, Sequence, Tuple
 
 import numpy as np
@@ -43,6 +43,11 @@ class Perturbation:
     @property
     def end(self) -> Pose:
         return self.poses[-1]
+
+    def in_carried_frame(self) -> "Perturbation":
+        """The same correction as poses of the carried object (TCP pose * carried_offset): what the
+        OPA agent acts on. Everything else, `carried_offset` included, is kept."""
+        return replace(self, poses=tuple(p * self.carried_offset for p in self.poses), noise=dict(self.noise))
 
     def positions(self) -> np.ndarray:
         return np.stack([p.p for p in self.poses])

@@ -71,7 +71,7 @@ def test_adaptation_recovers_a_distance_beyond_the_attract_bound(policy):
         end = p - side * target  # on the line's side of the object, at the preferred distance
         pert = Perturbation(poses=(before[i0], _pose(end)), start_step=i0, end_step=i0 + 1)
         agent.reset(_pose(s), _pose(g))
-        res = adapt(agent, graph, pert, budget_s=1.0)
+        res = adapt(agent, graph, pert, budget=1.0)
         assert res.attributed == ("big",)
         d_after = _closest(agent.rollout(_pose(s), _pose(g), graph, _steps(s, g)), p)
         ok += d_after < d_attract - 0.2 * reach and abs(d_after - target) < abs(d_attract - target) - 0.1 * reach
@@ -111,7 +111,7 @@ def test_attribution_picks_the_corrected_object_among_four_in_90_percent_of_seed
         desired = R * Rotation.random(random_state=int(rng.integers(1 << 30)))  # the object's frame times an arbitrary offset
         pert = Perturbation(poses=(before[i0], _pose(x_end, desired)), start_step=i0, end_step=i0 + 1)
         agent.reset(_pose(s), _pose(g))
-        res = adapt(agent, graph, pert, budget_s=1.0)
+        res = adapt(agent, graph, pert, budget=1.0)
         assert len(res.candidates) >= 4, res.candidates
         hits += res.attributed == (f"obj{k}",)
     assert hits / n >= 0.9, hits
@@ -141,7 +141,7 @@ def test_a_correction_far_from_every_object_is_not_attributed_and_changes_nothin
     far = np.array([5.0, 30.0, 0.0])
     pert = Perturbation(poses=(_pose(far), _pose(far + np.array([1.0, 0.0, 0.0]), Rotation.from_rotvec([0, 0, 2.0]))),
                         start_step=0, end_step=1)
-    res = adapt(agent, graph, pert, budget_s=1.0)
+    res = adapt(agent, graph, pert, budget=1.0)
     assert res.stop_reason == "no_object" and res.attributed == () and not res.converged
     for n, f in before.items():
         for k in ("c_p", "c_r", "offset"):
@@ -162,7 +162,7 @@ def test_oracle_names_adapt_only_those_objects(policy):
     before = {n: f.copy() for n, f in zip(names, agent.features_for(names))}
     p = objs[1][0]
     pert = Perturbation(poses=(_pose(p - np.array([2.0, 0, 0])), _pose(p, Rotation.from_rotvec([0, 2.0, 0]))), start_step=0, end_step=1)
-    res = adapt(agent, graph, pert, budget_s=0.5, names=["obj2"], config=AdaptConfig(seed=1))
+    res = adapt(agent, graph, pert, budget=0.5, names=["obj2"], config=AdaptConfig(seed=1))
     assert res.mode == "oracle" and res.attributed == ("obj2",) and res.candidates == ("obj2",)
     for n in ("obj0", "obj1", "obj3"):
         assert np.array_equal(agent.features[n].offset, before[n].offset) and np.array_equal(agent.features[n].c_p, before[n].c_p)

@@ -64,7 +64,7 @@ def test_unadapted_policy_reaches_the_goal_in_every_new_scene(loop):
 
 def test_adapting_from_a_shipped_perturbation_helps_in_training_and_new_scenes(loop):
     from opa.dataset.format import load_dataset
-    from opa.demo import _carried_frame, shipped_dataset
+    from opa.demo import shipped_dataset
     from opa.planner import Planner
     from perception.pipeline import ground_truth_scene_graph
     from policies.opa.adapt import adapt
@@ -77,7 +77,7 @@ def test_adapting_from_a_shipped_perturbation_helps_in_training_and_new_scenes(l
     pert = load_dataset(shipped_dataset(TASK), TASK).episodes[0].perturbation
     env.reset(seed=0, options={"scene": "train"})
     graph = Planner(agent, ik, u.carried_name, u.carried_offset, 1).policy_graph(ground_truth_scene_graph(env))
-    res = adapt(agent, graph, _carried_frame(pert), budget_s=1.0, start=u.carried_pose(), goal=u.goal_carried_pose)
+    res = adapt(agent, graph, pert.in_carried_frame(), budget=1.0, start=u.carried_pose(), goal=u.goal_carried_pose)
     assert res.wall_time_s < 1.5
     after = [_run(env, agent, ik, s) for s in scenes]
     b_train, a_train = before[0], after[0]

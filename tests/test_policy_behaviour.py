@@ -105,7 +105,7 @@ def test_perturbation_toward_an_object_flips_ignore_to_attract(policy):
     i = int(np.argmin([np.linalg.norm(to_units(q.p[:dim]) - p) for q in before]))
     pert = Perturbation(poses=(before[max(0, i - 8)], _pose(p, dim)), start_step=0, end_step=8)
     agent.reset(_pose(s, dim), _pose(g, dim))
-    res = adapt(agent, graph, pert, budget_s=2.0)
+    res = adapt(agent, graph, pert, budget=2.0)
     t = policy.pos_table.detach().numpy()
     lam = lambda c: float((c - t[REPEL]) @ (t[ATTRACT] - t[REPEL]) / np.sum((t[ATTRACT] - t[REPEL]) ** 2))
     assert lam(res.features["thing"].c_p) > lam(ign.c_p) + 0.1  # moved from ignore toward attract
@@ -131,7 +131,7 @@ def test_adaptation_only_touches_the_adaptable_features(policy3):
     h = policy3.pos_net.register_forward_hook(check)
     try:
         pert = Perturbation(poses=(_pose(s, dim), _pose(p, dim, Rotation.from_rotvec([0.5, 0, 0]))), start_step=0, end_step=5)
-        res = adapt(agent, graph, pert, budget_s=1.0, names=["a"])
+        res = adapt(agent, graph, pert, budget=1.0, names=["a"])
     finally:
         h.remove()
     assert seen and all(frozen for frozen, _ in seen) and any(grad for _, grad in seen)
@@ -156,7 +156,7 @@ def test_adapted_features_stay_finite_and_within_the_generous_bound(policy):
     u = (g - s) / np.linalg.norm(g - s)
     far = _pose(p + 8.0 * reach * u, dim, Rotation.from_rotvec([0, 0, np.pi * 0.99]))
     pert = Perturbation(poses=(_pose(p - reach * u, dim), far), start_step=0, end_step=1)
-    res = adapt(policy, graph, pert, budget_s=0.5, start=_pose(s, dim), goal=_pose(g, dim), names=["thing"])
+    res = adapt(policy, graph, pert, budget=0.5, start=_pose(s, dim), goal=_pose(g, dim), names=["thing"])
     f = res.features["thing"]
     for v in (f.c_p, f.c_r, f.offset):
         assert np.isfinite(v).all()
@@ -194,7 +194,7 @@ def test_objects_the_correction_never_comes_near_keep_their_features(policy3):
     agent.reset(_pose(s, dim), _pose(g, dim))
     far_before = agent.features_for(["near", "far"])[1].copy()
     pert = Perturbation(poses=(_pose(s + 0.5 * (p - s), dim), _pose(p, dim)), start_step=0, end_step=5)
-    adapt(agent, graph, pert, budget_s=1.0)
+    adapt(agent, graph, pert, budget=1.0)
     after = agent.features["far"]
     assert np.array_equal(after.c_p, far_before.c_p) and np.array_equal(after.c_r, far_before.c_r)
     assert np.array_equal(after.offset, far_before.offset)

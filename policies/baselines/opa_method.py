@@ -8,6 +8,7 @@ trajectory is exactly what the robot would execute; without one, a plain rollout
 """
 from __future__ import annotations
 
+from dataclasses import replace
 from typing import ClassVar, Dict, List, Optional, Sequence
 
 import numpy as np
@@ -16,6 +17,7 @@ from opa_tasks.feedback import Perturbation
 from opa_tasks.poses import Pose
 from perception.scene_graph import SceneGraph
 from policies.baselines.base import AdaptationMethod, AdaptReport, Budget, PlanningScene
+from policies.opa.adapt import ADAPT_ITER_COST_S, AdaptConfig, adapt
 from policies.planning.trajopt import StepLimits, Trajectory, project_to_goal, straight_line
 
 
@@ -51,15 +53,16 @@ class RolloutProjector:
 class OPAMethod(AdaptationMethod):
     """agent: an `OPAAgent` (its features are cleared at every `adapt`). planner: object with
     ``plan(graph, start_tcp, goal_tcp) -> [TCP Pose]`` using that agent (default `RolloutProjector`).
-    adapt_config: `policies.opa.adapt.AdaptConfig` (its max_iters / seed are set from the budget / seed).
+    adapt_config: `policies.opa.adapt.AdaptConfig` (its seed is the method's; max_iters is lifted:
+    the budget alone bounds it, as every method's).
     adapt_objects: the objects the correction is about (the paper's oracle attribution, adapted
     jointly); None: adaptation attributes it itself. The report's `details` name the attributed
     object(s), the candidates, their loss decreases and the stop reason."""
 
     name = "opa"
     n_perturbations: ClassVar[int] = 1
-    # seconds per iteration of `adapt` (all restarts, one Adam step) on the reference machine
-    WORK_COST_S: ClassVar[Dict[str, float]] = {"adapt_iter": 6.6e-3}
+    # seconds per iteration of `adapt` (all restarts, one Adam step) on the reference machine; `adapt` books them
+    WORK_COST_S: ClassVar[Dict[str, float]] = {"adapt_iter": ADAPT_ITER_COST_S}
 
     def __init__(self, seed: int = 0, preference=None, *, agent=None, planner=None, adapt_config=None,
                  adapt_objects: Optional[Sequence[str]] = None) -> None:
@@ -85,31 +88,18 @@ class OPAMethod(AdaptationMethod):
         return SceneGraph(tuple(n for n in g.nodes if n.name != scene.carried), g.source, g.step)
 
     def adapt(self, scene: PlanningScene, perturbations: Sequence[Perturbation], budget: Budget) -> AdaptReport:
-        from dataclasses import replace
-
-        from policies.opa.adapt import AdaptConfig, adapt
-
         (pert,) = self._check_perturbations(perturbations)[:1]
         budget.restart()
-        off = pert.carried_offset
-        carried = Perturbation(tuple(p * off for p in pert.poses), pert.start_step, pert.end_step, pert.preference,
-                               pert.scene_seed, dict(pert.noise), off, pert.task)
         start, goal = scene.start * scene.carried_offset, scene.goal * scene.carried_offset
         self.agent.reset(start, goal, forget_features=True)
-        cfg = self.adapt_config or AdaptConfig()
-        if budget.clock == "work":
-            iters = max(1, int(budget.seconds / self.WORK_COST_S["adapt_iter"]))
-            cfg, budget_s = replace(cfg, max_iters=iters, seed=self.seed), 1e9
-        else:
-            cfg, budget_s = replace(cfg, max_iters=10 ** 9, seed=self.seed), budget.seconds
+        cfg = replace(self.adapt_config or AdaptConfig(), max_iters=None, seed=self.seed)  # the budget alone stops it
         graph = self._policy_graph(scene)
         if self.adapt_objects is not None:
             missing = [n for n in self.adapt_objects if n not in {m.name for m in graph.nodes}]
             if missing:
                 raise ValueError(f"method 'opa' adapt_objects {missing} are not in scene {scene.name!r} "
                                  f"(objects: {[m.name for m in graph.nodes]})")
-        res = adapt(self.agent, graph, carried, budget_s=budget_s, config=cfg, names=self.adapt_objects)
-        budget.spend("adapt_iter", res.iterations, self.WORK_COST_S["adapt_iter"])
+        res = adapt(self.agent, graph, pert.in_carried_frame(), budget, config=cfg, names=self.adapt_objects)
         self._adapted = True
         hist = res.loss_history or [float("nan")]
         report = AdaptReport.of("opa_adapt_loss", hist[0], min(hist), res.iterations, budget)

@@ -32,8 +32,10 @@ clipped to [repel, attract] (that pinned every correction at "attract"); it and 
 within `feature_bound` spans of their box's centre (a generous norm bound: beyond it the network
 was never trained, so a feature there means nothing). Offsets are renormalised / wrapped; a restart
 that produces non-finite values goes back to its best finite state with its Adam moments reset.
-Budget: position gets `pos_budget_fraction` of it, rotation the rest; each phase also stops at
-`max_iters` or when the restarts' summed best loss improved by less than `tol` over `patience`.
+Budget (seconds, or a `policies.budget.Budget`): wall clock: position gets `pos_budget_fraction` of
+it, rotation the rest; work: each phase may do the iterations it pays for at ADAPT_ITER_COST_S. Each
+phase also stops at `max_iters` or when the restarts' summed best loss improved by less than `tol`
+over `patience`. The optimiser is `torch.optim.Adam`, one over all restarts (a batch dimension).
 """
 from __future__ import annotations
 
@@ -52,9 +54,15 @@ from policies.geometry import rotation_loss
 from policies.opa.node_tensors import node_features, node_tensors
 from policies.opa.model import ObjectFeatures, OPAPolicy
 from policies.opa.encoding import SceneTensors, encode_pose_rotation, pose_position, pose_rotation
+from policies.budget import Budget
 from policies.units import to_units
 
+# torch.optim.Optimizer's first construction in a process imports torch._dynamo (~1.4 s here):
+# imported with this module, so that cost is never charged to an adaptation budget.
+import torch._dynamo  # noqa: E402,F401
+
 NEAR_SRD = 2.0
+ADAPT_ITER_COST_S = 6.6e-3  # seconds per iteration (all restarts, one Adam step) on the reference machine
 STOP_REASONS = ("converged", "budget", "max_iters", "no_object", "no_improvement")
 
 
@@ -63,7 +71,7 @@ class AdaptConfig:
     restarts: int = 8  # position restarts per candidate
     rot_restarts: int = 16  # rotation restarts per candidate: offsets on SO(3) need more
     lr: float = 0.25  # Adam step, as a fraction of each feature's learned span (offsets: quaternion units / rad)
-    max_iters: int = 150  # per phase
+    max_iters: Optional[int] = 150  # per phase; None: only the budget and convergence stop a phase
     waypoints: int = 5  # T, as the authors
     pos_budget_fraction: float = 0.5
     feature_bound: float = 1.5  # |c - centre| <= feature_bound * |span| of the learned types
@@ -76,7 +84,7 @@ class AdaptConfig:
 
     def __post_init__(self) -> None:
         for name in ("restarts", "rot_restarts", "max_iters"):
-            if getattr(self, name) < 1:
+            if getattr(self, name) is not None and getattr(self, name) < 1:
                 raise ValueError(f"adapt {name} must be >= 1, got {getattr(self, name)}")
         if self.waypoints < 2:
             raise ValueError(f"adapt waypoints must be >= 2, got {self.waypoints}")
@@ -213,43 +221,59 @@ class _Problem:
         return rotation_loss(w, self.w_star[None]).reshape(G, R, T1).mean(-1)
 
 
-class _Adam:
-    """Adam on a few tensors, with per-restart moment reset. Not torch.optim.Adam: its first
-    construction in a process imports torch._dynamo (~1.5 s here), which would eat the whole budget."""
+@dataclass(frozen=True)
+class _PhaseLimit:
+    """When a phase stops, besides convergence: at `deadline` (time.perf_counter, wall clock) or after
+    `iters` iterations (None: no cap), which is `AdaptConfig.max_iters` ("max_iters") or what a work
+    budget pays for ("budget")."""
 
-    def __init__(self, params, lrs, b1: float = 0.9, b2: float = 0.999, eps: float = 1e-8) -> None:
-        self.params, self.lrs, self.b1, self.b2, self.eps, self.t = params, lrs, b1, b2, eps, 0
-        self.m = [torch.zeros_like(p) for p in params]
-        self.v = [torch.zeros_like(p) for p in params]
-
-    @torch.no_grad()
-    def step(self) -> None:
-        self.t += 1
-        c1, c2 = 1 - self.b1 ** self.t, 1 - self.b2 ** self.t
-        for p, m, v, lr in zip(self.params, self.m, self.v, self.lrs):
-            if p.grad is None:
-                continue
-            g = torch.nan_to_num(p.grad, nan=0.0, posinf=0.0, neginf=0.0)  # one bad restart must not poison the rest
-            m.mul_(self.b1).add_(g, alpha=1 - self.b1)
-            v.mul_(self.b2).addcmul_(g, g, value=1 - self.b2)
-            p.sub_(lr * (m / c1) / ((v / c2).sqrt() + self.eps))
-
-    def reset(self, rows: torch.Tensor) -> None:
-        for m, v in zip(self.m, self.v):
-            m[rows] = 0.0
-            v[rows] = 0.0
+    deadline: float
+    iters: Optional[int]
+    iters_reason: str
 
 
-def _descend(params: List[torch.Tensor], lrs: List[float], loss_fn, project, deadline: float, cfg: AdaptConfig):
+def _phase_limits(budget: Budget, cfg: AdaptConfig, t0: float) -> Tuple[_PhaseLimit, _PhaseLimit]:
+    """Position and rotation limits. Wall clock: position until `pos_budget_fraction` of the time
+    left, rotation until the end. Work clock: each phase may do as many iterations as the work left
+    pays for at ADAPT_ITER_COST_S (as the harness always counted it; deterministic)."""
+    if budget.clock == "work":
+        paid = max(1, int(budget.left() / ADAPT_ITER_COST_S))
+        lim = (_PhaseLimit(np.inf, paid, "budget") if cfg.max_iters is None or paid < cfg.max_iters
+               else _PhaseLimit(np.inf, cfg.max_iters, "max_iters"))
+        return lim, lim
+    left = budget.left()
+    return (_PhaseLimit(t0 + cfg.pos_budget_fraction * left, cfg.max_iters, "max_iters"),
+            _PhaseLimit(t0 + left, cfg.max_iters, "max_iters"))
+
+
+def _adam(params: List[torch.Tensor], lrs: List[float]) -> torch.optim.Adam:
+    """One Adam over every restart: the restarts are a batch dimension of each parameter and Adam's
+    moments are elementwise, so each restart keeps its own (the shared step count only sets the
+    bias correction)."""
+    return torch.optim.Adam([{"params": [p], "lr": lr} for p, lr in zip(params, lrs)], betas=(0.9, 0.999), eps=1e-8)
+
+
+def _reset_moments(opt: torch.optim.Adam, rows: torch.Tensor) -> None:
+    """Fresh Adam moments for the restarts in `rows` ((G, R) mask): they went back to their best state."""
+    for group in opt.param_groups:
+        for p in group["params"]:
+            state = opt.state.get(p, {})
+            for key in ("exp_avg", "exp_avg_sq"):
+                if key in state:
+                    state[key][rows] = 0.0
+
+
+def _descend(params: List[torch.Tensor], lrs: List[float], loss_fn, project, limit: _PhaseLimit, cfg: AdaptConfig):
     """Batched Adam over restarts. loss_fn() -> (objective (G, R), side (G, R)); project() after each
     step. Returns best params, best objective, side loss at the best, history, iterations, stop reason."""
-    opt = _Adam(params, lrs)
+    opt = _adam(params, lrs)
     best = [p.detach().clone() for p in params]
     best_l = best_side = None
     history: List[float] = []
     sums: List[float] = []
-    stop, it = "max_iters", 0
-    for it in range(1, cfg.max_iters + 1):
+    it = 0
+    while True:
+        it += 1
         obj, side = loss_fn()
         fin = torch.isfinite(obj)
         with torch.no_grad():
@@ -262,15 +286,18 @@ def _descend(params: List[torch.Tensor], lrs: List[float], loss_fn, project, dea
                 b[imp] = p.detach()[imp]
         history.append(float(best_l.min()))
         sums.append(float(best_l[torch.isfinite(best_l)].sum()))
-        if time.perf_counter() >= deadline:
-            stop = "budget"
-            break
+        if time.perf_counter() >= limit.deadline:
+            return best, best_l, best_side, history, it, "budget"
         if len(sums) > cfg.patience and sums[-1 - cfg.patience] - sums[-1] <= cfg.tol * max(abs(sums[-1 - cfg.patience]), 1e-6):
-            stop = "converged"
-            break
-        for p in params:
-            p.grad = None
+            return best, best_l, best_side, history, it, "converged"
+        if limit.iters is not None and it >= limit.iters:
+            return best, best_l, best_side, history, it, limit.iters_reason
+        opt.zero_grad(set_to_none=True)
         obj[fin].sum().backward()
+        with torch.no_grad():
+            for p in params:  # one bad restart must not poison the rest
+                if p.grad is not None:
+                    p.grad.nan_to_num_(nan=0.0, posinf=0.0, neginf=0.0)
         opt.step()
         with torch.no_grad():
             project()
@@ -278,8 +305,7 @@ def _descend(params: List[torch.Tensor], lrs: List[float], loss_fn, project, dea
             if bad.any():  # back to the restart's best finite state, with fresh Adam moments
                 for b, p in zip(best, params):
                     p[bad] = b[bad]
-                opt.reset(bad)
-    return best, best_l, best_side, history, it, stop
+                _reset_moments(opt, bad)
 
 
 def _feature_box(policy: OPAPolicy, key: str):
@@ -288,7 +314,7 @@ def _feature_box(policy: OPAPolicy, key: str):
     return lo, span, 0.5 * (lo + hi), float(span.norm())
 
 
-def _position_phase(pb: _Problem, current: Dict[str, ObjectFeatures], ign: ObjectFeatures, deadline: float, gen):
+def _position_phase(pb: _Problem, current: Dict[str, ObjectFeatures], ign: ObjectFeatures, limit: _PhaseLimit, gen):
     cfg, R, G, N = pb.cfg, pb.cfg.restarts, pb.G, pb.N
     lo, span, centre, radius = _feature_box(pb.policy, "c_p")
     c_p = lo + span * (torch.rand((G, R, N, len(lo)), generator=gen) * 1.5 - 0.25)
@@ -301,10 +327,10 @@ def _position_phase(pb: _Problem, current: Dict[str, ObjectFeatures], ign: Objec
         lp = pb.position_losses(c_p)
         return lp, lp
 
-    return _descend([c_p], [cfg.lr * float(span.mean())], losses, proj, deadline, cfg)
+    return _descend([c_p], [cfg.lr * float(span.mean())], losses, proj, limit, cfg)
 
 
-def _rotation_phase(pb: _Problem, deadline: float, gen):
+def _rotation_phase(pb: _Problem, limit: _PhaseLimit, gen):
     cfg, R, G, N, dim = pb.cfg, pb.cfg.rot_restarts, pb.G, pb.N, pb.dim
     lo, span, centre, radius = _feature_box(pb.policy, "c_r")
     c_r = lo + span * torch.rand((G, R, N, len(lo)), generator=gen)  # the ROTATION box, not the position one
@@ -324,15 +350,22 @@ def _rotation_phase(pb: _Problem, deadline: float, gen):
         lr_ = pb.rotation_losses(c_r, off)
         return lr_, lr_
 
-    return _descend([c_r, off], [cfg.lr * float(span.mean()), cfg.lr], losses, proj, deadline, cfg)
+    return _descend([c_r, off], [cfg.lr * float(span.mean()), cfg.lr], losses, proj, limit, cfg)
 
 
-def _setup(agent_or_policy, graph: SceneGraph, perturbation: Perturbation, budget_s: float,
+def _as_budget(budget: Union[float, Budget]) -> Budget:
+    """A `Budget` as given, or seconds of wall-clock time as one (started now)."""
+    if isinstance(budget, Budget):
+        return budget
+    if isinstance(budget, bool) or not isinstance(budget, (int, float)) or not (np.isfinite(budget) and budget > 0):
+        raise ValueError(f"adapt budget must be a finite number of seconds > 0 or a policies.budget.Budget, got {budget!r}")
+    return Budget(float(budget), "wall")
+
+
+def _setup(agent_or_policy, graph: SceneGraph, perturbation: Perturbation,
            start: Optional[Pose], goal: Optional[Pose], initial: Optional[Dict[str, ObjectFeatures]]):
     """Checks the arguments; returns (agent or None, policy, scene, start, goal, current features)."""
     validate_perturbation(perturbation)
-    if not (np.isfinite(budget_s) and budget_s > 0):
-        raise ValueError(f"adapt budget_s must be a finite number > 0 (seconds), got {budget_s!r}")
     agent = agent_or_policy if isinstance(agent_or_policy, OPAAgent) else None
     policy = agent.policy if agent else agent_or_policy
     if not isinstance(policy, OPAPolicy):
@@ -367,7 +400,7 @@ def _groups(policy: OPAPolicy, scene: SceneTensors, perturbation: Perturbation, 
 
 
 def adapt(agent_or_policy: Union[OPAAgent, OPAPolicy], graph: SceneGraph, perturbation: Perturbation,
-          budget_s: float = 1.0, *, start: Optional[Pose] = None, goal: Optional[Pose] = None,
+          budget: Union[float, Budget] = 1.0, *, start: Optional[Pose] = None, goal: Optional[Pose] = None,
           names: Optional[Sequence[str]] = None, config: Optional[AdaptConfig] = None,
           initial: Optional[Dict[str, ObjectFeatures]] = None) -> AdaptResult:
     """Adapt object features to one perturbation (poses in the frame of the agent pose).
@@ -376,10 +409,24 @@ def adapt(agent_or_policy: Union[OPAAgent, OPAPolicy], graph: SceneGraph, pertur
         start/goal default to the agent's) or an `OPAPolicy` (start and goal must be given).
     names: the objects the correction is about (the paper's oracle attribution), adapted jointly;
         None: attribute it (see the module docstring). Objects not attributed keep their features.
-    initial: starting features per name when adapting a bare policy (default "ignore")."""
+    initial: starting features per name when adapting a bare policy (default "ignore").
+    budget: seconds of wall-clock time, or a `policies.budget.Budget` (wall clock, or work: each
+        phase may do the iterations the work left pays for at ADAPT_ITER_COST_S); the iterations
+        done are booked to it as "adapt_iter" work."""
     t0, cpu0 = time.perf_counter(), time.process_time()
+    budget = _as_budget(budget)
     cfg = config or AdaptConfig()
-    agent, policy, scene, start, goal, current = _setup(agent_or_policy, graph, perturbation, budget_s, start, goal, initial)
+    limits = _phase_limits(budget, cfg, t0)  # now: the setup below is charged to the wall clock too
+    res = _run(agent_or_policy, graph, perturbation, limits, start, goal, names, cfg, initial, t0, cpu0)
+    budget.spend("adapt_iter", res.iterations, ADAPT_ITER_COST_S)
+    return res
+
+
+def _run(agent_or_policy, graph: SceneGraph, perturbation: Perturbation, limits: Tuple[_PhaseLimit, _PhaseLimit],
+         start: Optional[Pose], goal: Optional[Pose], names: Optional[Sequence[str]], cfg: AdaptConfig,
+         initial: Optional[Dict[str, ObjectFeatures]], t0: float, cpu0: float) -> AdaptResult:
+    """`adapt` within the phase limits (t0 / cpu0: its start, for the result's times)."""
+    agent, policy, scene, start, goal, current = _setup(agent_or_policy, graph, perturbation, start, goal, initial)
     groups, mode = _groups(policy, scene, perturbation, names)
     unchanged = lambda reason, cands=(), dec=None: AdaptResult(
         {n: f.copy() for n, f in current.items()}, [], time.perf_counter() - t0, False, 0, 0, (0, 0), float("nan"),
@@ -399,8 +446,8 @@ def adapt(agent_or_policy: Union[OPAAgent, OPAPolicy], graph: SceneGraph, pertur
             base_r = float(pb.rotation_losses(own(1), own(2))[0, 0])
         pos = None
         if moved:
-            pos = _position_phase(pb, current, policy.ignore_features(), t0 + cfg.pos_budget_fraction * budget_s, gen)
-        rot = _rotation_phase(pb, t0 + budget_s, gen)
+            pos = _position_phase(pb, current, policy.ignore_features(), limits[0], gen)
+        rot = _rotation_phase(pb, limits[1], gen)
     finally:
         for p, rg in zip(policy.parameters(), frozen):
             p.requires_grad_(rg)

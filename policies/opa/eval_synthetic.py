@@ -113,7 +113,7 @@ def eval_scene(policy: OPAPolicy, seed: int, index: int, budget_s: float, adapt_
     i0 = cand[0] if cand else max(0, kb - 5)
     pert = Perturbation(poses=(before[i0], end), start_step=i0, end_step=i0 + 1, scene_seed=seed, task="synthetic")
     agent.reset(sc.start, sc.goal)
-    res = adapt(agent, sc.graph, pert, budget_s=budget_s, config=adapt_config)
+    res = adapt(agent, sc.graph, pert, budget_s, config=adapt_config)
     after = agent.rollout(sc.start, sc.goal, sc.graph, n_steps)
     ka, da = _closest(after, sc, dim)
     margin = MARGIN * sc.reach
