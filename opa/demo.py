@@ -21,7 +21,7 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Dict, List, Optional, Sequence
+from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -132,101 +132,144 @@ def replay_perturbation_frames(env, dataset_path: Path, index: int, frames: _Fra
     return ep.perturbation
 
 
-def run_demo(cfg: DemoConfig, agent=None) -> DemoResult:
-    """Run the demo (see the module docstring). `agent` defaults to `load_agent(cfg.checkpoint)`."""
-    import torch
-    from tqdm import tqdm
+class _DemoRun:
+    """The demo's shared state (env, agent, IK, runner config, progress bar, video frames) and its
+    steps, in the order `run_demo` calls them."""
 
-    from opa.dataset.record import make_env
-    from opa.planner import Planner
-    from opa.runner import gripper_action, load_agent, run_episode
-    from opa_tasks.human import SimulatedHuman
-    from policies.opa.adapt import adapt
-    from policies.planning.ik import PandaIK
-    from perception.pipeline import ground_truth_scene_graph
+    def __init__(self, cfg: DemoConfig, agent=None) -> None:
+        from tqdm import tqdm
 
-    torch.set_num_threads(1)
-    t0 = time.perf_counter()
-    out = Path(cfg.out)
-    out.mkdir(parents=True, exist_ok=True)
-    env = make_env(cfg.task, render_mode="rgb_array" if cfg.video else None)
-    u = env.unwrapped
-    agent = agent if agent is not None else load_agent(cfg.checkpoint)
-    ik = PandaIK(Pose.from_sapien(u.agent.robot.pose))
-    rcfg = RunnerConfig(perception=cfg.perception, perception_every=cfg.perception_every)
-    pref = cfg.preference
-    if pref is not None:
-        u.check_preference(pref)
-    pref_opts = {} if pref is None else {"preference": pref.to_dict()}
-    dataset = Path(cfg.dataset) if cfg.dataset else shipped_dataset(cfg.task)
-    if cfg.dataset:  # a user-given dataset is validated (task, perturbation group, workspace) before any episode runs
-        from opa.dataset.format import load_dataset
+        from opa.dataset.record import make_env
+        from opa.runner import load_agent
+        from policies.planning.ik import PandaIK
 
-        load_dataset(dataset, cfg.task)
-    n_new = len(cfg.new_scene_seeds)
-    bar = tqdm(total=2 * (n_new + 1) + 2, desc="opa demo", disable=not cfg.progress, unit="step")
-    frames = _Frames(env, cfg.video)
+        self.cfg = cfg
+        self.env = make_env(cfg.task, render_mode="rgb_array" if cfg.video else None)
+        self.u = u = self.env.unwrapped
+        self.agent = agent if agent is not None else load_agent(cfg.checkpoint)
+        self.ik = PandaIK(Pose.from_sapien(u.agent.robot.pose))
+        self.rcfg = RunnerConfig(perception=cfg.perception, perception_every=cfg.perception_every)
+        if cfg.preference is not None:
+            u.check_preference(cfg.preference)
+        self.pref_opts = {} if cfg.preference is None else {"preference": cfg.preference.to_dict()}
+        self.dataset = Path(cfg.dataset) if cfg.dataset else shipped_dataset(cfg.task)
+        if cfg.dataset:  # a user-given dataset is validated (task, perturbation group, workspace) before any episode runs
+            from opa.dataset.format import load_dataset
 
-    def episode(scene_seed: Optional[int], caption: str, record: bool) -> EpisodeResult:
+            load_dataset(self.dataset, cfg.task)
+        n_new = len(cfg.new_scene_seeds)
+        self.bar = tqdm(total=2 * (n_new + 1) + 2, desc="opa demo", disable=not cfg.progress, unit="step")
+        self.frames = _Frames(self.env, cfg.video)
+
+    def episode(self, scene_seed: Optional[int], caption: str, record: bool) -> EpisodeResult:
+        """One closed-loop episode in the training scene (None) or a new scene."""
+        from opa.runner import run_episode
+
         opts = {"scene": "train"} if scene_seed is None else {"scene": "new", "scene_seed": int(scene_seed)}
-        frames.caption = caption
-        grab = frames.grab if record else None
-        res = run_episode(env, agent, ik, rcfg, reset_kwargs=dict(seed=0, options={**opts, **pref_opts}), on_step=grab)
-        bar.update(1)
+        self.frames.caption = caption
+        grab = self.frames.grab if record else None
+        res = run_episode(self.env, self.agent, self.ik, self.rcfg, reset_kwargs=dict(seed=0, options={**opts, **self.pref_opts}),
+                          on_step=grab)
+        self.bar.update(1)
         return res
 
-    bar.set_postfix_str("before adaptation")
-    before_train = episode(None, "BEFORE adaptation - training scene", True)
-    train_graph = Planner(agent, ik, u.carried_name, u.carried_offset, 1).policy_graph(
-        before_train.initial_graph if before_train.initial_graph is not None else ground_truth_scene_graph(env))
-    train_scene = {"target": u.ground_truth_poses()[u.preference.target], "goal": u.goal_carried_pose,
-                   "start": u.start_tcp_pose * u.carried_offset, "preference": u.preference}
-    if cfg.adapt_objects is not None:  # refused before the remaining episodes run, not after
-        known = [n.name for n in train_graph.nodes]
-        missing = [n for n in cfg.adapt_objects if n not in known]
-        if missing or not cfg.adapt_objects:
-            raise ValueError(f"--adapt-objects {list(cfg.adapt_objects)}: {missing or 'empty'} not objects of {cfg.task} "
-                             f"(objects: {known})")
-    before_new = [episode(s, "", False) for s in cfg.new_scene_seeds]
+    def episodes(self, when: str) -> Tuple[EpisodeResult, List[EpisodeResult]]:
+        """The training scene (recorded) and the new scenes, `when` = "before" / "after" adaptation."""
+        self.bar.set_postfix_str(f"{when} adaptation")
+        train = self.episode(None, f"{when.upper()} adaptation - training scene", True)
+        if when == "before":
+            self.train_graph = self.training_graph(train)
+        return train, [self.episode(s, "", False) for s in self.cfg.new_scene_seeds]
 
-    # The human's correction: a shipped one, or a fresh one when the preference is not the shipped one.
-    bar.set_postfix_str("human correction")
-    frames.caption = "HUMAN CORRECTION - simulated human drags the gripper"
-    env.reset(seed=0, options={"scene": "train", **pref_opts})
-    start_c, goal_c = u.carried_pose(), u.goal_carried_pose
-    shipped_pref = None
-    if dataset.is_file():
-        from opa.dataset.format import load_dataset
+    def training_graph(self, before_train: EpisodeResult):
+        """The graph adaptation sees (the first episode's, carried object out); --adapt-objects is
+        checked against it here, before the remaining episodes run, not after."""
+        from opa.planner import Planner
+        from perception.pipeline import ground_truth_scene_graph
 
-        shipped_pref = load_dataset(dataset, cfg.task).episodes[0].perturbation.preference
-    if pref is None or (shipped_pref is not None and shipped_pref == pref):
-        if not dataset.is_file():
-            raise FileNotFoundError(f"{dataset}: shipped perturbation dataset missing (record one with `opa dataset record`)")
-        pert = replay_perturbation_frames(env, dataset, cfg.perturbation_index, frames)
-        source = f"replayed {dataset.name} #{cfg.perturbation_index}"
-    else:
-        human = SimulatedHuman(seed=cfg.perturbation_index, gripper=gripper_action(env))
-        res = run_episode(env, agent, ik, RunnerConfig(perception=False), reset_kwargs=dict(seed=0, options={"scene": "train", **pref_opts}),
-                          human=human, perturb_at=10, stop_after_perturbation=True, on_step=frames.grab if cfg.video else None)
-        pert = res.perturbation
-        source = "fresh simulated-human correction (custom --preference)"
-    bar.update(1)
+        u, cfg = self.u, self.cfg
+        graph = Planner(self.agent, self.ik, u.carried_name, u.carried_offset, 1).policy_graph(
+            before_train.initial_graph if before_train.initial_graph is not None else ground_truth_scene_graph(self.env))
+        self.train_scene = {"target": u.ground_truth_poses()[u.preference.target], "goal": u.goal_carried_pose,
+                            "start": u.start_tcp_pose * u.carried_offset, "preference": u.preference}
+        if cfg.adapt_objects is not None:
+            known = [n.name for n in graph.nodes]
+            missing = [n for n in cfg.adapt_objects if n not in known]
+            if missing or not cfg.adapt_objects:
+                raise ValueError(f"--adapt-objects {list(cfg.adapt_objects)}: {missing or 'empty'} not objects of {cfg.task} "
+                                 f"(objects: {known})")
+        return graph
 
-    bar.set_postfix_str("adapting")
-    ta = time.perf_counter()
-    adapt_res = adapt(agent, train_graph, pert.in_carried_frame(), cfg.budget_s, start=start_c, goal=goal_c,
-                      names=None if cfg.adapt_objects is None else list(cfg.adapt_objects))
-    adapt_time = time.perf_counter() - ta
-    bar.update(1)
+    def correction(self) -> Tuple[Perturbation, str]:
+        """The human's correction: a shipped one, or a fresh one when the preference is not the shipped one."""
+        from opa.runner import gripper_action, run_episode
+        from opa_tasks.human import SimulatedHuman
 
-    bar.set_postfix_str("after adaptation")
-    after_train = episode(None, "AFTER adaptation - training scene", True)
-    after_new = [episode(s, "", False) for s in cfg.new_scene_seeds]
-    bar.close()
+        cfg, env, u, dataset = self.cfg, self.env, self.u, self.dataset
+        self.bar.set_postfix_str("human correction")
+        self.frames.caption = "HUMAN CORRECTION - simulated human drags the gripper"
+        env.reset(seed=0, options={"scene": "train", **self.pref_opts})
+        self.start_c, self.goal_c = u.carried_pose(), u.goal_carried_pose
+        shipped_pref = None
+        if dataset.is_file():
+            from opa.dataset.format import load_dataset
 
-    table = {
-        "before": {"train_scene": summarise([before_train]), "new_scenes": summarise(before_new)},
-        "after": {"train_scene": summarise([after_train]), "new_scenes": summarise(after_new)},
+            shipped_pref = load_dataset(dataset, cfg.task).episodes[0].perturbation.preference
+        if cfg.preference is None or (shipped_pref is not None and shipped_pref == cfg.preference):
+            if not dataset.is_file():
+                raise FileNotFoundError(f"{dataset}: shipped perturbation dataset missing (record one with `opa dataset record`)")
+            pert = replay_perturbation_frames(env, dataset, cfg.perturbation_index, self.frames)
+            source = f"replayed {dataset.name} #{cfg.perturbation_index}"
+        else:
+            human = SimulatedHuman(seed=cfg.perturbation_index, gripper=gripper_action(env))
+            res = run_episode(env, self.agent, self.ik, RunnerConfig(perception=False),
+                              reset_kwargs=dict(seed=0, options={"scene": "train", **self.pref_opts}), human=human,
+                              perturb_at=10, stop_after_perturbation=True, on_step=self.frames.grab if cfg.video else None)
+            pert = res.perturbation
+            source = "fresh simulated-human correction (custom --preference)"
+        self.bar.update(1)
+        return pert, source
+
+    def adapt(self, pert: Perturbation):
+        """One-shot adaptation from `pert` in the training scene; returns (AdaptResult, wall seconds)."""
+        from policies.opa.adapt import adapt
+
+        self.bar.set_postfix_str("adapting")
+        ta = time.perf_counter()
+        names = None if self.cfg.adapt_objects is None else list(self.cfg.adapt_objects)
+        res = adapt(self.agent, self.train_graph, pert.in_carried_frame(), self.cfg.budget_s, start=self.start_c,
+                    goal=self.goal_c, names=names)
+        elapsed = time.perf_counter() - ta
+        self.bar.update(1)
+        return res, elapsed
+
+    def write_outputs(self, table: dict, before_train: EpisodeResult, after_train: EpisodeResult, pert: Perturbation,
+                      t0: float) -> Dict[str, str]:
+        """demo.mp4, paths.png, demo.json (and the --json copy); sets the table's wall_time_s."""
+        cfg, out, frames = self.cfg, Path(self.cfg.out), self.frames
+        files = {}
+        if cfg.video and frames.frames:
+            import imageio.v2 as imageio
+
+            files["video"] = str(out / "demo.mp4")
+            imageio.mimwrite(files["video"], frames.frames, fps=int(self.u.control_freq) // frames.every, macro_block_size=1)
+        files["paths"] = str(out / "paths.png")
+        plot_paths(files["paths"], self.train_scene, before_train, after_train, pert)
+        table["wall_time_s"] = time.perf_counter() - t0
+        files["json"] = str(out / "demo.json")
+        for t in [Path(files["json"])] + ([Path(cfg.json_path)] if cfg.json_path else []):
+            write_json(t, table)
+        if cfg.json_path:
+            files["json_copy"] = str(cfg.json_path)
+        return files
+
+
+def _table(cfg: DemoConfig, u, before: Tuple[EpisodeResult, List[EpisodeResult]],
+           after: Tuple[EpisodeResult, List[EpisodeResult]], source: str, adapt_res, adapt_time: float) -> dict:
+    """The before/after table (the module docstring's JSON)."""
+    return {
+        "before": {"train_scene": summarise([before[0]]), "new_scenes": summarise(before[1])},
+        "after": {"train_scene": summarise([after[0]]), "new_scenes": summarise(after[1])},
         "task": cfg.task, "checkpoint": cfg.checkpoint, "preference": u.preference.to_dict(),
         "perception": cfg.perception, "perception_every": cfg.perception_every,
         "new_scene_seeds": [int(s) for s in cfg.new_scene_seeds], "perturbation": source,
@@ -235,28 +278,29 @@ def run_demo(cfg: DemoConfig, agent=None) -> DemoResult:
         "adapt_candidates": list(adapt_res.candidates),
         "adapt_loss_decrease": {k: float(v) for k, v in adapt_res.loss_decrease.items()},
         "per_scene": {
-            when: [dict(r.metrics(), scene_seed=r.scene_seed) for r in rs]
-            for when, rs in (("before", [before_train, *before_new]), ("after", [after_train, *after_new]))
+            when: [dict(r.metrics(), scene_seed=r.scene_seed) for r in [train, *new]]
+            for when, (train, new) in (("before", before), ("after", after))
         },
     }
-    files = {}
-    if cfg.video and frames.frames:
-        import imageio.v2 as imageio
 
-        files["video"] = str(out / "demo.mp4")
-        imageio.mimwrite(files["video"], frames.frames, fps=int(u.control_freq) // frames.every, macro_block_size=1)
-    files["paths"] = str(out / "paths.png")
-    plot_paths(files["paths"], train_scene, before_train, after_train, pert)
-    wall = time.perf_counter() - t0
-    table["wall_time_s"] = wall
-    files["json"] = str(out / "demo.json")
-    targets = [Path(files["json"])] + ([Path(cfg.json_path)] if cfg.json_path else [])
-    for t in targets:
-        write_json(t, table)
-    if cfg.json_path:
-        files["json_copy"] = str(cfg.json_path)
-    env.close()
-    return DemoResult(table, before_train, after_train, before_new, after_new, pert, adapt_time, wall, files)
+
+def run_demo(cfg: DemoConfig, agent=None) -> DemoResult:
+    """Run the demo (see the module docstring). `agent` defaults to `load_agent(cfg.checkpoint)`."""
+    import torch
+
+    torch.set_num_threads(1)
+    t0 = time.perf_counter()
+    Path(cfg.out).mkdir(parents=True, exist_ok=True)
+    run = _DemoRun(cfg, agent)
+    before = run.episodes("before")
+    pert, source = run.correction()
+    adapt_res, adapt_time = run.adapt(pert)
+    after = run.episodes("after")
+    run.bar.close()
+    table = _table(cfg, run.u, before, after, source, adapt_res, adapt_time)
+    files = run.write_outputs(table, before[0], after[0], pert, t0)
+    run.env.close()
+    return DemoResult(table, before[0], after[0], before[1], after[1], pert, adapt_time, table["wall_time_s"], files)
 
 
 def plot_paths(path: str, scene: dict, before: EpisodeResult, after: EpisodeResult, pert: Perturbation) -> None:

@@ -206,104 +206,184 @@ def run_episode(env, agent, ik, config: RunnerConfig = RunnerConfig(), *, reset_
     `perturb_at`; with `stop_after_perturbation` the episode ends when the human lets go (that is
     how the dataset is recorded). on_step(obs, action, info): called after every env.step.
     """
-    u = env.unwrapped
-    t_wall = time.perf_counter()
-    obs, _ = env.reset(**(reset_kwargs or {}))
-    graphs = GraphSource(env, config.perception)
-    planner = Planner(agent, ik, u.carried_name, u.carried_offset, config.plan_steps)
-    grip = gripper_action(env)
-    timings: Dict[str, List[float]] = {"perception": [], "plan": [], "ik": [], "env_step": [], "control_step": []}
+    return _Episode(env, agent, ik, config, human, perturb_at, on_step, stop_after_perturbation).run(reset_kwargs)
 
-    def timed(key, fn, *a, **k):
+
+@dataclass
+class _Track:
+    """The per-step record of an episode (index 0: the state after reset)."""
+
+    tcp: List[Pose] = field(default_factory=list)
+    carried: List[Pose] = field(default_factory=list)
+    d_pref: List[float] = field(default_factory=list)
+    d_err: List[float] = field(default_factory=list)
+    ang: List[float] = field(default_factory=list)
+
+    def record(self, u, ev: dict) -> None:
+        """Append the current poses and the task's evaluate() `ev` of this state."""
+        self.tcp.append(u.tcp_pose())
+        self.carried.append(u.carried_pose())
+        self.d_pref.append(_scalar(ev["distance_to_preference"]))
+        self.d_err.append(_scalar(ev["distance_error"]))
+        self.ang.append(_scalar(ev["angle_error"]))
+
+
+@dataclass
+class _Escape:
+    """A joint-space reconfiguration in progress: its joint waypoints, the next one to command, and
+    the plan waypoint it rejoins the Cartesian plan at (None: it goes to the goal and stays there)."""
+
+    path: List[np.ndarray]
+    resume: Optional[int]
+    i: int = 0
+
+    @property
+    def done(self) -> bool:
+        return self.i >= len(self.path)
+
+
+class _Episode:
+    """One episode as a small controller. Its state: the plan and the cursor on it, the graph it was
+    made from, the commanded joints, the joint-space escape in progress (if any) and the record.
+    Per control step: perturb (the human takes over once) or perceive (and replan when an object
+    moved), then command (follow the plan through IK, or the escape), execute, and check the goal."""
+
+    def __init__(self, env, agent, ik, config: RunnerConfig, human, perturb_at: Optional[int],
+                 on_step: Optional[Callable], stop_after_perturbation: bool) -> None:
+        self.env, self.u, self.agent, self.ik, self.config = env, env.unwrapped, agent, ik, config
+        self.human, self.perturb_at, self.on_step, self.stop_after_perturbation = human, perturb_at, on_step, stop_after_perturbation
+        self.timings: Dict[str, List[float]] = {"perception": [], "plan": [], "ik": [], "env_step": [], "control_step": []}
+        self.track = _Track()
+        self.pert: Optional[Perturbation] = None
+        self.step = self.n_plans = self.unreached = self.at_goal_for = self.fail_run = self.escapes = 0
+        self.q_cmd: Optional[np.ndarray] = None
+        self.escape: Optional[_Escape] = None
+        self.finished = False
+
+    def timed(self, key: str, fn, *a, **k):
         t0 = time.perf_counter()
         out = fn(*a, **k)
-        timings[key].append((time.perf_counter() - t0) * 1e3)
+        self.timings[key].append((time.perf_counter() - t0) * 1e3)
         return out
 
-    graph = first_graph = timed("perception", graphs, 0)
-    goal = u.goal_tcp_pose
-    plan = timed("plan", planner.plan, graph, u.tcp_pose(), goal, robot_qpos(env))
-    plan_graph, cursor, n_plans = graph, 1, 1
-    tcp, carried = [u.tcp_pose()], [u.carried_pose()]
-    ev = u.evaluate()
-    d_pref, d_err, ang = [_scalar(ev["distance_to_preference"])], [_scalar(ev["distance_error"])], [_scalar(ev["angle_error"])]
-    unreached, pert, step, at_goal_for, q_cmd, finished = 0, None, 0, 0, None, False
-    q_start = robot_qpos(env)[:7]
-    escape, escape_i, fail_run, escapes, resume = None, 0, 0, 0, None
-    dt = 1.0 / float(u.control_freq)
-
-    def record_state(e):
-        tcp.append(u.tcp_pose())
-        carried.append(u.carried_pose())
-        d_pref.append(_scalar(e["distance_to_preference"]))
-        d_err.append(_scalar(e["distance_error"]))
-        ang.append(_scalar(e["angle_error"]))
-
-    def after_step(o, a, info):
-        record_state(info)  # the step's info is the task's evaluate() of the new state
-        if on_step is not None:
-            on_step(o, a, info)
-
-    while step < config.max_steps:
-        if human is not None and pert is None and perturb_at is not None and step == perturb_at:
-            pert = human.perturb(env, ik, step, on_step=after_step)
-            step = pert.end_step
-            if stop_after_perturbation:
-                finished = True
+    def run(self, reset_kwargs: Optional[dict]) -> EpisodeResult:
+        t_wall = time.perf_counter()
+        self.start(reset_kwargs)
+        while self.step < self.config.max_steps:
+            if self.human is not None and self.pert is None and self.perturb_at is not None and self.step == self.perturb_at:
+                if self.perturb():
+                    break
+                continue
+            if self.step > 0 and self.step % self.config.perception_every == 0:
+                self.perceive()
+            t0 = time.perf_counter()
+            action = self.ik.joint_action(self.command(), self.grip)
+            self.timings["control_step"].append((time.perf_counter() - t0) * 1e3)
+            if self.execute(action):
+                self.finished = True
                 break
-            graph = timed("perception", graphs, step)
-            plan = timed("plan", planner.plan, graph, u.tcp_pose(), goal, robot_qpos(env))
-            plan_graph, cursor, n_plans, q_cmd, escape = graph, 1, n_plans + 1, None, None
-            continue
-        if step > 0 and step % config.perception_every == 0:
-            graph = timed("perception", graphs, step)
-            if _max_move(graph, plan_graph, u.carried_name) > config.replan_move_m:
-                plan = timed("plan", planner.plan, graph, u.tcp_pose(), goal, robot_qpos(env))
-                plan_graph, cursor, n_plans, escape = graph, 1, n_plans + 1, None
-        t0 = time.perf_counter()
-        if escape is None:
-            waypoint = plan[min(cursor, len(plan) - 1)]
-            # Warm start from the last commanded joints: they solve the previous waypoint, one step away.
-            res = timed("ik", ik.solve, waypoint, q_cmd if q_cmd is not None else robot_qpos(env), config.ik_iters)
-            q_cmd = res.q
-            unreached += 0 if res.reached else 1
-            fail_run = 0 if res.reached else fail_run + 1
-            if fail_run >= config.stuck_steps or (cursor >= len(plan) - 1 and not res.reached):
-                # The plan cannot be followed on this joint branch: reconfigure in joint space to a
-                # waypoint a little further on (another branch), or, after `max_reconfigurations`
-                # or when that fails, to the goal itself.
-                seeds = (ik.rest_qpos, q_start, q_cmd)
-                resume = min(cursor + config.reconfigure_ahead, len(plan) - 1)
-                escape, ok = (None, False)
-                if escapes < config.max_reconfigurations and resume < len(plan) - 1:
-                    escape, ok = joint_path_to(ik, q_cmd, plan[resume], seeds, dt)
-                if not ok:
-                    escape, _ = joint_path_to(ik, q_cmd, goal, seeds, dt)
-                    resume = None
-                escape_i, escapes, fail_run = 0, escapes + 1, 0
-        if escape is not None:
-            q_cmd = escape[min(escape_i, len(escape) - 1)]
-            escape_i += 1
-            if escape_i >= len(escape) and resume is not None:  # back on the Cartesian plan
-                escape, cursor = None, resume
-        action = ik.joint_action(q_cmd, grip)
-        timings["control_step"].append((time.perf_counter() - t0) * 1e3)
-        obs, _, _, _, info = timed("env_step", env.step, action)
-        cursor += 1
-        step += 1
-        after_step(obs, action, info)
-        here = tcp[-1]
-        plan_done = escape_i >= len(escape) if escape is not None else cursor >= len(plan)
-        if plan_done and here.distance_to(goal) < config.goal_pos_tol_m and here.angle_to(goal) < config.goal_rot_tol_rad:
-            at_goal_for += 1
-            if at_goal_for >= config.settle_steps:
-                finished = True
-                break
-    goal_reached = bool(np.asarray(u.evaluate()["goal_reached"]).reshape(-1)[0])
-    wall = time.perf_counter() - t_wall
-    return EpisodeResult(
-        tcp_poses=tcp, carried_poses=carried, distance_to_preference=d_pref, distance_error=d_err, angle_error=ang,
-        goal_reached=goal_reached, timed_out=not finished, steps=step,
-        sim_time_s=step / float(u.control_freq), wall_time_s=wall, plans=n_plans, ik_unreached_steps=unreached,
-        timings_ms=timings, perturbation=pert, graph_source=graph.source, scene_seed=u.scene_seed,
-        initial_graph=first_graph, joint_space_escapes=escapes)
+        return self.finish(t_wall)
+
+    def start(self, reset_kwargs: Optional[dict]) -> None:
+        """Reset, the first scene graph and the first plan."""
+        env, u = self.env, self.u
+        env.reset(**(reset_kwargs or {}))
+        self.graphs = GraphSource(env, self.config.perception)
+        self.planner = Planner(self.agent, self.ik, u.carried_name, u.carried_offset, self.config.plan_steps)
+        self.grip = gripper_action(env)
+        self.goal = u.goal_tcp_pose
+        self.graph = self.first_graph = self.timed("perception", self.graphs, 0)
+        self.replan()
+        self.track.record(u, u.evaluate())
+        self.q_start = robot_qpos(env)[:7]
+        self.dt = 1.0 / float(u.control_freq)
+
+    def replan(self) -> None:
+        """A new plan from the current TCP pose and graph; the cursor goes to its first step."""
+        self.plan = self.timed("plan", self.planner.plan, self.graph, self.u.tcp_pose(), self.goal, robot_qpos(self.env))
+        self.plan_graph, self.cursor, self.n_plans, self.escape = self.graph, 1, self.n_plans + 1, None
+
+    def after_step(self, obs, action, info) -> None:
+        self.track.record(self.u, info)  # the step's info is the task's evaluate() of the new state
+        if self.on_step is not None:
+            self.on_step(obs, action, info)
+
+    def perturb(self) -> bool:
+        """The human takes over until they let go; True when that ends the episode."""
+        self.pert = self.human.perturb(self.env, self.ik, self.step, on_step=self.after_step)
+        self.step = self.pert.end_step
+        if self.stop_after_perturbation:
+            self.finished = True
+            return True
+        self.graph = self.timed("perception", self.graphs, self.step)
+        self.replan()
+        self.q_cmd = None
+        return False
+
+    def perceive(self) -> None:
+        """A new scene graph; replan when an object moved by more than `replan_move_m`."""
+        self.graph = self.timed("perception", self.graphs, self.step)
+        if _max_move(self.graph, self.plan_graph, self.u.carried_name) > self.config.replan_move_m:
+            self.replan()
+
+    def command(self) -> np.ndarray:
+        """The joints to command this step: the plan's next waypoint through IK, or the escape's."""
+        if self.escape is None:
+            self.follow_plan()
+        esc = self.escape
+        if esc is not None:
+            self.q_cmd = esc.path[min(esc.i, len(esc.path) - 1)]
+            esc.i += 1
+            if esc.done and esc.resume is not None:  # back on the Cartesian plan
+                self.escape, self.cursor = None, esc.resume
+        return self.q_cmd
+
+    def follow_plan(self) -> None:
+        cfg, plan = self.config, self.plan
+        waypoint = plan[min(self.cursor, len(plan) - 1)]
+        # Warm start from the last commanded joints: they solve the previous waypoint, one step away.
+        res = self.timed("ik", self.ik.solve, waypoint, self.q_cmd if self.q_cmd is not None else robot_qpos(self.env), cfg.ik_iters)
+        self.q_cmd = res.q
+        self.unreached += 0 if res.reached else 1
+        self.fail_run = 0 if res.reached else self.fail_run + 1
+        if self.fail_run >= cfg.stuck_steps or (self.cursor >= len(plan) - 1 and not res.reached):
+            self.reconfigure()
+
+    def reconfigure(self) -> None:
+        """The plan cannot be followed on this joint branch: reconfigure in joint space to a waypoint
+        a little further on (another branch), or, after `max_reconfigurations` or when that fails, to
+        the goal itself."""
+        cfg, plan, ik = self.config, self.plan, self.ik
+        seeds = (ik.rest_qpos, self.q_start, self.q_cmd)
+        resume = min(self.cursor + cfg.reconfigure_ahead, len(plan) - 1)
+        path, ok = None, False
+        if self.escapes < cfg.max_reconfigurations and resume < len(plan) - 1:
+            path, ok = joint_path_to(ik, self.q_cmd, plan[resume], seeds, self.dt)
+        if not ok:
+            path, _ = joint_path_to(ik, self.q_cmd, self.goal, seeds, self.dt)
+            resume = None
+        self.escape, self.escapes, self.fail_run = _Escape(path, resume), self.escapes + 1, 0
+
+    def execute(self, action) -> bool:
+        """env.step; True when the plan (or escape) is done and the TCP has settled at the goal."""
+        obs, _, _, _, info = self.timed("env_step", self.env.step, action)
+        self.cursor += 1
+        self.step += 1
+        self.after_step(obs, action, info)
+        here, cfg = self.track.tcp[-1], self.config
+        plan_done = self.escape.done if self.escape is not None else self.cursor >= len(self.plan)
+        if plan_done and here.distance_to(self.goal) < cfg.goal_pos_tol_m and here.angle_to(self.goal) < cfg.goal_rot_tol_rad:
+            self.at_goal_for += 1
+            return self.at_goal_for >= cfg.settle_steps
+        return False
+
+    def finish(self, t_wall: float) -> EpisodeResult:
+        u, t = self.u, self.track
+        goal_reached = bool(np.asarray(u.evaluate()["goal_reached"]).reshape(-1)[0])
+        return EpisodeResult(
+            tcp_poses=t.tcp, carried_poses=t.carried, distance_to_preference=t.d_pref, distance_error=t.d_err,
+            angle_error=t.ang, goal_reached=goal_reached, timed_out=not self.finished, steps=self.step,
+            sim_time_s=self.step / float(u.control_freq), wall_time_s=time.perf_counter() - t_wall, plans=self.n_plans,
+            ik_unreached_steps=self.unreached, timings_ms=self.timings, perturbation=self.pert,
+            graph_source=self.graph.source, scene_seed=u.scene_seed, initial_graph=self.first_graph,
+            joint_space_escapes=self.escapes)

@@ -94,6 +94,18 @@ def test_training_smoke_and_resume(tmp_path):
     assert 0.0 <= read_checkpoint(tmp_path / "b.pt")["metrics"]["ignore_calibration"]["lambda_p"] <= 1.0
 
 
+def test_perturbation_in_carried_frame_is_the_tcp_poses_times_the_carried_offset():
+    off = Pose(np.array([0.0, 0.0, 0.1]), [0.0, 1.0, 0.0, 0.0])
+    tcp = (Pose(np.array([0.3, 0.0, 0.2]), [1, 0, 0, 0]), Pose(np.array([0.4, 0.1, 0.2]), [0.0, 0.0, 0.0, 1.0]))
+    pert = Perturbation(poses=tcp, start_step=3, end_step=9, noise={"sigma": 0.01}, carried_offset=off, task="t")
+    c = pert.in_carried_frame()
+    assert np.allclose(c.poses[0].p, [0.3, 0.0, 0.3]) and np.allclose(c.poses[1].p, [0.4, 0.1, 0.3])
+    for a, b in zip(c.poses, tcp):
+        assert np.allclose((b * off).p, a.p) and np.allclose((b * off).q, a.q)
+    assert (c.start_step, c.end_step, c.noise, c.task, c.carried_offset) == (3, 9, {"sigma": 0.01}, "t", off)
+    assert c.noise is not pert.noise and pert.poses == tcp
+
+
 def test_perturbation_with_fewer_than_two_poses_or_nan_is_rejected():
     pol = OPAPolicy(PolicyConfig(dim=3))
     p = Pose(np.zeros(3), [1, 0, 0, 0])

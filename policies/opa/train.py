@@ -78,14 +78,8 @@ def _phase_params(policy: OPAPolicy, kind: str) -> List[torch.nn.Parameter]:
     return list(policy.rot_net.parameters()) + [policy.rot_table, policy.care_offset]
 
 
-def train(cfg: TrainConfig, out: Union[str, Path], resume: Optional[Union[str, Path]] = None,
-          progress: bool = True, log: Callable[[str], None] = print) -> Dict[str, Any]:
-    """Train (or resume) and write the checkpoint `out` after every epoch; returns the metrics."""
-    from tqdm import tqdm
-
-    torch.set_num_threads(1)  # the machine's cores are shared: one thread, and it is not slower for MLPs this small
-    out = Path(out)
-    policy = OPAPolicy(cfg.policy_config(), seed=cfg.seed)
+def _resume_state(cfg: TrainConfig, policy: OPAPolicy, resume: Optional[Union[str, Path]]) -> Dict[str, Any]:
+    """Where training stands: fresh, or the `resume` checkpoint's weights (loaded into `policy`) and train state."""
     state = {"phase": 0, "epoch": 0, "history": {"pos": [], "rot": []}, "elapsed_s": 0.0, "opt": None}
     if resume is not None:
         blob = read_checkpoint(resume)
@@ -95,8 +89,12 @@ def train(cfg: TrainConfig, out: Union[str, Path], resume: Optional[Union[str, P
         policy.load_state_dict(blob["state_dict"])
         ts = blob.get("train_state") or {}
         state.update({k: ts[k] for k in ("phase", "epoch", "history", "elapsed_s", "opt") if k in ts})
-    data = {}
-    data_meta = {}
+    return state
+
+
+def _load_data(cfg: TrainConfig):
+    """Per phase (train, test) tensors, checked against the config; and each train set's meta.json."""
+    data, data_meta = {}, {}
     for kind in PHASES:
         d = cfg.data_dir(kind)
         tr, te = load(d, "train"), load(d, "test")
@@ -110,9 +108,58 @@ def train(cfg: TrainConfig, out: Union[str, Path], resume: Optional[Union[str, P
             raise ValueError(f"{d}: data hold node type {int(tr['node_type'].max())} but the policy has {n_types} "
                              f"{kind} types (pos_types={cfg.pos_types}); regenerate the data or set pos_types")
         data[kind] = (_tensors(tr), _tensors(te))
+    return data, data_meta
+
+
+def _phase_optimizer(policy: OPAPolicy, cfg: TrainConfig, kind: str, phase_i: int, start_epoch: int, epochs: int,
+                     state: Dict[str, Any]):
+    """Adam + cosine schedule for a phase, restored from the saved state if this phase was
+    interrupted at `start_epoch`, else with the schedule fast-forwarded to it."""
+    opt = torch.optim.Adam(_phase_params(policy, kind), lr=cfg.lr)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(1, epochs))
+    if state["opt"] is not None and phase_i == int(state["phase"]) and start_epoch == int(state["epoch"]):
+        opt.load_state_dict(state["opt"]["opt"])
+        sched.load_state_dict(state["opt"]["sched"])
+    else:
+        with warnings.catch_warnings():  # fast-forwarding the schedule before any optimizer step is intended
+            warnings.simplefilter("ignore", UserWarning)
+            for _ in range(start_epoch):
+                sched.step()
+    return opt, sched
+
+
+def _train_epoch(policy: OPAPolicy, cfg: TrainConfig, kind: str, phase_i: int, epoch: int, opt, sched,
+                 train_d: Dict[str, torch.Tensor], test_d: Dict[str, torch.Tensor]) -> Dict[str, float]:
+    """One epoch of one phase; returns its history record."""
+    gen = torch.Generator().manual_seed(cfg.seed * 100_003 + phase_i * 1009 + epoch)
+    policy.train()
+    net = policy.pos_net if kind == "pos" else policy.rot_net
+    net.attn_scale = 0.0 if epoch < cfg.attn_warmup_epochs else 1.0
+    losses = []
+    for b in _batches(train_d, kind, cfg, gen):
+        loss = (position_loss if kind == "pos" else orientation_loss)(policy, b)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        losses.append(float(loss.detach()))
+    sched.step()
+    net.attn_scale = 1.0
+    policy.eval()
+    return {"epoch": epoch + 1, "train_loss": float(np.mean(losses)), "test_loss": evaluate(policy, test_d, kind)}
+
+
+def train(cfg: TrainConfig, out: Union[str, Path], resume: Optional[Union[str, Path]] = None,
+          progress: bool = True, log: Callable[[str], None] = print) -> Dict[str, Any]:
+    """Train (or resume) and write the checkpoint `out` after every epoch; returns the metrics."""
+    from tqdm import tqdm
+
+    torch.set_num_threads(1)  # the machine's cores are shared: one thread, and it is not slower for MLPs this small
+    out = Path(out)
+    policy = OPAPolicy(cfg.policy_config(), seed=cfg.seed)
+    state = _resume_state(cfg, policy, resume)
+    data, data_meta = _load_data(cfg)
     t0 = time.perf_counter() - float(state["elapsed_s"])
     epochs = {"pos": cfg.pos_epochs, "rot": cfg.rot_epochs}
-    metrics: Dict[str, Any] = {}
     for phase_i, kind in enumerate(PHASES):
         # Where to (re)start: the epochs already in the history count as done, so a resumed run with
         # more epochs continues the phase it stopped in (or a finished one), with the saved
@@ -120,35 +167,11 @@ def train(cfg: TrainConfig, out: Union[str, Path], resume: Optional[Union[str, P
         start_epoch = len(state["history"][kind])
         if start_epoch >= epochs[kind]:
             continue
-        opt = torch.optim.Adam(_phase_params(policy, kind), lr=cfg.lr)
-        sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(1, epochs[kind]))
-        if state["opt"] is not None and phase_i == int(state["phase"]) and start_epoch == int(state["epoch"]):
-            opt.load_state_dict(state["opt"]["opt"])
-            sched.load_state_dict(state["opt"]["sched"])
-        else:
-            with warnings.catch_warnings():  # fast-forwarding the schedule before any optimizer step is intended
-                warnings.simplefilter("ignore", UserWarning)
-                for _ in range(start_epoch):
-                    sched.step()
-        train_d, test_d = data[kind]
+        opt, sched = _phase_optimizer(policy, cfg, kind, phase_i, start_epoch, epochs[kind], state)
         bar = tqdm(range(start_epoch, epochs[kind]), desc=f"train {cfg.dim}d {kind}", disable=not progress,
                    initial=start_epoch, total=epochs[kind])
         for epoch in bar:
-            gen = torch.Generator().manual_seed(cfg.seed * 100_003 + phase_i * 1009 + epoch)
-            policy.train()
-            net = policy.pos_net if kind == "pos" else policy.rot_net
-            net.attn_scale = 0.0 if epoch < cfg.attn_warmup_epochs else 1.0
-            losses = []
-            for b in _batches(train_d, kind, cfg, gen):
-                loss = (position_loss if kind == "pos" else orientation_loss)(policy, b)
-                opt.zero_grad(set_to_none=True)
-                loss.backward()
-                opt.step()
-                losses.append(float(loss.detach()))
-            sched.step()
-            net.attn_scale = 1.0
-            policy.eval()
-            rec = {"epoch": epoch + 1, "train_loss": float(np.mean(losses)), "test_loss": evaluate(policy, test_d, kind)}
+            rec = _train_epoch(policy, cfg, kind, phase_i, epoch, opt, sched, *data[kind])
             state["history"][kind].append(rec)
             bar.set_postfix(train=f"{rec['train_loss']:.4f}", test=f"{rec['test_loss']:.4f}")
             if not progress:
@@ -157,8 +180,8 @@ def train(cfg: TrainConfig, out: Union[str, Path], resume: Optional[Union[str, P
             ts = {"phase": phase_i + 1 if last else phase_i, "epoch": 0 if last else epoch + 1,
                   "history": state["history"], "elapsed_s": time.perf_counter() - t0,
                   "opt": None if last else {"opt": opt.state_dict(), "sched": sched.state_dict()}}
-            metrics = _metrics(policy, state["history"], time.perf_counter() - t0)
-            save_policy(policy, out, _config(cfg, data_meta), metrics, train_state=ts)
+            save_policy(policy, out, _config(cfg, data_meta), _metrics(policy, state["history"], time.perf_counter() - t0),
+                        train_state=ts)
         bar.close()
         state["opt"] = None
     calib = calibrate_ignore(policy, seed=cfg.seed)
