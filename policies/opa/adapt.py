@@ -159,8 +159,10 @@ def _bounded(c: torch.Tensor, centre: torch.Tensor, radius: float) -> torch.Tens
     return centre + rel * torch.clamp(radius / n, max=1.0)
 
 
-class _Problem:
-    """Tensors shared by both phases: targets, node geometry, fixed features, candidate groups.
+class AdaptationProblem:
+    """What is optimised, apart from how: the targets, node geometry, fixed features and candidate
+    groups shared by both phases, and their losses (`position_losses`, `rotation_losses`); the
+    loop (`_descend`, torch.optim.Adam) only sees parameters and a loss function.
 
     Batch layout: B = G groups x R restarts, row g * R + r. A group is the set of objects adapted
     together (auto mode: one candidate each; oracle mode: one group of the given names)."""
@@ -314,7 +316,7 @@ def _feature_box(policy: OPAPolicy, key: str):
     return lo, span, 0.5 * (lo + hi), float(span.norm())
 
 
-def _position_phase(pb: _Problem, current: Dict[str, ObjectFeatures], ign: ObjectFeatures, limit: _PhaseLimit, gen):
+def _position_phase(pb: AdaptationProblem, current: Dict[str, ObjectFeatures], ign: ObjectFeatures, limit: _PhaseLimit, gen):
     cfg, R, G, N = pb.cfg, pb.cfg.restarts, pb.G, pb.N
     lo, span, centre, radius = _feature_box(pb.policy, "c_p")
     c_p = lo + span * (torch.rand((G, R, N, len(lo)), generator=gen) * 1.5 - 0.25)
@@ -330,7 +332,7 @@ def _position_phase(pb: _Problem, current: Dict[str, ObjectFeatures], ign: Objec
     return _descend([c_p], [cfg.lr * float(span.mean())], losses, proj, limit, cfg)
 
 
-def _rotation_phase(pb: _Problem, limit: _PhaseLimit, gen):
+def _rotation_phase(pb: AdaptationProblem, limit: _PhaseLimit, gen):
     cfg, R, G, N, dim = pb.cfg, pb.cfg.rot_restarts, pb.G, pb.N, pb.dim
     lo, span, centre, radius = _feature_box(pb.policy, "c_r")
     c_r = lo + span * torch.rand((G, R, N, len(lo)), generator=gen)  # the ROTATION box, not the position one
@@ -433,7 +435,7 @@ def _run(agent_or_policy, graph: SceneGraph, perturbation: Perturbation, limits:
         float("nan"), reason, time.process_time() - cpu0, (), tuple(cands), dict(dec or {}), mode)
     if not groups:
         return unchanged("no_object")
-    pb = _Problem(policy, scene, current, groups, perturbation, start, goal, cfg)
+    pb = AdaptationProblem(policy, scene, current, groups, perturbation, start, goal, cfg)
     gen = torch.Generator().manual_seed(cfg.seed)
     moved = pb.length >= to_units(cfg.min_translation_m)
     frozen = [p.requires_grad for p in policy.parameters()]
