@@ -33,13 +33,7 @@ from opa_tasks.poses import Pose
 from opa_tasks.preference import Preference
 
 DEFAULT_TASK = "OPA-CanInspection-v1"
-DATA_DIR = Path(__file__).resolve().parent.parent / "opa_tasks" / "data"
 NEW_SCENE_SEEDS = (101, 102, 103, 104, 105)
-
-
-def shipped_dataset(task: str) -> Path:
-    """The perturbation dataset shipped for `task` (``opa_tasks/data/<task>.h5``)."""
-    return DATA_DIR / f"{task}.h5"
 
 
 @dataclass
@@ -143,7 +137,8 @@ def run_demo(cfg: DemoConfig, agent=None) -> DemoResult:
     import torch
     from tqdm import tqdm
 
-    from opa.dataset.record import make_env
+    from opa_tasks import make as make_env
+    from opa_tasks import shipped_dataset
     from opa.planner import Planner
     from opa.runner import gripper_action, load_agent, run_episode
     from opa_tasks.human import SimulatedHuman

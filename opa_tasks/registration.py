@@ -118,8 +118,13 @@ def _add_lazy_maniskill_specs(ms_registration) -> None:
 _LAZY_SPEC_TYPES: list = []
 
 
+# task id -> env class, filled by `register_task` when a task module is imported
+_CLASSES: Dict[str, type] = {}
+
+
 def register_task(task_id: str):
-    """Class decorator for a task module: ManiSkill registration under `task_id` (listed in TASKS)."""
+    """Class decorator for a task module: ManiSkill registration under `task_id` (listed in TASKS);
+    the class is recorded for `task_class`."""
     import gymnasium as gym
     from mani_skill.utils import registration as ms_registration
 
@@ -128,4 +133,18 @@ def register_task(task_id: str):
     gym.registry.pop(task_id, None)  # drop the lazy entries; ManiSkill registers its own
     if isinstance(ms_registration.REGISTERED_ENVS.get(task_id), tuple(_LAZY_SPEC_TYPES)):
         ms_registration.REGISTERED_ENVS.pop(task_id)
-    return ms_registration.register_env(task_id, max_episode_steps=TASKS[task_id][1])
+    register = ms_registration.register_env(task_id, max_episode_steps=TASKS[task_id][1])
+
+    def record(cls):
+        _CLASSES[task_id] = cls
+        return register(cls)
+
+    return record
+
+
+def task_class(task_id: str) -> type:
+    """The env class of a task id (imports its module; ValueError listing the known ids)."""
+    load_task_module(task_id)
+    if task_id not in _CLASSES:
+        raise RuntimeError(f"importing {TASKS[task_id][0]} did not register {task_id} (no @register_task)")
+    return _CLASSES[task_id]

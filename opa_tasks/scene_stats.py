@@ -11,10 +11,9 @@ from __future__ import annotations
 
 from typing import Dict, List
 
-import gymnasium as gym
 import numpy as np
 
-import opa_tasks  # noqa: F401  (registers the tasks)
+from opa_tasks.api import make
 from opa_tasks.base import ROBOT_BASE, clearance, yaw_of
 from opa_tasks.registration import check_task
 
@@ -58,7 +57,7 @@ def scene_stats(task: str, n: int = 50, seed: int = 0) -> Dict[str, object]:
     task = check_task(task)
     if int(n) < 1:
         raise ValueError(f"scene_stats: n must be >= 1, got {n}")
-    env = gym.make(task, obs_mode="state", render_backend="cpu")
+    env = make(task)
     try:
         u = env.unwrapped
         env.reset(seed=seed)

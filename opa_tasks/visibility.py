@@ -1,9 +1,13 @@
-"""Which markers a camera *should* see, from ground truth (for conformance tests and detection-rate figures).
+"""Which markers a camera *should* see, from ground truth: the one definition, used by the task
+conformance tests and `opa bench tasks` (`expected_visible`) and by perception's evaluation
+(`perception.scoring.visible_tags`), each with its own documented thresholds.
 
-A marker counts as visible in a camera when its black square projects fully inside the image,
-faces the camera (angle between its normal and the line of sight below `max_angle_deg`), spans at
-least `min_side_px` pixels on its shortest side, and is not occluded: the rendered depth at 25
-points spread over the tag and its border matches the tag's own depth.
+A marker counts as visible in a camera when all of it lies in front of the camera, its black
+square projects inside the image (at least `margin_px` from the border), faces the camera (angle
+between its normal and the line of sight at most `max_angle_deg`), spans at least `min_side_px`
+pixels on its shortest side, and is not occluded: the rendered depth at 5 x 5 probes spread over
+the tag (out to `probe_extent` x its side from the centre, the white border when > 0.5) matches the
+probes' own depth within `depth_tol_m` (a hole, NaN, never matches).
 """
 from __future__ import annotations
 
@@ -12,7 +16,11 @@ from typing import Dict, List
 
 import numpy as np
 
+from opa_tasks.arrays import project, to_numpy
 from opa_tasks.markers import tag_corners_in_marker_frame
+from opa_tasks.poses import Pose
+
+MIN_Z_M = 0.02  # a marker closer to the camera than this is not "seen"
 
 
 @dataclass(frozen=True)
@@ -25,62 +33,62 @@ class ExpectedMarker:
     view_angle_deg: float
 
 
-# depth probes over the tag and into its white border (the detector needs the whole outline)
-_GRID = (-0.56, -0.28, 0.0, 0.28, 0.56)
+@dataclass(frozen=True)
+class VisibilityThresholds:
+    """What "a camera shows this marker" means; each caller passes its documented values."""
+
+    min_side_px: float
+    max_angle_deg: float
+    depth_tol_m: float
+    margin_px: float = 0.0
+    probe_extent: float = 0.5
 
 
-def _np(x) -> np.ndarray:
-    return x.detach().cpu().numpy() if hasattr(x, "detach") else np.asarray(x)
+# the conformance tests' "clearly visible": a detector must find every such marker
+CLEARLY_VISIBLE = VisibilityThresholds(min_side_px=20.0, max_angle_deg=60.0, depth_tol_m=0.01, margin_px=2.0,
+                                       probe_extent=0.56)
 
 
-def expected_visible(env, obs, min_side_px: float = 20.0, max_angle_deg: float = 60.0, depth_tol_m: float = 0.01) -> List[ExpectedMarker]:
-    """Markers each camera of `obs` (an rgbd observation of `env.unwrapped`) should show clearly."""
-    u = env.unwrapped
-    poses = u.ground_truth_poses()
+def visible_markers(catalogue, poses: Dict[str, Pose], camera: str, K: np.ndarray, T_cam_world: np.ndarray,
+                    depth_m: np.ndarray, th: VisibilityThresholds) -> List[ExpectedMarker]:
+    """Markers of the catalogue objects in `poses` (world, ground truth) that this camera shows.
+
+    K: (3, 3) intrinsics with pixel centres at integers; T_cam_world: world -> OpenCV camera;
+    depth_m: (H, W) rendered depth in metres (NaN or 0 at holes)."""
+    h, w = depth_m.shape
+    cam_centre = np.linalg.inv(np.vstack([np.asarray(T_cam_world, float)[:3], [0, 0, 0, 1]]))[:3, 3]
+    g = np.linspace(-th.probe_extent, th.probe_extent, 5)
     out: List[ExpectedMarker] = []
-    for cam, params in obs["sensor_param"].items():
-        K = _np(params["intrinsic_cv"])[0]
-        world_to_cam = _np(params["extrinsic_cv"])[0]  # 3x4, OpenCV camera frame
-        depth = _np(obs["sensor_data"][cam]["depth"])[0, ..., 0].astype(float) / 1000.0
-        h, w = depth.shape
-        cam_center = -world_to_cam[:3, :3].T @ world_to_cam[:3, 3]
-        for spec in u.catalogue.objects:
-            for m in spec.markers:
-                marker_world = poses[spec.name] * m.pose_in_object
-                grid = np.array([[a, b, 0.0] for a in _GRID for b in _GRID]) * m.size_m
-                pts_w = marker_world.transform_points(np.vstack([tag_corners_in_marker_frame(m.size_m), grid]))
-                pc = pts_w @ world_to_cam[:3, :3].T + world_to_cam[:3, 3]
-                if (pc[:, 2] <= 0.02).any():
-                    continue
-                uv = (pc @ K.T)[:, :2] / pc[:, 2:3] - 0.5  # SAPIEN's K puts pixel corners at integers
-                corners = uv[:4]
-                if (corners < 2).any() or (corners[:, 0] > w - 3).any() or (corners[:, 1] > h - 3).any():
-                    continue
-                sides = np.linalg.norm(corners - np.roll(corners, -1, axis=0), axis=1)
-                ray = cam_center - marker_world.p
-                cosang = float(marker_world.R[:, 2] @ ray / np.linalg.norm(ray))
-                angle = float(np.degrees(np.arccos(np.clip(cosang, -1, 1))))
-                if sides.min() < min_side_px or angle > max_angle_deg:
-                    continue
-                px = np.clip(np.round(uv[4:]).astype(int), [0, 0], [w - 1, h - 1])
-                if (np.abs(depth[px[:, 1], px[:, 0]] - pc[4:, 2]) > depth_tol_m).any():
-                    continue  # something is in front of (part of) the tag
-                out.append(ExpectedMarker(m.tag_id, spec.name, cam, corners, float(sides.min()), angle))
+    for spec in catalogue.objects:
+        if spec.name not in poses:
+            continue
+        for m in spec.markers:
+            T = poses[spec.name] * m.pose_in_object
+            probes = np.array([[a, b, 0.0] for a in g for b in g]) * m.size_m
+            uv, z = project(T.transform_points(np.vstack([tag_corners_in_marker_frame(m.size_m), probes])), T_cam_world, K)
+            corners = uv[:4]
+            if (z <= MIN_Z_M).any() or (corners < th.margin_px).any() or (corners[:, 0] > w - 1 - th.margin_px).any() \
+                    or (corners[:, 1] > h - 1 - th.margin_px).any():
+                continue
+            sides = np.linalg.norm(corners - np.roll(corners, -1, axis=0), axis=1)
+            ray = cam_centre - T.p
+            angle = float(np.degrees(np.arccos(np.clip(T.R[:, 2] @ ray / np.linalg.norm(ray), -1, 1))))
+            if sides.min() < th.min_side_px or angle > th.max_angle_deg:
+                continue
+            px = np.clip(np.rint(uv[4:]).astype(int), [0, 0], [w - 1, h - 1])
+            if not np.all(np.abs(depth_m[px[:, 1], px[:, 0]] - z[4:]) <= th.depth_tol_m):
+                continue  # something is in front of (part of) the tag
+            out.append(ExpectedMarker(m.tag_id, spec.name, camera, corners, float(sides.min()), angle))
     return out
 
 
-def detection_report(env, obs, detect) -> Dict[str, object]:
-    """Compare `detect(rgb) -> [MarkerDetection]` per camera with `expected_visible`."""
-    expected = expected_visible(env, obs)
-    found: Dict[str, set] = {}
-    for cam, data in obs["sensor_data"].items():
-        found[cam] = {d.tag_id for d in detect(_np(data["rgb"])[0])}
-    exp_tags = {e.tag_id for e in expected}
-    seen = {t for s in found.values() for t in s}
-    return {
-        "expected": sorted(exp_tags),
-        "detected": sorted(seen & set(env.unwrapped.catalogue.tag_ids())),
-        "missed": sorted(exp_tags - seen),
-        "spurious": sorted(seen - set(env.unwrapped.catalogue.tag_ids())),
-        "per_camera": {c: sorted(s) for c, s in found.items()},
-    }
+def expected_visible(env, obs, th: VisibilityThresholds = CLEARLY_VISIBLE) -> List[ExpectedMarker]:
+    """Markers each camera of `obs` (an rgbd observation of `env.unwrapped`) should show clearly."""
+    poses = env.unwrapped.ground_truth_poses()
+    out: List[ExpectedMarker] = []
+    for cam, params in obs["sensor_param"].items():
+        K = to_numpy(params["intrinsic_cv"])[0].astype(float)
+        K[:2, 2] -= 0.5  # SAPIEN's K puts pixel corners at integers
+        depth = to_numpy(obs["sensor_data"][cam]["depth"])[0, ..., 0].astype(float) / 1000.0
+        out += visible_markers(env.unwrapped.catalogue, poses, cam, K, to_numpy(params["extrinsic_cv"])[0], depth, th)
+    return out

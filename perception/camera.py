@@ -12,7 +12,7 @@ from typing import Dict, List, Optional
 
 import numpy as np
 
-from perception.marker_detection import as_numpy
+from opa_tasks.arrays import to_numpy
 
 # OpenGL camera axes expressed in the OpenCV camera frame (y and z flipped).
 GL_TO_CV = np.diag([1.0, -1.0, -1.0, 1.0])
@@ -41,7 +41,7 @@ class CameraView:
 def _matrix(params: dict, key: str, cam: str, shape) -> np.ndarray:
     if key not in params:
         raise ValueError(f"sensor_param[{cam!r}]: missing key {key!r} (have {sorted(params)})")
-    m = as_numpy(params[key]).astype(float)
+    m = to_numpy(params[key]).astype(float)
     if m.ndim == len(shape) + 1 and m.shape[0] >= 1:
         m = m[0]
     if m.shape != tuple(shape):
@@ -54,7 +54,7 @@ def _matrix(params: dict, key: str, cam: str, shape) -> np.ndarray:
 def _image(data: dict, key: str, cam: str) -> Optional[np.ndarray]:
     if key not in data:
         return None
-    a = as_numpy(data[key])
+    a = to_numpy(data[key])
     if a.ndim == 4:
         a = a[0]
     if a.ndim == 3 and a.shape[2] == 1:

@@ -100,6 +100,12 @@ def backproject(
     return np.asarray(pcd.points)
 
 
+def depth_image_m(depth_mm: np.ndarray) -> np.ndarray:
+    """(H, W) depth in metres, truncation undone, NaN at holes (the values `depth_at` samples)."""
+    raw = np.asarray(depth_mm).astype(float)
+    return np.where(raw > 0, (raw + TRUNCATION_BIAS_MM) / MM_PER_M, np.nan)
+
+
 def depth_at(depth_mm: np.ndarray, uv: np.ndarray) -> np.ndarray:
     """Depth (m, truncation undone) at pixel positions (nearest pixel); NaN outside the image or at holes."""
     h, w = depth_mm.shape

@@ -13,6 +13,8 @@ from typing import List
 
 import numpy as np
 
+from opa_tasks.arrays import to_numpy
+
 BACKENDS = ("aruco", "apriltag")
 APRILTAG_PIXEL_OFFSET = 0.5
 
@@ -26,18 +28,11 @@ class MarkerDetection:
     camera: str = ""
 
 
-def as_numpy(x) -> np.ndarray:
-    """torch tensor or array-like -> numpy (ManiSkill hands out torch tensors)."""
-    if hasattr(x, "detach"):
-        x = x.detach().cpu().numpy()
-    return np.asarray(x)
-
-
 def to_gray(rgb, field: str = "rgb") -> np.ndarray:
     """(H, W, 3) / (H, W, 4) / (H, W) uint8 image -> (H, W) uint8 grey; ValueError naming the problem."""
     import cv2
 
-    img = as_numpy(rgb)
+    img = to_numpy(rgb)
     if img.ndim == 4 and img.shape[0] == 1:  # a batch of one (ManiSkill's leading env dimension)
         img = img[0]
     if img.ndim == 3 and img.shape[2] == 1:

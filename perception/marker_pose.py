@@ -10,13 +10,9 @@ from typing import Optional, Sequence, Tuple
 
 import numpy as np
 
+from opa_tasks.arrays import project
+from opa_tasks.markers import tag_corners_in_marker_frame
 from opa_tasks.poses import Pose
-
-
-def tag_corner_points(size: float) -> np.ndarray:
-    """(4, 3) tag-frame corners in aruco order TL, TR, BR, BL."""
-    h = 0.5 * float(size)
-    return np.array([[-h, h, 0.0], [h, h, 0.0], [h, -h, 0.0], [-h, -h, 0.0]])
 
 
 def rt_to_matrix(rvec, tvec) -> np.ndarray:
@@ -52,8 +48,7 @@ def _check_K(K: np.ndarray) -> np.ndarray:
 
 
 def _reprojection(obj: np.ndarray, img: np.ndarray, T: np.ndarray, K: np.ndarray) -> float:
-    pc = obj @ T[:3, :3].T + T[:3, 3]
-    uv = (pc @ K.T)[:, :2] / pc[:, 2:3]
+    uv, _ = project(obj, T, K)
     return float(np.linalg.norm(uv - img, axis=1).mean())
 
 
@@ -63,7 +58,7 @@ def solve_tag_pnp(corners: np.ndarray, size: float, K: np.ndarray) -> PnPResult:
 
     K = _check_K(K)
     img = np.asarray(corners, dtype=float).reshape(4, 2)
-    obj = tag_corner_points(size)
+    obj = tag_corners_in_marker_frame(size)
     n, rvecs, tvecs, _ = cv2.solvePnPGeneric(obj, img, K, None, flags=cv2.SOLVEPNP_IPPE_SQUARE)
     if n < 1:
         raise ValueError("PnP: IPPE found no solution for the tag corners")
@@ -93,12 +88,6 @@ def solve_points_pnp(obj_pts: np.ndarray, img_pts: np.ndarray, K: np.ndarray, T_
 
 def object_corner_points(tag_poses_in_object: Sequence[Pose], sizes: Sequence[float]) -> np.ndarray:
     """(4k, 3) corners of k tags in the object frame, in the order their detections are stacked."""
-    return np.vstack([T.transform_points(tag_corner_points(s)) for T, s in zip(tag_poses_in_object, sizes)])
+    return np.vstack([T.transform_points(tag_corners_in_marker_frame(s)) for T, s in zip(tag_poses_in_object, sizes)])
 
 
-def project(points: np.ndarray, T_cam_world: np.ndarray, K: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
-    """World points -> (N, 2) pixels and (N,) depths (m) in an OpenCV camera."""
-    pc = np.asarray(points, dtype=float) @ T_cam_world[:3, :3].T + T_cam_world[:3, 3]
-    z = pc[:, 2]
-    uv = (pc @ np.asarray(K).T)[:, :2] / np.where(np.abs(z) < 1e-9, 1e-9, z)[:, None]
-    return uv, z

@@ -14,11 +14,12 @@ from typing import Dict, List, Optional, Tuple
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from opa_tasks.arrays import project
 from opa_tasks.poses import Pose
 from perception.camera import CameraView, camera_views
 from perception.depth import DEFAULT_VALID_RANGE_M, backproject, check_depth, depth_at
 from perception.marker_detection import MarkerDetection, detect_markers
-from perception.marker_pose import object_corner_points, project, solve_points_pnp, solve_tag_pnp
+from perception.marker_pose import object_corner_points, solve_points_pnp, solve_tag_pnp
 from perception.refinement import IcpConfig, IcpResult, ModelCloud, refine_icp
 from perception.scene_graph import ObjectNode, SceneGraph
 from perception.tracker import Measurement, Tracker
@@ -131,19 +132,18 @@ class Perceiver:
         grid = np.array([[x, y, 0.0] for x in g for y in g])
         best, best_spread, best_pts, best_ratio = None, np.inf, None, float("nan")
         for T in cands:
-            pc = grid @ T[:3, :3].T + T[:3, 3]
-            if (pc[:, 2] <= 0).any():
+            uv, zc = project(grid, T, view.K)  # T: tag -> camera
+            if (zc <= 0).any():
                 continue
-            uv = (pc @ view.K.T)[:, :2] / pc[:, 2:3]
             z = depth_at(depth_mm, uv)
             ok = np.isfinite(z)
             if ok.sum() < 8:
                 continue
-            diff = z[ok] - pc[ok, 2]
+            diff = z[ok] - zc[ok]
             spread = float(np.median(np.abs(diff - np.median(diff))))
             if spread < best_spread:
                 best, best_spread = T.copy(), spread
-                best_ratio = float(np.median(z[ok] / pc[ok, 2]))
+                best_ratio = float(np.median(z[ok] / zc[ok]))
                 best[:3, 3] *= best_ratio
                 rays = np.linalg.solve(view.K, np.vstack([uv[ok].T, np.ones(ok.sum())])).T
                 best_pts = rays * z[ok, None]
@@ -166,15 +166,15 @@ class Perceiver:
         g = np.linspace(-0.35, 0.35, 5)
         unit = np.array([[x, y, 0.0] for x in g for y in g])
         pts = np.vstack([m.pose_in_object.transform_points(unit * m.size_m) for m in markers])
-        pc = pts @ T_cam_obj[:3, :3].T + T_cam_obj[:3, 3]
-        if (pc[:, 2] <= 0).any():
+        uv, zc = project(pts, T_cam_obj, view.K)
+        if (zc <= 0).any():
             return T_cam_obj, 1.0
-        z = depth_at(depth_mm, (pc @ view.K.T)[:, :2] / pc[:, 2:3])
+        z = depth_at(depth_mm, uv)
         ok = np.isfinite(z)
         if ok.sum() < 8:
             return T_cam_obj, 1.0
         out = T_cam_obj.copy()
-        ratio = float(np.median(z[ok] / pc[ok, 2]))
+        ratio = float(np.median(z[ok] / zc[ok]))
         out[:3, 3] *= ratio
         return out, ratio
 
@@ -265,7 +265,28 @@ class Perceiver:
             warnings.warn(msg, PerceptionWarning, stacklevel=3)
 
         views = camera_views(observation, list(cfg.cameras) if cfg.cameras else None)
-        depths = {}
+        depths, broken = self._checked_depths(views, warn)
+        detections, per_obj = self._measure_cameras(views, depths, broken, t, warn)
+        estimates: Dict[str, ObjectEstimate] = {}
+        for name in cat.names():
+            if per_obj.get(name):
+                est = self._estimate(name, per_obj[name], views, depths, t, warn)
+                if est is not None:
+                    estimates[name] = est
+        own_tracker = tracker if tracker is not None else Tracker()
+        own_tracker.update({n: Measurement(e.pose, 1.0, e.cameras) for n, e in estimates.items()}, step)
+        graph = graph_from_tracker(cat, own_tracker, estimates, tuple(msgs))
+        timings = {k: 1000.0 * v for k, v in t.items()}
+        timings["total"] = sum(timings.values())
+        # CPU seconds of this process: on a shared machine wall time mostly measures the neighbours
+        timings["total_cpu"] = 1000.0 * (time.process_time() - cpu0)
+        return PerceptionResult(graph, estimates, detections, timings, tuple(msgs))
+
+    def _checked_depths(self, views: List[CameraView], warn) -> Tuple[Dict[str, Optional[np.ndarray]], set]:
+        """Each camera's depth (checked, out-of-range values made holes) and the cameras whose depth
+        sensor is broken (too much out of range: they measure nothing this step)."""
+        cfg = self.config
+        depths: Dict[str, Optional[np.ndarray]] = {}
         broken: set = set()
         for v in views:
             if v.depth_mm is None:
@@ -280,7 +301,12 @@ class Perceiver:
                 warn(f"camera {v.name!r}: {chk.invalid_fraction:.0%} of the depth image is outside the valid range "
                      f"{list(cfg.depth_valid_range_m)} m: the depth sensor is not working; nothing measured by this camera")
                 broken.add(v.name)
+        return depths, broken
 
+    def _measure_cameras(self, views, depths, broken: set, t: Dict[str, float], warn):
+        """Markers detected per camera, and per object its camera measurements
+        (view, world pose, reprojection px, weight, tag ids)."""
+        cat = self.catalogue
         detections: Dict[str, List[MarkerDetection]] = {}
         per_obj: Dict[str, List[Tuple[CameraView, Pose, float, float, Tuple[int, ...]]]] = defaultdict(list)
         for v in views:
@@ -288,7 +314,7 @@ class Perceiver:
                 detections[v.name] = []
                 continue
             t0 = time.perf_counter()
-            dets = detect_markers(v.rgb, backend=cfg.backend, camera=v.name)
+            dets = detect_markers(v.rgb, backend=self.config.backend, camera=v.name)
             t1 = time.perf_counter()
             t["detect"] += t1 - t0
             detections[v.name] = dets
@@ -306,47 +332,38 @@ class Perceiver:
                     T_cam_obj, err, area = est
                     per_obj[name].append((v, Pose.from_matrix(v.T_world_cam @ T_cam_obj), err, area, tuple(d.tag_id for d in ds)))
             t["pnp"] += time.perf_counter() - t1
+        return detections, per_obj
 
-        estimates: Dict[str, ObjectEstimate] = {}
-        for name in cat.names():
-            obs = per_obj.get(name)
-            if not obs:
-                continue
+    def _estimate(self, name: str, obs, views, depths, t: Dict[str, float], warn) -> Optional[ObjectEstimate]:
+        """One object's estimate from its camera measurements: weighted marker pose, ICP on the
+        depth around it, then the sanity checks (ICP far from the markers, outside the workspace)."""
+        cfg, cat = self.config, self.catalogue
+        t0 = time.perf_counter()
+        marker_pose = _average_poses([o[1] for o in obs], [o[3] / (0.1 + o[2]) for o in obs])
+        t["pnp"] += time.perf_counter() - t0
+        est = ObjectEstimate(
+            name, marker_pose, marker_pose, tuple(o[0].name for o in obs),
+            tuple(sorted({i for o in obs for i in o[4]})), float(np.mean([o[2] for o in obs])),
+        )
+        if cfg.use_icp:
             t0 = time.perf_counter()
-            marker_pose = _average_poses([o[1] for o in obs], [o[3] / (0.1 + o[2]) for o in obs])
-            t["pnp"] += time.perf_counter() - t0
-            est = ObjectEstimate(
-                name, marker_pose, marker_pose, tuple(o[0].name for o in obs),
-                tuple(sorted({i for o in obs for i in o[4]})), float(np.mean([o[2] for o in obs])),
-            )
-            if cfg.use_icp:
-                t0 = time.perf_counter()
-                model = self.model(name)
-                pts = self.object_points(views, depths, name, marker_pose)
-                t1 = time.perf_counter()
-                t["backproject"] += t1 - t0
-                est.icp = refine_icp(pts, model, marker_pose, cfg.icp, cat.get(name).symmetry)
-                est.pose = est.icp.pose
-                t["icp"] += time.perf_counter() - t1
-                if not est.icp.accepted and (est.icp.shift_m > cfg.icp_disagree_m or est.icp.turn_deg > cfg.icp_disagree_deg):
-                    warn(f"camera(s) {list(est.cameras)}: object {name!r}: the depth fits {est.icp.shift_m * 1000:.0f} mm / "
-                         f"{est.icp.turn_deg:.0f} deg away from the marker pose; depth and marker contradict, not measured")
-                    continue
-            lo, hi = np.asarray(cfg.workspace_min_m), np.asarray(cfg.workspace_max_m)
-            if not (np.all(est.pose.p >= lo) and np.all(est.pose.p <= hi)):
-                warn(f"camera(s) {list(est.cameras)}: object {name!r} measured at {np.round(est.pose.p, 2).tolist()} m, "
-                     f"outside the workspace {lo.tolist()}..{hi.tolist()} m; not measured")
-                continue
-            estimates[name] = est
-
-        own_tracker = tracker if tracker is not None else Tracker()
-        own_tracker.update({n: Measurement(e.pose, 1.0, e.cameras) for n, e in estimates.items()}, step)
-        graph = graph_from_tracker(cat, own_tracker, estimates, tuple(msgs))
-        timings = {k: 1000.0 * v for k, v in t.items()}
-        timings["total"] = sum(timings.values())
-        # CPU seconds of this process: on a shared machine wall time mostly measures the neighbours
-        timings["total_cpu"] = 1000.0 * (time.process_time() - cpu0)
-        return PerceptionResult(graph, estimates, detections, timings, tuple(msgs))
+            model = self.model(name)
+            pts = self.object_points(views, depths, name, marker_pose)
+            t1 = time.perf_counter()
+            t["backproject"] += t1 - t0
+            est.icp = refine_icp(pts, model, marker_pose, cfg.icp, cat.get(name).symmetry)
+            est.pose = est.icp.pose
+            t["icp"] += time.perf_counter() - t1
+            if not est.icp.accepted and (est.icp.shift_m > cfg.icp_disagree_m or est.icp.turn_deg > cfg.icp_disagree_deg):
+                warn(f"camera(s) {list(est.cameras)}: object {name!r}: the depth fits {est.icp.shift_m * 1000:.0f} mm / "
+                     f"{est.icp.turn_deg:.0f} deg away from the marker pose; depth and marker contradict, not measured")
+                return None
+        lo, hi = np.asarray(cfg.workspace_min_m), np.asarray(cfg.workspace_max_m)
+        if not (np.all(est.pose.p >= lo) and np.all(est.pose.p <= hi)):
+            warn(f"camera(s) {list(est.cameras)}: object {name!r} measured at {np.round(est.pose.p, 2).tolist()} m, "
+                 f"outside the workspace {lo.tolist()}..{hi.tolist()} m; not measured")
+            return None
+        return est
 
 
 def graph_from_tracker(catalogue, tracker: Tracker, estimates: Dict[str, ObjectEstimate], msgs=()) -> SceneGraph:

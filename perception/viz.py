@@ -11,9 +11,9 @@ from typing import Dict, Optional
 
 import numpy as np
 
+from opa_tasks.arrays import project
 from opa_tasks.poses import Pose
 from perception.camera import CameraView, camera_views
-from perception.marker_pose import project
 from perception.pipeline import Perceiver, PerceptionConfig, PerceptionResult
 
 AXIS_COLOURS = ((255, 0, 0), (0, 200, 0), (0, 80, 255))  # RGB
@@ -65,7 +65,8 @@ def render_debug(task: str, seed: int, out: str, width=None, height=None, cams=(
                  config: PerceptionConfig = PerceptionConfig(), occlude: bool = False) -> Path:
     import cv2
 
-    from perception.evaluation import make_env, scene_options, occluding_postures, render_with_qpos
+    from perception.eval_env import make_env, scene_options
+    from perception.occlusion import occluding_postures, render_with_qpos
     from perception.tracker import Tracker
 
     path = Path(out)

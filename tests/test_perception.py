@@ -10,11 +10,13 @@ import pytest
 
 from opa.bench.perception import _to_numpy
 from perception.camera import camera_views
+from perception.eval_env import make_env
 from perception.marker_detection import detect_markers
-from perception.evaluation import make_env, occluding_postures, render_with_qpos, visible_tags
 from perception.metrics import rotation_error_deg, translation_error_mm
+from perception.occlusion import occluding_postures, render_with_qpos
 from perception.pipeline import (Perceiver, PerceptionConfig, PerceptionWarning, ground_truth_scene_graph,
                                  scene_graph_from_observation)
+from perception.scoring import visible_tags
 from perception.tracker import Tracker
 
 TASK = "OPA-CanInspection-v1"
@@ -208,7 +210,8 @@ def test_other_task_scenes_within_tolerance(task):
 
 
 def test_eval_runs_on_overridden_cameras_and_reports_the_public_keys():
-    from perception.evaluation import CameraOverride, EvalConfig, evaluate
+    from perception.eval_env import CameraOverride
+    from perception.evaluation import EvalConfig, evaluate
 
     cam = CameraOverride("cam_overhead", (0.0, 0.0, 1.2), (0.1, 0.0, 0.0))
     out = evaluate(EvalConfig("OPA-ScanItem-v1", seed=3, n=1, width=320, height=240, cameras=(cam,), occlusion=False),

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from opa.bench.perception import _to_numpy
-from perception.evaluation import make_env
+from perception.eval_env import make_env
 from perception.metrics import translation_error_mm
 from perception.pipeline import PerceptionWarning, scene_graph_from_observation
 from perception.tracker import Tracker

@@ -5,10 +5,11 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from opa_tasks.markers import tag_corners_in_marker_frame
 from opa_tasks.poses import Pose
-from perception.evaluation import CameraOverride
+from perception.eval_env import CameraOverride
 from perception.marker_detection import detect_markers
-from perception.marker_pose import solve_tag_pnp, tag_corner_points
+from perception.marker_pose import solve_tag_pnp
 from perception.metrics import add, add_s, box_symmetries, rotation_error_deg
 from perception.tracker import Measurement, Tracker
 
@@ -84,7 +85,7 @@ def test_detection_rejects_bad_images_and_finds_nothing_in_blank_ones():
 def test_pnp_recovers_a_projected_tag_and_checks_intrinsics():
     K = np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
     T = _rot("x", 20, (0.02, -0.01, 0.5)).matrix()
-    pc = tag_corner_points(0.05) @ T[:3, :3].T + T[:3, 3]
+    pc = tag_corners_in_marker_frame(0.05) @ T[:3, :3].T + T[:3, 3]
     uv = (pc @ K.T)[:, :2] / pc[:, 2:3]
     r = solve_tag_pnp(uv, 0.05, K)
     cands = [r.T] + ([r.T_alt] if r.T_alt is not None else [])
@@ -101,7 +102,7 @@ def test_camera_override_parsing():
 
 
 def test_bad_task_and_camera_size_are_clear_errors():
-    from perception.evaluation import make_env, sensor_overrides
+    from perception.eval_env import make_env, sensor_overrides
 
     with pytest.raises(ValueError, match="--task: unknown task 'OPA-Nope-v1'.*OPA-CanInspection-v1"):
         make_env("OPA-Nope-v1")

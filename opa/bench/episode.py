@@ -62,7 +62,7 @@ def control_step_times(env, agent, ik, planner, graph, steps: int = 40, ik_iters
 def run_bench(task: str, agent, seeds: Sequence[int] = BENCH_SCENE_SEEDS, perception_episodes: int = 1) -> dict:
     import torch
 
-    from opa.dataset.record import make_env
+    from opa_tasks import make as make_env
     from opa.planner import Planner
     from opa.runner import RunnerConfig, run_episode
     from perception.pipeline import ground_truth_scene_graph

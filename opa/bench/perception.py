@@ -13,10 +13,10 @@ from typing import Dict, List
 
 import numpy as np
 
+from opa_tasks.arrays import project, to_numpy
 from perception.camera import camera_views
 from perception.depth import check_depth
 from perception.marker_detection import detect_markers
-from perception.marker_pose import project
 from perception.metrics import rotation_error_deg, translation_error_mm
 from perception.pipeline import Perceiver, PerceptionConfig
 from perception.refinement import refine_icp
@@ -33,8 +33,7 @@ def _median_ms(fn, reps: int) -> float:
 
 def _to_numpy(obs: dict) -> dict:
     """A plain-numpy copy of the sensor part of an observation (what a real robot would hand over)."""
-    conv = lambda v: v.detach().cpu().numpy() if hasattr(v, "detach") else np.asarray(v)  # noqa: E731
-    return {k: {c: {n: conv(a) for n, a in d.items()} for c, d in obs[k].items()} for k in ("sensor_data", "sensor_param")}
+    return {k: to_numpy(obs[k]) for k in ("sensor_data", "sensor_param")}
 
 
 def corner_errors(views, catalogue, gt, backend: str) -> List[float]:
@@ -70,7 +69,7 @@ def _pose_errors(perceiver: Perceiver, obs, catalogue, gt) -> Dict[str, float]:
 
 def bench(task: str, seed: int, reps: int, width=None, height=None, cams=(), config: PerceptionConfig = PerceptionConfig(),
           scene: str = "train") -> dict:
-    from perception.evaluation import make_env, scene_options
+    from perception.eval_env import make_env, scene_options
 
     if reps < 1:
         raise ValueError(f"--reps: need at least 1, got {reps}")

@@ -18,16 +18,14 @@ def _timed(fn, runs: int) -> float:
 
 
 def bench_task(task_id: str, runs: int = 5, seeds: int = 20) -> Dict[str, object]:
-    import gymnasium as gym
-
-    import opa_tasks  # noqa: F401
+    from opa_tasks import make
     from opa_tasks.visibility import expected_visible
     from perception.marker_detection import detect_markers
 
     timings = {}
     markers = {}
     for mode in ("state", "rgbd"):
-        env = gym.make(task_id, obs_mode=mode, render_backend="cpu")
+        env = make(task_id, obs_mode=mode)
         u = env.unwrapped
         env.reset(seed=0)  # first reset compiles shaders / warms caches: not timed
         reset = _timed(lambda i: env.reset(seed=i, options={"scene": "new", "scene_seed": i}), runs)

@@ -59,8 +59,7 @@ def _demo_run(args) -> int:
     check_int(args.new_scenes, "--new-scenes", 1, 100)
     _single_thread()
     from opa.demo import NEW_SCENE_SEEDS, DemoConfig, format_table, run_demo
-    from opa_tasks.preference import Preference
-    from opa_tasks.registration import load_task_module
+    from opa_tasks import parse_preference
 
     if args.new_scenes < 1:
         raise ValueError(f"--new-scenes must be >= 1, got {args.new_scenes}")
@@ -70,10 +69,7 @@ def _demo_run(args) -> int:
         raise ValueError(f"--budget-s must be a number of seconds > 0, got {args.budget_s}")
     if args.perturbation_index < 0:
         raise ValueError(f"--perturbation-index must be >= 0, got {args.perturbation_index}")
-    pref = None
-    if args.preference is not None:
-        env_cls = _env_class(load_task_module(args.task))
-        pref = Preference.from_json(args.preference, base=env_cls.DEFAULT_PREFERENCE)
+    pref = None if args.preference is None else parse_preference(args.task, args.preference)
     adapt_objects = None
     if args.adapt_objects is not None:
         adapt_objects = tuple(n.strip() for n in args.adapt_objects.split(",") if n.strip())
@@ -104,15 +100,6 @@ def _demo_run(args) -> int:
     return 0
 
 
-def _env_class(module):
-    from opa_tasks.base import OPATaskEnv
-
-    for v in vars(module).values():
-        if isinstance(v, type) and issubclass(v, OPATaskEnv) and v is not OPATaskEnv and hasattr(v, "DEFAULT_PREFERENCE"):
-            return v
-    raise ValueError(f"task module {module.__name__} defines no OPA task env")
-
-
 # --- opa dataset ----------------------------------------------------------------------------------
 def _record_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--task", type=_task, required=True, help="task id")
@@ -134,12 +121,9 @@ def _record_run(args) -> int:
 
     from opa.dataset.record import record_dataset
     from opa.runner import load_agent
-    from opa_tasks.preference import Preference
-    from opa_tasks.registration import load_task_module
+    from opa_tasks import parse_preference
 
-    pref = None
-    if args.preference is not None:
-        pref = Preference.from_json(args.preference, base=_env_class(load_task_module(args.task)).DEFAULT_PREFERENCE)
+    pref = None if args.preference is None else parse_preference(args.task, args.preference)
     t0 = time.perf_counter()
     bar = tqdm(total=args.n, desc="recording", disable=not sys.stderr.isatty())
     try:

@@ -36,7 +36,7 @@ def _perception_config(args):
 
 
 def _cameras(args):
-    from perception.evaluation import CameraOverride
+    from perception.eval_env import CameraOverride
 
     return tuple(CameraOverride.parse(t) for t in args.camera_pose)
 

@@ -30,6 +30,8 @@ import numpy as np
 from opa.cli.framework import remove_stale_temp_dirs
 from opa.dataset.format import (PerturbationDataset, atomic_move, load_actions, load_dataset, load_env_states, refuse_overwrite,
                          split_state, state_at, write_fail_labels, write_perturbation)
+from opa_tasks import make
+from opa_tasks.arrays import to_numpy
 from opa_tasks.poses import Pose
 
 SOURCE_DESC = ("OPA closed loop (pretrained policy, ground-truth scene graph, mink IK, pd_joint_pos) in the "
@@ -37,19 +39,6 @@ SOURCE_DESC = ("OPA closed loop (pretrained policy, ground-truth scene graph, mi
                "effector to the hidden preference; when the human lets go the policy carries on to the goal. "
                "success = the task's success condition (goal reached and preference met at some step); "
                "fail is always False (the tasks define no failure condition).")
-
-
-def make_env(task: str, **kwargs):
-    import gymnasium as gym
-
-    import opa_tasks  # noqa: F401  (registers the OPA tasks)
-
-    kwargs.setdefault("obs_mode", "state")
-    kwargs.setdefault("render_backend", "cpu")
-    try:
-        return gym.make(task, **kwargs)
-    except gym.error.Error as exc:
-        raise ValueError(f"unknown task {task!r} ({exc})") from exc
 
 
 def record_dataset(task: str, n: int, seed: int, out, *, agent, overwrite: bool = False,
@@ -76,7 +65,7 @@ def record_dataset(task: str, n: int, seed: int, out, *, agent, overwrite: bool 
     remove_stale_temp_dirs(out.parent, ".record-")
     tmp = Path(tempfile.mkdtemp(prefix=f".record-{os.getpid()}-", dir=out.parent))
     try:
-        env = make_env(task)
+        env = make(task)
         rec = RecordEpisode(env, output_dir=str(tmp), trajectory_name=out.stem, save_video=False,
                             source_type="human", source_desc=SOURCE_DESC)
         u = env.unwrapped
@@ -175,7 +164,7 @@ def replay_dataset(path, task: Optional[str] = None, progress: Optional[Callable
     """Restore each recorded state, apply the recorded action, compare with the next recorded state."""
     ds = load_dataset(path, task)
     kwargs = {k: v for k, v in ds.env_kwargs.items() if k in ("obs_mode", "control_mode", "sim_backend", "reward_mode")}
-    env = make_env(ds.env_id, **kwargs)
+    env = make(ds.env_id, **kwargs)
     u = env.unwrapped
     per_ep, vel_err, pose_err, steps = [], 0.0, 0.0, 0
     try:
@@ -190,7 +179,7 @@ def replay_dataset(path, task: Optional[str] = None, progress: Optional[Callable
             for t in range(len(actions)):
                 u.set_state_dict(state_at(states, t))
                 env.step(actions[t])
-                c, v = split_state({k: v for k, v in _np(u.get_state_dict()).items() if k in states})
+                c, v = split_state({k: v for k, v in to_numpy(u.get_state_dict()).items() if k in states})
                 err = max(err, float(np.abs(c[0] - conf[t + 1]).max()))
                 vel_err = max(vel_err, float(np.abs(v[0] - vel[t + 1]).max()))
             pert = ep.perturbation
@@ -204,7 +193,3 @@ def replay_dataset(path, task: Optional[str] = None, progress: Optional[Callable
     finally:
         env.close()
     return ReplayReport(str(ds.h5_path), len(ds.episodes), steps, max(per_ep), vel_err, pose_err, per_ep)
-
-
-def _np(d):
-    return {k: (_np(v) if isinstance(v, dict) else v.cpu().numpy() if hasattr(v, "cpu") else np.asarray(v)) for k, v in d.items()}

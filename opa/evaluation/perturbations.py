@@ -21,21 +21,13 @@ from typing import Dict, List, Sequence
 
 import numpy as np
 
+from opa_tasks import shipped_dataset
 from opa_tasks.feedback import Perturbation
 from opa_tasks.poses import Pose
 from opa_tasks.preference import Preference
 
 PER_TRIAL = 10  # FERL and Unified get ten corrections, OPA and Online one (the paper's protocol)
 REPO = Path(__file__).resolve().parents[2]
-DATA_DIR = REPO / "opa_tasks" / "data"
-
-
-def shipped_dataset(task: str):
-    """Path of the task's shipped perturbation dataset, or None."""
-    if not DATA_DIR.is_dir():
-        return None
-    hits = sorted(p for p in DATA_DIR.glob("*.h5") if task.lower().replace("-", "_") in p.stem.lower().replace("-", "_"))
-    return hits[0] if hits else None
 
 
 def _same_preference(a: Preference, b: Preference) -> bool:
@@ -48,8 +40,9 @@ def resolve_source(source: str, task: str, preference: Preference) -> str:
     if source == "kinematic":
         return "kinematic"
     if source == "auto":
-        path = shipped_dataset(task)
-        if path is None:
+        try:
+            path = shipped_dataset(task)
+        except FileNotFoundError:  # no dataset shipped for the task: kinematic perturbations
             return "kinematic"
         from opa.dataset.format import load_dataset
 

@@ -21,23 +21,13 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Dict, List, Optional, Tuple
 
+from opa_tasks import make, task_class
 from opa_tasks.poses import Pose
 from opa_tasks.preference import Preference
 from policies.baselines.base import PlanningScene
 
 SCENE_SET_RANDOM = "random"
 MAX_TRIES_PER_SCENE = 5  # random scenes tried per scene kept, before the preference is called infeasible
-
-
-def task_class(task: str):
-    """The env class of a task id (ValueError listing the known ids)."""
-    from opa_tasks.registration import TASKS, load_task_module
-
-    mod = load_task_module(task)  # raises ValueError for an unknown id
-    for obj in vars(mod).values():
-        if isinstance(obj, type) and getattr(obj, "CATALOGUE", None) is not None and obj.CATALOGUE.task_id == task:
-            return obj
-    raise ValueError(f"task module of {task!r} defines no env class; known tasks: {sorted(TASKS)}")
 
 
 def scene_sets(task: str) -> Tuple[str, ...]:
@@ -155,12 +145,11 @@ def build_scenes(task: str, n_new: int, seed: int, poses: str, preference: Optio
     (and kept out of the list) instead of replaced (`opa tasks stats`); with
     poses="perception" every scene graph comes from one RGB-D frame of the task's cameras at reset
     (the robot at its start pose)."""
-    from opa.dataset.record import make_env
     from opa.evaluation.metrics import Tolerances
     from policies.planning.ik import PandaIK
 
     check_scene_set(task, scene_set)
-    env = make_env(task, obs_mode="rgbd" if poses == "perception" else "state")
+    env = make(task, obs_mode="rgbd" if poses == "perception" else "state")
     report = SceneSetReport(scene_set)
     try:
         u = env.unwrapped
@@ -168,14 +157,14 @@ def build_scenes(task: str, n_new: int, seed: int, poses: str, preference: Optio
         ik = PandaIK(Pose.from_sapien(u.agent.robot.pose))
         base = {} if preference is None else {"preference": preference}
 
-        def make(kind, opts, s, label):
+        def scene(kind, opts, s, label):
             obs, _ = env.reset(seed=int(seed), options={**opts, **base})
             sc = _eval_scene(env, obs, kind, s, label, poses == "perception", steps)
             if progress is not None:
                 progress(kind, label)
             return sc
 
-        train = make("original", {"scene": "train"}, None, "original")
+        train = scene("original", {"scene": "train"}, None, "original")
         pref_txt = train.preference.to_dict()
         if check and not feasible(train, ik, u.catalogue, tol)[0]:
             raise ValueError(f"--preference {pref_txt} is infeasible for {task}: no plan meets it in the training scene")
@@ -185,7 +174,7 @@ def build_scenes(task: str, n_new: int, seed: int, poses: str, preference: Optio
             for s in candidates:
                 if len(out) - 1 >= n_new:
                     break
-                sc = make("new", {"scene": "new", "scene_seed": int(s)}, s, f"new-{s}")
+                sc = scene("new", {"scene": "new", "scene_seed": int(s)}, s, f"new-{s}")
                 ok = not check or feasible(sc, ik, u.catalogue, tol)[0]
                 (report.kept if ok else report.rejected).append(sc.label)
                 if ok:
@@ -196,7 +185,7 @@ def build_scenes(task: str, n_new: int, seed: int, poses: str, preference: Optio
                                  f"(needed {n_new}); rejected: {report.rejected[:5]}...")
         else:
             for i, layout in enumerate(u.scene_set(scene_set)):
-                sc = make("new", {"scene": "new", "layout": layout}, i, f"{scene_set}-{i}")
+                sc = scene("new", {"scene": "new", "layout": layout}, i, f"{scene_set}-{i}")
                 if check and not feasible(sc, ik, u.catalogue, tol)[0]:
                     raise ValueError(f"--scene-set {scene_set}: scene {i} of {task} is infeasible for preference "
                                      f"{pref_txt} (no plan meets it); choose another preference or scene set")
