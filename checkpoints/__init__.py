@@ -5,7 +5,6 @@ $XDG_CACHE_HOME/opa or ~/.cache/opa) -> a checksummed, resumable download. See d
 """
 from __future__ import annotations
 
-import argparse
 from pathlib import Path
 from typing import Any, Optional
 
@@ -13,7 +12,7 @@ from checkpoints.download import CacheNotWritable, ChecksumError, DownloadError,
 from checkpoints.manifest import CheckpointEntry, Manifest, ManifestError
 from checkpoints.resolution import DEFAULT_MANIFEST, Registry, default_cache_dir
 
-__all__ = ["load", "path", "resolve", "add_checkpoint_argument", "Registry", "RetryPolicy", "CheckpointEntry", "Manifest", "ManifestError",
+__all__ = ["load", "path", "resolve", "Registry", "RetryPolicy", "CheckpointEntry", "Manifest", "ManifestError",
            "DownloadError", "ChecksumError", "CacheNotWritable", "DEFAULT_MANIFEST", "default_cache_dir"]
 
 
@@ -36,11 +35,3 @@ def load(name: str, registry: Optional[Registry] = None) -> Any:
     from policies.opa.checkpoint_io import load_policy  # torch is heavy: import only when a policy is wanted
 
     return load_policy(resolve(name, registry))
-
-
-def add_checkpoint_argument(parser: argparse.ArgumentParser, default: Optional[str] = None,
-                            flag: str = "--checkpoint") -> None:
-    """The one `--checkpoint NAME|FILE` option for commands that need a policy; pass its value to `load`."""
-    parser.add_argument(flag, default=default, required=default is None,
-                        help="checkpoint name from checkpoints/manifest.json (see `opa checkpoints list`) "
-                             "or a policy file" + (f" (default: {default})" if default else ""))

@@ -167,9 +167,7 @@ def file_lock(lock_path: Path, log: Log = _stderr) -> Iterator[None]:
 def _fetch_once(opener, url: str, part: Path, size: int,
                 timeout_s: float, desc: str, progress: bool, deadline: Optional[_Deadline] = None) -> None:
     """One attempt: append to ``part`` from its current length until ``size`` bytes are there."""
-    import http.client  # network modules load on first download, keeping `opa --help` fast
-    import urllib.error
-    import urllib.request
+    import urllib.request  # network modules load on first download, keeping `opa --help` fast
 
     offset = part.stat().st_size if part.exists() else 0
     req = urllib.request.Request(url, headers={"User-Agent": _USER_AGENT})
@@ -178,8 +176,22 @@ def _fetch_once(opener, url: str, part: Path, size: int,
     if deadline is not None:
         deadline.check(part, size)
         timeout_s = deadline.timeout(timeout_s)
+    resp = _open(opener, req, timeout_s, offset, part)
+    with resp:
+        mode, offset = _resume_mode(resp, offset, part, size)
+        got = _copy_body(resp, part, mode, offset, size, timeout_s, desc, progress, deadline)
+    if got < size:
+        # http.client returns EOF (not an error) when the peer closes early; keep the .part to resume
+        raise _Retryable(f"connection closed after {got} of {size} bytes")
+
+
+def _open(opener, req, timeout_s: float, offset: int, part: Path):
+    """The response to `req`; what went wrong as `_Retryable` (try again) or `_UrlFailed` (next URL)."""
+    import http.client
+    import urllib.error
+
     try:
-        resp = opener.open(req, timeout=timeout_s)
+        return opener.open(req, timeout=timeout_s)
     except urllib.error.HTTPError as exc:
         exc.close()
         if exc.code == 416 and offset:  # our partial file is not a prefix the server knows: restart
@@ -200,53 +212,60 @@ def _fetch_once(opener, url: str, part: Path, size: int,
     except (ConnectionError, http.client.HTTPException, OSError) as exc:
         raise _Retryable(f"connection failed: {exc!r}") from None
 
-    with resp:
-        status = getattr(resp, "status", None) or 200  # file:// responses carry no status
-        mode = "ab"
-        if offset and status == 206:
-            m = _CONTENT_RANGE_RE.match(resp.headers.get("Content-Range", ""))
-            if not m or int(m.group(1)) != offset:
-                part.unlink(missing_ok=True)
-                raise _Retryable(f"server answered the resume from byte {offset} with "
-                                 f"Content-Range {resp.headers.get('Content-Range')!r}; restarting from zero")
-            if m.group(3) != "*" and int(m.group(3)) != size:
-                raise _UrlFailed(f"server offers a {m.group(3)}-byte file, the manifest expects {size} bytes")
-        else:
-            if offset:  # 200: the server ignored Range and sends the whole file
-                mode, offset = "wb", 0
-            length = resp.headers.get("Content-Length")
-            if length and length.isdigit() and int(length) != size:  # refuse before downloading it
-                raise _UrlFailed(f"server offers {length} bytes, the manifest expects {size} bytes")
-        got = offset
-        try:
-            from tqdm import tqdm
-            bar = tqdm(total=size, initial=offset, unit="B", unit_scale=True, unit_divisor=1024,
-                       desc=desc, disable=not progress, file=sys.stderr, leave=False)
-            with bar, open(part, mode) as out:
-                while True:
-                    chunk = resp.read1(_CHUNK)  # read1: what has arrived, so a stall loses nothing
-                    if not chunk:
-                        break
-                    got += len(chunk)
-                    if got > size:  # more bytes than the manifest promises: not our file
-                        raise _UrlFailed(f"server sent more than the expected {size} bytes")
-                    try:
-                        out.write(chunk)
-                    except OSError as exc:  # disk full etc.: not the network's fault, do not retry
-                        raise DownloadError(f"cannot write {part}: {exc}") from None
-                    bar.update(len(chunk))
-                    if deadline is not None:
-                        out.flush()
-                        deadline.check(part, size)
-                out.flush()
-                os.fsync(out.fileno())
-        except (TimeoutError, socket.timeout):
-            raise _Retryable(f"stalled: no data for {timeout_s:g} s after {got} of {size} bytes (timeout)") from None
-        except (ConnectionError, http.client.HTTPException, OSError) as exc:
-            raise _Retryable(f"transfer interrupted after {got} of {size} bytes: {exc!r}") from None
-    if got < size:
-        # http.client returns EOF (not an error) when the peer closes early; keep the .part to resume
-        raise _Retryable(f"connection closed after {got} of {size} bytes")
+
+def _resume_mode(resp, offset: int, part: Path, size: int):
+    """(file mode, offset) the body is written with: append for an honoured resume (206 with the
+    right Content-Range), from zero when the server sends the whole file; a size that contradicts
+    the manifest is refused before anything is downloaded."""
+    status = getattr(resp, "status", None) or 200  # file:// responses carry no status
+    if offset and status == 206:
+        m = _CONTENT_RANGE_RE.match(resp.headers.get("Content-Range", ""))
+        if not m or int(m.group(1)) != offset:
+            part.unlink(missing_ok=True)
+            raise _Retryable(f"server answered the resume from byte {offset} with "
+                             f"Content-Range {resp.headers.get('Content-Range')!r}; restarting from zero")
+        if m.group(3) != "*" and int(m.group(3)) != size:
+            raise _UrlFailed(f"server offers a {m.group(3)}-byte file, the manifest expects {size} bytes")
+        return "ab", offset
+    length = resp.headers.get("Content-Length")
+    if length and length.isdigit() and int(length) != size:
+        raise _UrlFailed(f"server offers {length} bytes, the manifest expects {size} bytes")
+    return ("wb", 0) if offset else ("ab", offset)  # 200 on a resume: the server ignored Range
+
+
+def _copy_body(resp, part: Path, mode: str, offset: int, size: int, timeout_s: float, desc: str, progress: bool,
+               deadline: Optional[_Deadline]) -> int:
+    """Write the response body to `part`; returns the bytes `part` then holds."""
+    import http.client
+
+    got = offset
+    try:
+        from tqdm import tqdm
+        bar = tqdm(total=size, initial=offset, unit="B", unit_scale=True, unit_divisor=1024,
+                   desc=desc, disable=not progress, file=sys.stderr, leave=False)
+        with bar, open(part, mode) as out:
+            while True:
+                chunk = resp.read1(_CHUNK)  # read1: what has arrived, so a stall loses nothing
+                if not chunk:
+                    break
+                got += len(chunk)
+                if got > size:  # more bytes than the manifest promises: not our file
+                    raise _UrlFailed(f"server sent more than the expected {size} bytes")
+                try:
+                    out.write(chunk)
+                except OSError as exc:  # disk full etc.: not the network's fault, do not retry
+                    raise DownloadError(f"cannot write {part}: {exc}") from None
+                bar.update(len(chunk))
+                if deadline is not None:
+                    out.flush()
+                    deadline.check(part, size)
+            out.flush()
+            os.fsync(out.fileno())
+    except (TimeoutError, socket.timeout):
+        raise _Retryable(f"stalled: no data for {timeout_s:g} s after {got} of {size} bytes (timeout)") from None
+    except (ConnectionError, http.client.HTTPException, OSError) as exc:
+        raise _Retryable(f"transfer interrupted after {got} of {size} bytes: {exc!r}") from None
+    return got
 
 
 def download_verified(urls: Sequence[str], dest: Path, sha256: str, size: int, *,

@@ -170,7 +170,8 @@ def _run_register(args: argparse.Namespace) -> int:
     return 0
 
 
-MODEL_CARD = Path(__file__).resolve().parent / "MODEL_CARD.md"
+# the card ships next to the manifest in the checkpoints package (this module moved to opa/cli/)
+MODEL_CARD = Path(__file__).resolve().parents[2] / "checkpoints" / "MODEL_CARD.md"
 
 
 def _facts(reg, e) -> str:

@@ -5,7 +5,7 @@ import argparse
 import json
 from pathlib import Path
 
-from opa.cli.framework import MAX_SEED, Command, check_int, check_output_dir, check_output_file
+from opa.cli.framework import MAX_SEED, Command, add_checkpoint_argument, check_int, check_output_dir, check_output_file
 
 
 def _args(p: argparse.ArgumentParser) -> None:
@@ -34,7 +34,7 @@ def _args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--clock", default="work", choices=("work", "wall"),
                    help="budget clock: 'work' (deterministic, calibrated seconds; default) or 'wall' (wall-clock time)")
     p.add_argument("--steps", type=int, default=30, help="waypoints of a baseline's planned trajectory")
-    p.add_argument("--checkpoint", default="opa_3d", help="OPA policy checkpoint (manifest name or file)")
+    add_checkpoint_argument(p, "opa_3d", "OPA policy checkpoint (manifest name or file)")
     p.add_argument("--workers", type=int, default=1, help="parallel worker processes (each single-threaded)")
     p.add_argument("--json", required=True, help="results file (resumed if it exists with the same configuration)")
     p.add_argument("--plots", default=None, help="folder for generalization.png and loss_vs_time.png")
@@ -180,7 +180,7 @@ def _calibrate_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--budget", type=float, default=3.0, help="work budget per adaptation, seconds (default 3)")
     p.add_argument("--repeats", type=int, default=3, help="repeats per method; the smallest cost per unit is kept (default 3)")
     p.add_argument("--steps", type=int, default=30, help="plan waypoints (default 30)")
-    p.add_argument("--checkpoint", default="opa_3d", help="OPA checkpoint name or file (default opa_3d)")
+    add_checkpoint_argument(p, "opa_3d", "OPA checkpoint name or file (default opa_3d)")
     p.add_argument("--json", default=None, help="also write the measured costs to this JSON file")
 
 

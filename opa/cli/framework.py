@@ -230,3 +230,10 @@ def remove_stale_temp_dirs(parent: Path, prefix: str) -> None:
             shutil.rmtree(d, ignore_errors=True)
         except PermissionError:  # alive, someone else's
             pass
+
+
+def add_checkpoint_argument(parser: argparse.ArgumentParser, default: str, help: str) -> None:
+    """The one `--checkpoint NAME|FILE` option of every command that needs a policy (a manifest
+    name or a policy file; the command passes the value to `checkpoints.load` / `checkpoints.resolve`).
+    Each command keeps its own default and help text."""
+    parser.add_argument("--checkpoint", default=default, help=help)

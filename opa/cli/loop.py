@@ -11,7 +11,7 @@ import sys
 import time
 from pathlib import Path
 
-from opa.cli.framework import MAX_SEED, Command, Interrupted, check_int, check_output_dir, check_output_file, write_json
+from opa.cli.framework import MAX_SEED, Command, add_checkpoint_argument, Interrupted, check_int, check_output_dir, check_output_file, write_json
 
 DEFAULT_TASK = "OPA-CanInspection-v1"
 DEFAULT_CHECKPOINT = "opa_3d"
@@ -35,7 +35,7 @@ def _task(value: str) -> str:
 # --- opa demo -------------------------------------------------------------------------------------
 def _demo_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--task", type=_task, default=DEFAULT_TASK, help=f"task id (default {DEFAULT_TASK})")
-    p.add_argument("--checkpoint", default=DEFAULT_CHECKPOINT, help="checkpoint name for checkpoints.load (default %(default)s)")
+    add_checkpoint_argument(p, DEFAULT_CHECKPOINT, "checkpoint name for checkpoints.load (default %(default)s)")
     p.add_argument("--out", default="runs/demo", help="output folder for demo.mp4, paths.png, demo.json (default %(default)s)")
     p.add_argument("--json", default=None, help="also write the before/after table as JSON to this file")
     p.add_argument("--preference", default=None,
@@ -106,7 +106,7 @@ def _record_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--n", type=int, required=True, help="number of perturbation episodes")
     p.add_argument("--seed", type=int, default=0, help="base seed (episode i uses seed + i; default 0)")
     p.add_argument("--out", required=True, help="output .h5 (a .json is written next to it)")
-    p.add_argument("--checkpoint", default=DEFAULT_CHECKPOINT, help="policy that runs before the human steps in (default %(default)s)")
+    add_checkpoint_argument(p, DEFAULT_CHECKPOINT, "policy that runs before the human steps in (default %(default)s)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing file")
     p.add_argument("--preference", default=None,
                    help="hidden preference as JSON, the same as `opa demo --preference` (missing keys from the task default)")
@@ -186,7 +186,7 @@ def _replay_run(args) -> int:
 # --- opa bench episode ----------------------------------------------------------------------------
 def _bench_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--task", type=_task, default=DEFAULT_TASK, help=f"task id (default {DEFAULT_TASK})")
-    p.add_argument("--checkpoint", default=DEFAULT_CHECKPOINT, help="checkpoint name (default %(default)s)")
+    add_checkpoint_argument(p, DEFAULT_CHECKPOINT, "checkpoint name (default %(default)s)")
     p.add_argument("--json", default=None, help="write the figures as JSON to this file")
     p.add_argument("--perception-episodes", type=int, default=1, help="episodes with perception every step (default 1)")
 

@@ -9,7 +9,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from opa.cli.framework import MAX_SEED, Command, Interrupted, check_int, check_output_dir, check_output_file, write_json
+from opa.cli.framework import MAX_SEED, Command, add_checkpoint_argument, Interrupted, check_int, check_output_dir, check_output_file, write_json
 
 
 def _data_args(p: argparse.ArgumentParser) -> None:
@@ -96,7 +96,7 @@ def _train_run(args: argparse.Namespace) -> int:
 
 
 def _eval_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--checkpoint", default="opa_3d", help="registry name (opa_3d, opa_2d) or checkpoint file")
+    add_checkpoint_argument(p, "opa_3d", "registry name (opa_3d, opa_2d) or checkpoint file")
     p.add_argument("--n", type=int, default=200, help="held-out scenes")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--budget", type=float, default=1.0, help="adaptation time budget per scene (s)")
@@ -130,7 +130,7 @@ def _eval_run(args: argparse.Namespace) -> int:
 
 
 def _bench_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--checkpoint", default="opa_3d", help="registry name or checkpoint file")
+    add_checkpoint_argument(p, "opa_3d", "registry name or checkpoint file")
     p.add_argument("--json", type=Path, default=None)
     p.add_argument("--repeats", type=int, default=200, help="forward calls per object count")
     p.add_argument("--scenes", type=int, default=10, help="synthetic scenes per restart count for the adaptation timing")
@@ -154,7 +154,7 @@ def _bench_run(args: argparse.Namespace) -> int:
 
 
 def _viz_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--checkpoint", default="opa_2d", help="a 2-D checkpoint (registry name or file)")
+    add_checkpoint_argument(p, "opa_2d", "a 2-D checkpoint (registry name or file)")
     p.add_argument("--out", type=Path, default=Path("runs/viz"), help="directory for the PNGs")
     p.add_argument("--seed", type=int, default=0)
 
