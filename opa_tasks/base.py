@@ -26,10 +26,11 @@ from mani_skill.sensors.camera import CameraConfig
 from mani_skill.utils import common, sapien_utils
 from mani_skill.utils.structs.types import SimConfig
 
+from opa_tasks.arrays import to_numpy
 from opa_tasks.building import build_object
 from opa_tasks.catalogue import TaskCatalogue
-from opa_tasks.poses import Pose
-from opa_tasks.preference import Preference
+from opa_tasks.poses import Pose, quat_about
+from opa_tasks.preference import ANGLE_TOLERANCE_RAD, DISTANCE_TOLERANCE_M, GOAL_RADIUS_M, Preference
 
 ROBOT_BASE = Pose(np.array([-0.615, 0.0, 0.0]), np.array([1.0, 0.0, 0.0, 0.0]))
 # TCP pointing straight down, fingers closing along world y (the Panda's usual top grasp)
@@ -54,7 +55,7 @@ class SceneLayout:
 
 def yaw_pose(x: float, y: float, z: float, yaw: float = 0.0) -> Pose:
     """Pose at (x, y, z) rotated by `yaw` (rad) about world z."""
-    return Pose(np.array([x, y, z]), np.array([np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)]))
+    return Pose(np.array([x, y, z]), quat_about("z", yaw))
 
 
 def at(x: float, y: float, z: float) -> Pose:
@@ -160,8 +161,7 @@ def _exact_pose(v: np.ndarray) -> Pose:
 
 def _layout_vec(mapping: Mapping[str, Any], key: str) -> np.ndarray:
     v = mapping[key]
-    v = v.cpu().numpy() if hasattr(v, "cpu") else np.asarray(v)
-    v = np.asarray(v, dtype=np.float64).reshape(-1)
+    v = to_numpy(v).astype(np.float64).reshape(-1)
     if v.size != 7:
         raise ValueError(f"env state '{TASK_STATE_KEY}/layout/{key}' must hold 7 values (x y z qw qx qy qz), got shape {np.shape(mapping[key])}")
     return v
@@ -182,9 +182,9 @@ class OPATaskEnv(BaseEnv):
     CATALOGUE: ClassVar[TaskCatalogue]
     DEFAULT_PREFERENCE: ClassVar[Preference]
     GRIP_WIDTH: ClassVar[float]  # finger opening (m, both fingers) that holds the carried object
-    GOAL_RADIUS: ClassVar[float] = 0.05  # carried object within this of its goal position -> goal reached
-    DISTANCE_TOLERANCE: ClassVar[float] = 0.05  # |distance - preference.distance| for "preference met"
-    ANGLE_TOLERANCE: ClassVar[float] = 0.35  # rad (20 deg)
+    GOAL_RADIUS: ClassVar[float] = GOAL_RADIUS_M  # carried object within this of its goal position -> goal reached
+    DISTANCE_TOLERANCE: ClassVar[float] = DISTANCE_TOLERANCE_M  # |distance - preference.distance| for "preference met"
+    ANGLE_TOLERANCE: ClassVar[float] = ANGLE_TOLERANCE_RAD  # rad (20 deg)
     CAMERA_RESOLUTION: ClassVar[Tuple[int, int]] = (640, 480)
     CAMERA_FOV: ClassVar[float] = 0.8  # vertical field of view (rad)
 
@@ -532,8 +532,7 @@ class OPATaskEnv(BaseEnv):
                 raise ValueError(f"env state '{TASK_STATE_KEY}/{key}' missing (task-state version {TASK_STATE_VERSION} has "
                                  f"{sorted(self._task_state())})")
             v = task[key]
-            v = v.cpu().numpy() if hasattr(v, "cpu") else np.asarray(v)
-            v = np.asarray(v, dtype=np.float64).reshape(-1)
+            v = to_numpy(v).astype(np.float64).reshape(-1)
             if v.size != n:
                 raise ValueError(f"env state '{TASK_STATE_KEY}/{key}' must hold {n} values for one env, got shape {np.shape(task[key])}")
             return v
@@ -600,7 +599,7 @@ class OPATaskEnv(BaseEnv):
         carried = self.carried_pose()
         target = Pose.from_sapien(self.objects[self.preference.target].pose)
         distance, dist_err, angle = (float(v[0]) for v in self.preference.errors(carried.p, carried.R, target))
-        met = dist_err < self.DISTANCE_TOLERANCE and (angle < self.ANGLE_TOLERANCE or not self.preference.care_orientation)
+        met = bool(self.preference.met(dist_err, angle, self.DISTANCE_TOLERANCE, self.ANGLE_TOLERANCE))
         goal_dist = carried.distance_to(self.goal_carried_pose)
         if not hasattr(self, "_pref_met_ever"):
             self._pref_met_ever = torch.zeros(1, dtype=torch.bool)

@@ -36,7 +36,7 @@ from opa_tasks.catalogue import (
     ring_markers,
     top_marker,
 )
-from opa_tasks.poses import Pose
+from opa_tasks.poses import Pose, quat_about
 from opa_tasks.preference import Preference
 from opa_tasks.registration import register_task
 
@@ -189,7 +189,7 @@ def inspector_pose(x: float, y: float, yaw: float, lean: float = 0.0) -> Pose:
 
     The torso centre is at (x, y); the body pivots about the soles, so its height drops with the lean.
     """
-    rot = yaw_pose(0, 0, 0, yaw) * Pose(np.zeros(3), np.array([np.cos(lean / 2), 0.0, np.sin(lean / 2), 0.0]))
+    rot = yaw_pose(0, 0, 0, yaw) * Pose(np.zeros(3), quat_about("y", lean))
     return Pose(np.array([x, y, FEET_BELOW * np.cos(lean) - TABLE_HEIGHT]), rot.q)
 
 
@@ -389,7 +389,7 @@ class CanInspectionEnv(OPATaskEnv):
 
     def _sample_preference(self, rng) -> Preference:
         yaw = np.pi + rng.uniform(-0.6, 0.6)
-        return Preference("inspector", float(rng.uniform(0.28, 0.45)), (float(np.cos(yaw / 2)), 0.0, 0.0, float(np.sin(yaw / 2))))
+        return Preference("inspector", float(rng.uniform(0.28, 0.45)), tuple(quat_about("z", yaw)))
 
     def _camera_poses(self):
         return {

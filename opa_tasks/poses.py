@@ -17,6 +17,8 @@ from typing import Sequence, Union
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from opa_tasks.arrays import to_numpy
+
 ArrayLike = Union[Sequence[float], np.ndarray]
 
 
@@ -71,20 +73,12 @@ class Pose:
     @staticmethod
     def from_sapien(pose) -> "Pose":
         """From a ``sapien.Pose`` or a ManiSkill batched ``Pose`` (first element is used)."""
-        p, q = pose.p, pose.q
-        p = p.cpu().numpy() if hasattr(p, "cpu") else np.asarray(p)
-        q = q.cpu().numpy() if hasattr(q, "cpu") else np.asarray(q)
-        return Pose(p.reshape(-1, 3)[0], q.reshape(-1, 4)[0])
+        return Pose(to_numpy(pose.p).reshape(-1, 3)[0], to_numpy(pose.q).reshape(-1, 4)[0])
 
     @staticmethod
     def from_mink(wxyz_xyz: ArrayLike) -> "Pose":
         v = np.asarray(wxyz_xyz, dtype=float).reshape(7)
         return Pose(v[4:], v[:4])
-
-    @staticmethod
-    def from_rvec_tvec(rvec: ArrayLike, tvec: ArrayLike) -> "Pose":
-        """From OpenCV's Rodrigues rotation vector and translation (camera-frame pose)."""
-        return Pose.from_rotation(Rotation.from_rotvec(np.asarray(rvec, dtype=float).reshape(3)), np.asarray(tvec).reshape(3))
 
     # --- conversions --------------------------------------------------------------------------
     @property
@@ -137,6 +131,6 @@ class Pose:
         return float((self.rotation.inv() * other.rotation).magnitude())
 
 
-def rotation_angle(a: Rotation, b: Rotation) -> float:
-    """Geodesic angle (rad) between two scipy rotations."""
-    return float((a.inv() * b).magnitude())
+def quat_about(axis: str, angle: float) -> np.ndarray:
+    """wxyz quaternion of a rotation by `angle` (rad) about the frame's "x", "y" or "z" axis."""
+    return xyzw_to_wxyz(Rotation.from_euler(axis, float(angle)).as_quat())

@@ -11,6 +11,11 @@ from opa_tasks.poses import Pose, _normalise_wxyz
 
 _JSON_KEYS = ("target", "distance", "relative_orientation_wxyz")
 
+# The success thresholds of every task (OPATaskEnv) and of the protocol's metrics, defined once.
+GOAL_RADIUS_M = 0.05  # carried object within this of its goal position -> goal reached
+DISTANCE_TOLERANCE_M = 0.05  # |distance - preference.distance| below this (and the angle below ...)
+ANGLE_TOLERANCE_RAD = 0.35  # ... this, 20 deg, when the preference cares) -> preference met
+
 
 @dataclass(frozen=True)
 class Preference:
@@ -61,6 +66,13 @@ class Preference:
         R_des = self.desired_orientation(target_pose).R
         cos = np.clip((np.einsum("ij,tij->t", R_des, R) - 1.0) / 2.0, -1.0, 1.0)
         return d, np.abs(d - self.distance), np.arccos(cos)
+
+    def met(self, distance_errors, angles, distance_tol: float = DISTANCE_TOLERANCE_M,
+            angle_tol: float = ANGLE_TOLERANCE_RAD) -> np.ndarray:
+        """Per pose, whether the preference is met: the distance error (from `errors`) below
+        `distance_tol` and, when the preference cares about orientation, the angle below `angle_tol`."""
+        close = np.asarray(distance_errors, dtype=float) < distance_tol
+        return close & (np.asarray(angles, dtype=float) < angle_tol) if self.care_orientation else close
 
     def to_dict(self) -> dict:
         return {

@@ -23,7 +23,7 @@ from opa_tasks.base import (
 )
 from opa_tasks.building import build_scenery, floor_parts, table_parts, wall_parts
 from opa_tasks.catalogue import ObjectSpec, ShapePart, TaskCatalogue, face_marker, register_catalogue, ring_markers, top_marker
-from opa_tasks.poses import Pose
+from opa_tasks.poses import Pose, quat_about
 from opa_tasks.preference import Preference
 from opa_tasks.registration import register_task
 
@@ -286,7 +286,7 @@ class ScanItemEnv(OPATaskEnv):
 
     def _sample_preference(self, rng) -> Preference:
         yaw = rng.uniform(-np.pi / 2, np.pi / 2)
-        return Preference("scanner", float(rng.uniform(0.2, 0.32)), (float(np.cos(yaw / 2)), 0.0, 0.0, float(np.sin(yaw / 2))))
+        return Preference("scanner", float(rng.uniform(0.2, 0.32)), tuple(quat_about("z", yaw)))
 
     def _camera_poses(self):
         return {

@@ -11,14 +11,11 @@ SMALL_CAMERAS = {"width": 320, "height": 240}
 
 
 def make_env(task_id: str, obs_mode: str = "rgbd", **kw):
-    import gymnasium as gym
+    import opa_tasks
 
-    import opa_tasks  # noqa: F401  (registers the tasks)
-
-    kw.setdefault("render_backend", "cpu")
     if obs_mode in ("rgbd", "rgb", "depth", "sensor_data"):
         kw.setdefault("sensor_configs", dict(SMALL_CAMERAS))
-    return gym.make(task_id, obs_mode=obs_mode, **kw)
+    return opa_tasks.make(task_id, obs_mode=obs_mode, **kw)
 
 
 @pytest.fixture(scope="session")

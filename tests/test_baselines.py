@@ -23,7 +23,7 @@ def setup():
 
 
 def _metrics(train, traj):
-    from opa.evaluation.scenes import task_class
+    from opa_tasks import task_class
 
     return trajectory_metrics(traj, train.planning.carried_offset, train.gt_poses, train.preference, train.goal_carried,
                               task_class(TASK).CATALOGUE)

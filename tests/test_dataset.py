@@ -7,7 +7,7 @@ import h5py
 import pytest
 
 from opa.dataset.format import load_dataset
-from opa.demo import shipped_dataset
+from opa_tasks import shipped_dataset
 
 TASK = "OPA-CanInspection-v1"
 TASKS = ("OPA-CanInspection-v1", "OPA-ScanItem-v1", "OPA-CupLowTable-v1")

@@ -14,7 +14,7 @@ NEW_SCENES = (101, 102, 103, 104, 105)
 def loop():
     import torch
 
-    from opa.dataset.record import make_env
+    from opa_tasks import make as make_env
     from policies.planning.ik import PandaIK
 
     torch.set_num_threads(1)
@@ -64,7 +64,8 @@ def test_unadapted_policy_reaches_the_goal_in_every_new_scene(loop):
 
 def test_adapting_from_a_shipped_perturbation_helps_in_training_and_new_scenes(loop):
     from opa.dataset.format import load_dataset
-    from opa.demo import _carried_frame, shipped_dataset
+    from opa.demo import _carried_frame
+    from opa_tasks import shipped_dataset
     from opa.planner import Planner
     from perception.pipeline import ground_truth_scene_graph
     from policies.opa.adapt import adapt

@@ -9,7 +9,7 @@ from opa_tasks.preference import Preference
 
 @pytest.fixture(scope="module")
 def env():
-    from opa.dataset.record import make_env
+    from opa_tasks import make as make_env
 
     e = make_env("OPA-CanInspection-v1")
     yield e

@@ -191,7 +191,7 @@ def _copy_shipped(task_id, dst, count=None):
     import json
     import shutil
 
-    from opa.demo import shipped_dataset
+    from opa_tasks import shipped_dataset
 
     src = shipped_dataset(task_id)
     h5, js = dst / src.name, dst / src.with_suffix(".json").name
@@ -260,7 +260,7 @@ def test_demo_random_action_from_a_plain_shell(tmp_path):
 def test_maniskill_trajectory_dataset_success_only_reads_the_shipped_dataset():
     from mani_skill.trajectory.dataset import ManiSkillTrajectoryDataset
 
-    from opa.demo import shipped_dataset
+    from opa_tasks import shipped_dataset
 
     for task_id in TASK_IDS:
         ds = ManiSkillTrajectoryDataset(str(shipped_dataset(task_id)), success_only=True)

@@ -8,7 +8,8 @@ from opa.cli import main
 from opa.evaluation.config import EvalConfig
 from opa.evaluation.metrics import METRICS, Tolerances, per_scene_values, score_executed, trajectory_metrics
 from opa.evaluation.results import ResultsFile
-from opa.evaluation.scenes import build_scenes, feasible, task_class
+from opa.evaluation.scenes import build_scenes, feasible
+from opa_tasks import task_class
 from opa_tasks.poses import Pose
 from policies.baselines.base import resample
 from policies.planning.ik import PandaIK

@@ -87,3 +87,31 @@ def test_opa_bench_tasks_json(tmp_path):
     assert set(r["timings_s"]) == {"state", "rgbd"} and all(v > 0 for m in r["timings_s"].values() for v in m.values())
     assert 0 <= r["markers"]["visible_detected_rate"] <= 1 and r["markers"]["visible_total"] > 0
     assert set(r["markers"]["object_detected_rate"]) == {"cup", "start_table", "middle_table", "end_table"}
+
+
+def test_front_door_task_class_dataset_and_preference():
+    """`opa_tasks.task_class` / `shipped_dataset` / `parse_preference`: the one rule per question,
+    a clear ValueError naming the task ids or the allowed targets for bad input."""
+    import opa_tasks
+    from opa_tasks.can_inspection import CanInspectionEnv
+
+    assert opa_tasks.task_class(TASK) is CanInspectionEnv
+    with pytest.raises(ValueError, match=r"unknown task 'OPA-Nope-v1'.*OPA-CanInspection-v1"):
+        opa_tasks.task_class("OPA-Nope-v1")
+    path = opa_tasks.shipped_dataset(TASK)
+    assert path.name == f"{TASK}.h5" and path.is_file()
+    with pytest.raises(ValueError, match="unknown task"):
+        opa_tasks.shipped_dataset("OPA-CanInspection")  # exact ids only, no fuzzy match
+    pref = opa_tasks.parse_preference(TASK, '{"distance": 0.3}')
+    default = CanInspectionEnv.DEFAULT_PREFERENCE
+    assert pref.distance == 0.3 and pref.target == default.target
+    assert pref.relative_orientation_wxyz == default.relative_orientation_wxyz
+    with pytest.raises(ValueError, match=r"'target' 'can' is not an object of .*allowed: \['inspector'"):
+        opa_tasks.parse_preference(TASK, '{"target": "can"}')  # the carried object cannot be the target
+
+
+def test_front_door_make_refuses_an_unknown_camera():
+    import opa_tasks
+
+    with pytest.raises(ValueError, match=r"has no camera .*cam_nope.*cameras: \[.*cam_left"):
+        opa_tasks.make(TASK, obs_mode="rgbd", sensor_configs={"cam_nope": {"width": 64}})

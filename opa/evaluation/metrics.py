@@ -29,7 +29,7 @@ import numpy as np
 from opa_tasks.catalogue import TaskCatalogue
 from opa_tasks.collision import CollisionProbe, check_path
 from opa_tasks.poses import Pose
-from opa_tasks.preference import Preference
+from opa_tasks.preference import ANGLE_TOLERANCE_RAD, DISTANCE_TOLERANCE_M, GOAL_RADIUS_M, Preference
 from policies.planning.trajopt import Trajectory
 
 METRICS = ("preference_success", "position_loss_m", "rotation_loss_rad", "rotation_at_closest_rad",
@@ -46,9 +46,9 @@ DENSIFY = 4  # metric points per plan segment
 class Tolerances:
     """The task's own success thresholds (OPATaskEnv.DISTANCE_TOLERANCE / ANGLE_TOLERANCE / GOAL_RADIUS)."""
 
-    distance_m: float = 0.05
-    angle_rad: float = 0.35
-    goal_radius_m: float = 0.05
+    distance_m: float = DISTANCE_TOLERANCE_M
+    angle_rad: float = ANGLE_TOLERANCE_RAD
+    goal_radius_m: float = GOAL_RADIUS_M
 
     @staticmethod
     def of_task(task_cls) -> "Tolerances":
@@ -90,16 +90,15 @@ def trajectory_metrics(tcp: Trajectory, carried_offset: Pose, gt_poses: Dict[str
         raise ValueError(f"preference target {preference.target!r} is not in the scene; objects: {sorted(gt_poses)}")
     dense = densify(tcp)
     carried = dense.transformed(carried_offset)
-    d, _, ang = preference.errors(carried.positions, carried.rotations, gt_poses[preference.target])
+    d, err, ang = preference.errors(carried.positions, carried.rotations, gt_poses[preference.target])
     k = int(np.argmin(d))
-    close = np.abs(d - preference.distance) < tolerances.distance_m
     care = preference.care_orientation
-    met = bool((close & (ang < tolerances.angle_rad)).any() if care else close.any())
+    met = bool(preference.met(err, ang, tolerances.distance_m, tolerances.angle_rad).any())
     coll = check_path(dense.positions, dense.rotations, carried_offset, catalogue, gt_poses, probe)
     reached = float(np.linalg.norm(carried.positions[-1] - goal_carried.p)) < tolerances.goal_radius_m
     return TrajectoryMetrics(
         preference_success=bool(met and reached and not coll.any),
-        position_loss_m=float(abs(d[k] - preference.distance)),
+        position_loss_m=float(err[k]),
         closest_approach_m=float(d[k]),
         rotation_loss_rad=float(ang.min()) if care else None,
         rotation_at_closest_rad=float(ang[k]) if care else None,
