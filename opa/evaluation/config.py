@@ -120,18 +120,9 @@ def cell_key(method: str, budget: float, trial: int) -> str:
 
 def parse_preference_json(text: Optional[str], task: str):
     """--preference JSON -> Preference merged with the task's default (THE parser: Preference.from_json)."""
-    if text is None:
-        return None
-    from opa_tasks.preference import Preference
+    from opa_tasks import parse_preference
 
-    from opa.evaluation.scenes import task_class
-
-    cls = task_class(task)
-    pref = Preference.from_json(text, base=cls.DEFAULT_PREFERENCE)
-    allowed = [o.name for o in cls.CATALOGUE.objects if o.role != "carried"]
-    if pref.target not in allowed:
-        raise ValueError(f"--preference 'target' {pref.target!r} is not an object of {task}; allowed: {allowed}")
-    return pref
+    return None if text is None else parse_preference(task, text)
 
 
 def parse_adapt_objects(text: Optional[str], task: str) -> Optional[Tuple[str, ...]]:
