@@ -32,13 +32,7 @@ from opa_tasks.poses import Pose
 from opa_tasks.preference import Preference
 
 DEFAULT_TASK = "OPA-CanInspection-v1"
-DATA_DIR = Path(__file__).resolve().parent.parent / "opa_tasks" / "data"
 NEW_SCENE_SEEDS = (101, 102, 103, 104, 105)
-
-
-def shipped_dataset(task: str) -> Path:
-    """The perturbation dataset shipped for `task` (``opa_tasks/data/<task>.h5``)."""
-    return DATA_DIR / f"{task}.h5"
 
 
 @dataclass
@@ -139,7 +133,8 @@ class _DemoRun:
     def __init__(self, cfg: DemoConfig, agent=None) -> None:
         from tqdm import tqdm
 
-        from opa.dataset.record import make_env
+        from opa_tasks import make as make_env
+        from opa_tasks import shipped_dataset
         from opa.runner import load_agent
         from policies.planning.ik import PandaIK
 

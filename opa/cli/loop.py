@@ -11,7 +11,7 @@ import sys
 import time
 from pathlib import Path
 
-from opa.cli.framework import MAX_SEED, Command, Interrupted, check_int, check_output_dir, check_output_file, write_json
+from opa.cli.framework import MAX_SEED, Command, add_checkpoint_argument, Interrupted, check_int, check_output_dir, check_output_file, write_json
 
 DEFAULT_TASK = "OPA-CanInspection-v1"
 DEFAULT_CHECKPOINT = "opa_3d"
@@ -35,7 +35,7 @@ def _task(value: str) -> str:
 # --- opa demo -------------------------------------------------------------------------------------
 def _demo_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--task", type=_task, default=DEFAULT_TASK, help=f"task id (default {DEFAULT_TASK})")
-    p.add_argument("--checkpoint", default=DEFAULT_CHECKPOINT, help="checkpoint name for checkpoints.load (default %(default)s)")
+    add_checkpoint_argument(p, DEFAULT_CHECKPOINT, "checkpoint name for checkpoints.load (default %(default)s)")
     p.add_argument("--out", default="runs/demo", help="output folder for demo.mp4, paths.png, demo.json (default %(default)s)")
     p.add_argument("--json", default=None, help="also write the before/after table as JSON to this file")
     p.add_argument("--preference", default=None,
@@ -59,8 +59,7 @@ def _demo_run(args) -> int:
     check_int(args.new_scenes, "--new-scenes", 1, 100)
     _single_thread()
     from opa.demo import NEW_SCENE_SEEDS, DemoConfig, format_table, run_demo
-    from opa_tasks.preference import Preference
-    from opa_tasks.registration import load_task_module
+    from opa_tasks import parse_preference
 
     if args.new_scenes < 1:
         raise ValueError(f"--new-scenes must be >= 1, got {args.new_scenes}")
@@ -70,10 +69,7 @@ def _demo_run(args) -> int:
         raise ValueError(f"--budget-s must be a number of seconds > 0, got {args.budget_s}")
     if args.perturbation_index < 0:
         raise ValueError(f"--perturbation-index must be >= 0, got {args.perturbation_index}")
-    pref = None
-    if args.preference is not None:
-        env_cls = _env_class(load_task_module(args.task))
-        pref = Preference.from_json(args.preference, base=env_cls.DEFAULT_PREFERENCE)
+    pref = None if args.preference is None else parse_preference(args.task, args.preference)
     adapt_objects = None
     if args.adapt_objects is not None:
         adapt_objects = tuple(n.strip() for n in args.adapt_objects.split(",") if n.strip())
@@ -104,22 +100,13 @@ def _demo_run(args) -> int:
     return 0
 
 
-def _env_class(module):
-    from opa_tasks.base import OPATaskEnv
-
-    for v in vars(module).values():
-        if isinstance(v, type) and issubclass(v, OPATaskEnv) and v is not OPATaskEnv and hasattr(v, "DEFAULT_PREFERENCE"):
-            return v
-    raise ValueError(f"task module {module.__name__} defines no OPA task env")
-
-
 # --- opa dataset ----------------------------------------------------------------------------------
 def _record_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--task", type=_task, required=True, help="task id")
     p.add_argument("--n", type=int, required=True, help="number of perturbation episodes")
     p.add_argument("--seed", type=int, default=0, help="base seed (episode i uses seed + i; default 0)")
     p.add_argument("--out", required=True, help="output .h5 (a .json is written next to it)")
-    p.add_argument("--checkpoint", default=DEFAULT_CHECKPOINT, help="policy that runs before the human steps in (default %(default)s)")
+    add_checkpoint_argument(p, DEFAULT_CHECKPOINT, "policy that runs before the human steps in (default %(default)s)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing file")
     p.add_argument("--preference", default=None,
                    help="hidden preference as JSON, the same as `opa demo --preference` (missing keys from the task default)")
@@ -134,12 +121,9 @@ def _record_run(args) -> int:
 
     from opa.dataset.record import record_dataset
     from opa.runner import load_agent
-    from opa_tasks.preference import Preference
-    from opa_tasks.registration import load_task_module
+    from opa_tasks import parse_preference
 
-    pref = None
-    if args.preference is not None:
-        pref = Preference.from_json(args.preference, base=_env_class(load_task_module(args.task)).DEFAULT_PREFERENCE)
+    pref = None if args.preference is None else parse_preference(args.task, args.preference)
     t0 = time.perf_counter()
     bar = tqdm(total=args.n, desc="recording", disable=not sys.stderr.isatty())
     try:
@@ -202,7 +186,7 @@ def _replay_run(args) -> int:
 # --- opa bench episode ----------------------------------------------------------------------------
 def _bench_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--task", type=_task, default=DEFAULT_TASK, help=f"task id (default {DEFAULT_TASK})")
-    p.add_argument("--checkpoint", default=DEFAULT_CHECKPOINT, help="checkpoint name (default %(default)s)")
+    add_checkpoint_argument(p, DEFAULT_CHECKPOINT, "checkpoint name (default %(default)s)")
     p.add_argument("--json", default=None, help="write the figures as JSON to this file")
     p.add_argument("--perception-episodes", type=int, default=1, help="episodes with perception every step (default 1)")
 
