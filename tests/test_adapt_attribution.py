@@ -169,7 +169,7 @@ def test_oracle_names_adapt_only_those_objects(policy):
     assert not np.array_equal(agent.features["obj2"].offset, before["obj2"].offset)
 
 
-def test_a_work_budget_pays_for_each_phase_iterations_and_books_them(policy):
+def test_a_work_budget_is_split_between_the_phases_and_never_overspent(policy):
     from policies.budget import Budget
     from policies.opa.adapt import ADAPT_ITER_COST_S
 
@@ -177,18 +177,15 @@ def test_a_work_budget_pays_for_each_phase_iterations_and_books_them(policy):
     s, g, objs, graph = _four_object_scene(rng, policy)
     p = objs[1][0]
     pert = Perturbation(poses=(_pose(p - np.array([2.0, 0, 0])), _pose(p, Rotation.from_rotvec([0, 2.0, 0]))), start_step=0, end_step=1)
-    paid = 7
-    runs = []
-    for budget, cfg in ((Budget(paid * ADAPT_ITER_COST_S + 1e-6, "work"), AdaptConfig(max_iters=None, seed=1)),
-                        (60.0, AdaptConfig(max_iters=paid, seed=1))):  # the same iterations, capped by the config
-        agent = OPAAgent(policy, step_m=0.02)
-        agent.reset(_pose(s), _pose(g))
-        runs.append((adapt(agent, graph, pert, budget, names=["obj2"], config=cfg), budget))
-    (work, wb), (capped, _) = runs
-    assert work.iterations == capped.iterations <= 2 * paid and wb.units == {"adapt_iter": work.iterations}
-    assert work.stop_reason in ("budget", "converged") and capped.stop_reason in ("max_iters", "converged")
-    assert np.array_equal(work.features["obj2"].offset, capped.features["obj2"].offset)
-    assert np.array_equal(work.features["obj2"].c_p, capped.features["obj2"].c_p)
+    paid = 8  # too few iterations for either phase to converge (patience 5): both run into the budget
+    budget = Budget(paid * ADAPT_ITER_COST_S + 1e-6, "work")
+    agent = OPAAgent(policy, step_m=0.02)
+    agent.reset(_pose(s), _pose(g))
+    res = adapt(agent, graph, pert, budget, names=["obj2"], config=AdaptConfig(max_iters=None, seed=1))
+    # position may use half (pos_budget_fraction) of what the budget pays for, rotation the rest:
+    # together exactly the paid iterations, never one per phase more
+    assert res.iterations == paid and res.stop_reason == "budget", (res.iterations, res.stop_reason)
+    assert budget.units == {"adapt_iter": paid} and budget.used() <= budget.seconds
     for bad in (0.0, float("nan"), "1"):
         with pytest.raises(ValueError, match="budget must be"):
             adapt(agent, graph, pert, bad)

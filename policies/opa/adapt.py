@@ -32,8 +32,8 @@ clipped to [repel, attract] (that pinned every correction at "attract"); it and 
 within `feature_bound` spans of their box's centre (a generous norm bound: beyond it the network
 was never trained, so a feature there means nothing). Offsets are renormalised / wrapped; a restart
 that produces non-finite values goes back to its best finite state with its Adam moments reset.
-Budget (seconds, or a `policies.budget.Budget`): wall clock: position gets `pos_budget_fraction` of
-it, rotation the rest; work: each phase may do the iterations it pays for at ADAPT_ITER_COST_S. Each
+Budget (seconds, or a `policies.budget.Budget`): position gets `pos_budget_fraction` of it, rotation
+the rest (wall clock: time; work: iterations at ADAPT_ITER_COST_S, never more than it pays for). Each
 phase also stops at `max_iters` or when the restarts' summed best loss improved by less than `tol`
 over `patience`. The optimiser is `torch.optim.Adam`, one over all restarts (a batch dimension).
 """
@@ -227,22 +227,37 @@ class AdaptationProblem:
 class _PhaseLimit:
     """When a phase stops, besides convergence: at `deadline` (time.perf_counter, wall clock) or after
     `iters` iterations (None: no cap), which is `AdaptConfig.max_iters` ("max_iters") or what a work
-    budget pays for ("budget")."""
+    budget pays for ("budget"). `paid`: on a work budget, the iterations the whole budget pays for,
+    which the two phases share."""
 
     deadline: float
     iters: Optional[int]
     iters_reason: str
+    paid: Optional[int] = None
+
+    def after(self, used: int) -> "_PhaseLimit":
+        """This (rotation) limit once the position phase has done `used` iterations: on a work budget,
+        what is left of it, so both phases together never do more work than the budget pays for."""
+        if self.paid is None:
+            return self
+        return _capped(self.deadline, max(1, self.paid - used), self.iters, self.paid)
+
+
+def _capped(deadline: float, paid_iters: int, max_iters: Optional[int], paid: int) -> _PhaseLimit:
+    if max_iters is not None and max_iters <= paid_iters:
+        return _PhaseLimit(deadline, max_iters, "max_iters", paid)
+    return _PhaseLimit(deadline, paid_iters, "budget", paid)
 
 
 def _phase_limits(budget: Budget, cfg: AdaptConfig, t0: float) -> Tuple[_PhaseLimit, _PhaseLimit]:
-    """Position and rotation limits. Wall clock: position until `pos_budget_fraction` of the time
-    left, rotation until the end. Work clock: each phase may do as many iterations as the work left
-    pays for at ADAPT_ITER_COST_S (as the harness always counted it; deterministic)."""
+    """Position and rotation limits, the same split on both clocks: position may use
+    `pos_budget_fraction` of the budget, rotation what is left. Wall clock: deadlines. Work clock:
+    iterations at ADAPT_ITER_COST_S each (deterministic); the rotation limit is cut to what the
+    position phase left (`_PhaseLimit.after`)."""
     if budget.clock == "work":
         paid = max(1, int(budget.left() / ADAPT_ITER_COST_S))
-        lim = (_PhaseLimit(np.inf, paid, "budget") if cfg.max_iters is None or paid < cfg.max_iters
-               else _PhaseLimit(np.inf, cfg.max_iters, "max_iters"))
-        return lim, lim
+        return (_capped(np.inf, max(1, int(cfg.pos_budget_fraction * paid)), cfg.max_iters, paid),
+                _capped(np.inf, paid, cfg.max_iters, paid))
     left = budget.left()
     return (_PhaseLimit(t0 + cfg.pos_budget_fraction * left, cfg.max_iters, "max_iters"),
             _PhaseLimit(t0 + left, cfg.max_iters, "max_iters"))
@@ -412,9 +427,9 @@ def adapt(agent_or_policy: Union[OPAAgent, OPAPolicy], graph: SceneGraph, pertur
     names: the objects the correction is about (the paper's oracle attribution), adapted jointly;
         None: attribute it (see the module docstring). Objects not attributed keep their features.
     initial: starting features per name when adapting a bare policy (default "ignore").
-    budget: seconds of wall-clock time, or a `policies.budget.Budget` (wall clock, or work: each
-        phase may do the iterations the work left pays for at ADAPT_ITER_COST_S); the iterations
-        done are booked to it as "adapt_iter" work."""
+    budget: seconds of wall-clock time, or a `policies.budget.Budget` (wall clock, or work: the
+        iterations the work left pays for at ADAPT_ITER_COST_S, `pos_budget_fraction` of them at most
+        for position, the rest for rotation); the iterations done are booked to it as "adapt_iter" work."""
     t0, cpu0 = time.perf_counter(), time.process_time()
     budget = _as_budget(budget)
     cfg = config or AdaptConfig()
@@ -449,7 +464,7 @@ def _run(agent_or_policy, graph: SceneGraph, perturbation: Perturbation, limits:
         pos = None
         if moved:
             pos = _position_phase(pb, current, policy.ignore_features(), limits[0], gen)
-        rot = _rotation_phase(pb, limits[1], gen)
+        rot = _rotation_phase(pb, limits[1].after(pos[4] if pos is not None else 0), gen)
     finally:
         for p, rg in zip(policy.parameters(), frozen):
             p.requires_grad_(rg)
