@@ -25,6 +25,7 @@ from typing import Callable, Dict, List, Optional
 
 import numpy as np
 
+from opa_tasks.arrays import to_numpy
 from opa_tasks.feedback import Perturbation
 from opa_tasks.poses import Pose
 from opa.planner import CONTROL_STEP_M, Planner  # noqa: F401  (re-exported: the loop's planner)
@@ -133,10 +134,6 @@ def robot_qpos(env) -> np.ndarray:
     return env.unwrapped.agent.robot.get_qpos()[0].cpu().numpy()
 
 
-def _scalar(v) -> float:
-    return float(v.reshape(-1)[0]) if hasattr(v, "reshape") else float(v)
-
-
 def camera_observation(env) -> dict:
     """Render the task cameras now: ``{"sensor_data": {cam: {rgb, depth}}, "sensor_param": {...}}``.
 
@@ -223,9 +220,9 @@ class _Track:
         """Append the current poses and the task's evaluate() `ev` of this state."""
         self.tcp.append(u.tcp_pose())
         self.carried.append(u.carried_pose())
-        self.d_pref.append(_scalar(ev["distance_to_preference"]))
-        self.d_err.append(_scalar(ev["distance_error"]))
-        self.ang.append(_scalar(ev["angle_error"]))
+        self.d_pref.append(float(to_numpy(ev["distance_to_preference"]).reshape(-1)[0]))
+        self.d_err.append(float(to_numpy(ev["distance_error"]).reshape(-1)[0]))
+        self.ang.append(float(to_numpy(ev["angle_error"]).reshape(-1)[0]))
 
 
 @dataclass

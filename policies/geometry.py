@@ -64,14 +64,3 @@ def rotation_loss(w: torch.Tensor, w_star: torch.Tensor) -> torch.Tensor:
 def translation_loss(v: torch.Tensor, v_star: torch.Tensor) -> torch.Tensor:
     """Per-sample direction loss 1 - <v, v*> (paper eq. 6)."""
     return 1.0 - (v * v_star).sum(-1)
-
-
-def orientation_error_deg(w: torch.Tensor, w_star: torch.Tensor) -> torch.Tensor:
-    """Geodesic angle (deg) between two encoded orientations (2-D vectors or 6-D axes)."""
-    if w.shape[-1] == 6:
-        Ra, Rb = sixd_to_matrix(w), sixd_to_matrix(w_star)
-        tr = (Ra * Rb).sum(dim=(-1, -2))
-        c = ((tr - 1.0) / 2.0).clamp(-1.0, 1.0)
-    else:
-        c = (w * w_star).sum(-1).clamp(-1.0, 1.0)
-    return torch.rad2deg(torch.arccos(c))
