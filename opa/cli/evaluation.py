@@ -1,4 +1,5 @@
-"""`opa eval adaptation`: the paper's comparison of adaptation methods (docs/baselines.md)."""
+"""`opa eval adaptation` (the paper's comparison of adaptation methods, docs/baselines.md), `opa eval
+robustness` and `opa eval report` (docs/benchmark.md)."""
 from __future__ import annotations
 
 import argparse
@@ -19,13 +20,16 @@ def _args(p: argparse.ArgumentParser) -> None:
                    help="OPA only: comma-separated objects the correction is attributed to (the paper's oracle "
                         "attribution); default: OPA attributes it itself")
     p.add_argument("--methods", default="opa,online_star,online,unified,ferl",
-                   help="comma-separated methods: opa, online_star, online, unified, ferl")
+                   help="comma-separated methods: opa, online_star, online, unified, ferl, an outside method as a "
+                        "'module:attr' import path, or an installed entry point of group opa.methods (docs/benchmark.md)")
     p.add_argument("--budgets", default="1,10,30,60,120", help="adaptation budgets in seconds, comma-separated")
     p.add_argument("--scenes", type=int, default=5, help="number of new seeded scenes (besides the training scene)")
     p.add_argument("--trials", type=int, default=3, help="trials per (method, budget): different corrections and seeds")
     p.add_argument("--seed", type=int, default=0, help="run seed (scenes, corrections, method seeds)")
-    p.add_argument("--poses", default="gt", choices=("gt", "perception"),
-                   help="object poses the methods see: ground truth or the perception pipeline (metrics: always ground truth)")
+    p.add_argument("--poses", default="gt",
+                   help="object poses the methods see: 'gt' (ground truth), 'perception' (the marker + ICP pipeline), or "
+                        "an outside estimator as 'module:attr' or an entry point of group opa.perception "
+                        "(metrics: always ground truth)")
     p.add_argument("--preference", default=None,
                    help='hidden preference as JSON, e.g. \'{"distance": 0.2, "relative_orientation_wxyz": [1, 0, 0, 0]}\' '
                         "(missing keys from the task's default)")
@@ -40,6 +44,8 @@ def _args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--plots", default=None, help="folder for generalization.png and loss_vs_time.png")
     p.add_argument("--markdown", default=None, help="markdown table (default: the --json path with .md)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--retry-failed", action="store_true",
+                   help="run the cells that failed in an earlier run again (a resumed run keeps them as failed)")
 
 
 MAX_STEPS = 500  # waypoints of a planned baseline trajectory (memory grows quickly with it)
@@ -70,8 +76,10 @@ def _config(args: argparse.Namespace, task: str):
     pref = parse_preference_json(args.preference, task)
     if pref is not None and pref.distance > MAX_PREFERENCE_DISTANCE_M:
         raise ValueError(f"--preference 'distance' must be in [0, {MAX_PREFERENCE_DISTANCE_M}] m, got {pref.distance}")
+    from opa.evaluation.plugins import check_poses
+
     return EvalConfig(task=task, methods=parse_methods(args.methods), budgets=parse_budgets(args.budgets),
-                      scenes=args.scenes, trials=args.trials, seed=args.seed, poses=args.poses,
+                      scenes=args.scenes, trials=args.trials, seed=args.seed, poses=check_poses(args.poses),
                       preference=pref.to_dict() if pref is not None else None, clock=args.clock,
                       perturbations=args.perturbations, steps=args.steps, checkpoint=args.checkpoint,
                       workers=args.workers, scene_set=check_scene_set(task, args.scene_set),
@@ -108,8 +116,15 @@ def _run(args: argparse.Namespace) -> int:
         for path in paths:
             check_output_file(path, "--json (its per-task results file)")
     docs, wall = {}, 0.0
+    from opa.evaluation.results import forget_failed_cells
+
     for cfg, path in zip(configs, paths):
+        if args.retry_failed:
+            n = forget_failed_cells(path)
+            print(f"--retry-failed: {n} failed cell(s) of {path} will run again")
         res = run(cfg, path, progress=not args.no_progress)
+        for key, err in res.failed().items():
+            print(f"FAILED cell {key}: {err}")
         wall += res.wall_time_s
         docs[cfg.task] = json.loads(path.read_text())
         if args.task != "all":
@@ -130,6 +145,99 @@ def _run(args: argparse.Namespace) -> int:
         print(md.read_text())
         print(f"results: {json_path} (combined), per task: {', '.join(map(str, paths))}; markdown: {md}")
     print(f"wall time of the cells run so far: {wall:.0f} s")
+    return 0
+
+
+def _robustness_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--task", default="OPA-CanInspection-v1", help="task id (default OPA-CanInspection-v1)")
+    p.add_argument("--methods", default="opa,online_star",
+                   help="comma-separated methods, as for `opa eval adaptation --methods` (default opa,online_star)")
+    p.add_argument("--noise-pos-mm", default="0,5,10,20,40",
+                   help="position noise levels: per-axis std in mm of the error put on every seen object (default 0,5,10,20,40)")
+    p.add_argument("--noise-rot-deg", default="0,2,5,10",
+                   help="rotation noise levels: per-axis std in degrees of the rotation-vector error (default 0,2,5,10)")
+    p.add_argument("--drop-rate", default="0", help="probabilities that an object is not perceived at all (default 0)")
+    p.add_argument("--budgets", default="10", help="adaptation budgets in seconds, comma-separated (default 10)")
+    p.add_argument("--scenes", type=int, default=5, help="number of new seeded scenes (besides the training scene)")
+    p.add_argument("--trials", type=int, default=3, help="trials per (method, budget, noise level)")
+    p.add_argument("--seed", type=int, default=0, help="run seed (scenes, corrections, method seeds, noise draws)")
+    p.add_argument("--preference", default=None, help="hidden preference as JSON, as for `opa eval adaptation`")
+    p.add_argument("--perturbations", default="auto", help="'auto', 'kinematic' or a dataset PATH.h5, as for `opa eval adaptation`")
+    p.add_argument("--clock", default="work", choices=("work", "wall"), help="budget clock (default work)")
+    p.add_argument("--steps", type=int, default=30, help="waypoints of a baseline's planned trajectory")
+    p.add_argument("--checkpoint", default="opa_3d", help="OPA policy checkpoint (manifest name or file)")
+    p.add_argument("--json", required=True,
+                   help="summary file (rows + configuration); each noise level's cells go to <stem>.levels/<level>.json, "
+                        "resumed if they exist")
+    p.add_argument("--plots", default=None, help="folder for robustness.png")
+    p.add_argument("--markdown", default=None, help="markdown table (default: the --json path with .md)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def _robustness_run(args: argparse.Namespace) -> int:
+    import os
+
+    from opa.cli.framework import write_json
+    from opa.evaluation.config import EvalConfig, parse_budgets, parse_methods, parse_preference_json
+    from opa.evaluation.robustness import grid, level_path, markdown, parse_levels, plot, run_robustness
+    from opa.evaluation.scenes import task_class
+
+    check_int(args.steps, "--steps", 3, MAX_STEPS)
+    check_int(args.seed, "--seed", 0, MAX_SEED)
+    check_int(args.scenes, "--scenes", 0, 1000)
+    check_int(args.trials, "--trials", 1, 1000)
+    task_class(args.task)
+    levels = grid(parse_levels(args.noise_pos_mm, "--noise-pos-mm", 1000.0, "mm"),
+                  parse_levels(args.noise_rot_deg, "--noise-rot-deg", 180.0, "degrees"),
+                  parse_levels(args.drop_rate, "--drop-rate", 1.0, "(a probability)"))
+    pref = parse_preference_json(args.preference, args.task)
+    if pref is not None and pref.distance > MAX_PREFERENCE_DISTANCE_M:
+        raise ValueError(f"--preference 'distance' must be in [0, {MAX_PREFERENCE_DISTANCE_M}] m, got {pref.distance}")
+    base = EvalConfig(task=args.task, methods=parse_methods(args.methods), budgets=parse_budgets(args.budgets),
+                      scenes=args.scenes, trials=args.trials, seed=args.seed, poses="gt",
+                      preference=pref.to_dict() if pref is not None else None, clock=args.clock,
+                      perturbations=args.perturbations, steps=args.steps, checkpoint=args.checkpoint)
+    json_path = Path(args.json)
+    md = Path(args.markdown) if args.markdown else json_path.with_suffix(".md")
+    check_output_file(json_path, "--json")
+    check_output_file(md, "--markdown")
+    for lv in levels:
+        check_output_file(level_path(json_path, lv), "--json (its per-level results file)")
+    if args.plots:
+        check_output_dir(args.plots, "--plots")
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    import torch
+
+    torch.set_num_threads(1)
+    summary = run_robustness(base, levels, json_path, progress=not args.no_progress)
+    write_json(json_path, summary)
+    md.parent.mkdir(parents=True, exist_ok=True)
+    md.write_text(markdown(summary))
+    print(md.read_text())
+    outs = f"results: {json_path}; markdown: {md}"
+    if args.plots:
+        plot(summary, Path(args.plots) / "robustness.png")
+        outs += f"; plot: {Path(args.plots) / 'robustness.png'}"
+    print(outs)
+    return 0
+
+
+def _report_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("results", nargs="+", help="results files of `opa eval adaptation` (a --task all file: its per-task files)")
+    p.add_argument("--markdown", required=True, help="the merged tables (one per task)")
+    p.add_argument("--plots", default=None, help="folder for <task>/generalization.png and <task>/loss_vs_time.png")
+
+
+def _report_run(args: argparse.Namespace) -> int:
+    from opa.evaluation.merge import load_results, merge, write_merged
+
+    check_output_file(args.markdown, "--markdown")
+    if args.plots:
+        check_output_dir(args.plots, "--plots")
+    merged = merge(load_results(args.results))  # every file read and checked before anything is written
+    outs = write_merged(merged, Path(args.markdown), Path(args.plots) if args.plots else None)
+    print(Path(args.markdown).read_text())
+    print("; ".join(f"{k}: {v}" for k, v in outs.items()))
     return 0
 
 
@@ -208,6 +316,10 @@ COMMANDS = [
             "each admits a plan meeting the preference", _stats_args, _stats_run),
     Command("eval", "adaptation", "compare adaptation methods (OPA, Online*, Online, Unified, FERL) across budgets and scenes",
             _args, _run),
+    Command("eval", "robustness", "preference success and loss of adaptation methods against perception noise "
+            "(position, rotation, missing objects) on ground-truth scene graphs", _robustness_args, _robustness_run),
+    Command("eval", "report", "merge results files of one protocol (methods, runs, pipelines) into one table per task",
+            _report_args, _report_run),
     Command("eval", "calibrate", "measure the work-clock unit costs (WORK_COST_S) of every method on this machine",
             _calibrate_args, _calibrate_run),
 ]

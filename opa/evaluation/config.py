@@ -12,6 +12,7 @@ POSES = ("gt", "perception")
 # metrics on every method's executed-feasible plan, no warm start from the training correction.
 PROTOCOL = 2
 CLOCKS = ("work", "wall")
+NOISE_KEYS = ("noise_pos_mm", "noise_rot_deg", "drop_rate")  # of EvalConfig.pose_noise
 
 
 def budget_key(b: float) -> str:
@@ -36,12 +37,22 @@ def parse_budgets(text: str) -> Tuple[float, ...]:
 
 
 def parse_methods(text: str) -> Tuple[str, ...]:
+    """--methods: built-in names, `module:attr` import paths and entry-point names (group
+    `opa.methods`); every outside one imported and checked against the contract here, so a
+    wrong one is refused before any scene is built."""
+    from opa.evaluation.plugins import METHOD_GROUP, _entry_points, load_method
     from policies.baselines import METHODS
 
     names = [t.strip() for t in str(text).split(",") if t.strip()]
-    unknown = [n for n in names if n not in METHODS]
+    eps = _entry_points(METHOD_GROUP)
+    unknown = [n for n in names if n not in METHODS and ":" not in n and n not in eps]
     if unknown or not names:
-        raise ValueError(f"--methods: unknown method(s) {unknown or [text]}; allowed: {','.join(METHODS)}")
+        raise ValueError(f"--methods: unknown method(s) {unknown or [text]}; allowed: {','.join(METHODS)}, a "
+                         f"'module:attr' import path, or an installed entry point of group {METHOD_GROUP!r} "
+                         f"(installed: {sorted(eps)})")
+    for n in names:
+        if n not in METHODS:
+            load_method(n)
     return tuple(dict.fromkeys(names))
 
 
@@ -66,10 +77,19 @@ class EvalConfig:
     workers: int = 1
     scene_set: str = "random"  # "random" (seeded paper-scale scenes) or a task's fixed set, e.g. "paper"
     adapt_objects: Optional[Tuple[str, ...]] = None  # OPA's oracle attribution (None: OPA attributes itself)
+    # `opa eval robustness`: (position mm, rotation deg, drop rate) of the noise put on the gt scene
+    # graphs (opa.evaluation.robustness); None: none (zero noise is None, the plain gt run)
+    pose_noise: Optional[Tuple[float, float, float]] = None
 
     def __post_init__(self) -> None:
-        if self.poses not in POSES:
-            raise ValueError(f"--poses must be one of {list(POSES)}, got {self.poses!r}")
+        # "gt", "perception" or an outside estimator (checked when loaded: opa.evaluation.plugins)
+        if not isinstance(self.poses, str) or not self.poses.strip():
+            raise ValueError(f"--poses must be one of {list(POSES)}, a 'module:attr' import path or an "
+                             f"opa.perception entry point, got {self.poses!r}")
+        if self.pose_noise is not None and (len(self.pose_noise) != 3 or self.poses != "gt"
+                                            or not all(np.isfinite(v) and v >= 0 for v in self.pose_noise)):
+            raise ValueError(f"pose noise must be 3 finite values >= 0 on gt poses, got {self.pose_noise!r} "
+                             f"(poses {self.poses!r})")
         if self.clock not in CLOCKS:
             raise ValueError(f"--clock must be one of {list(CLOCKS)}, got {self.clock!r}")
         for name, v, lo in (("--scenes", self.scenes, 0), ("--trials", self.trials, 1), ("--workers", self.workers, 1),
@@ -86,12 +106,14 @@ class EvalConfig:
                 "poses": self.poses, "preference": self.preference, "clock": self.clock,
                 "perturbations": self.perturbations, "steps": int(self.steps), "checkpoint": self.checkpoint,
                 "scene_set": self.scene_set,
-                "adapt_objects": list(self.adapt_objects) if self.adapt_objects is not None else None}
+                "adapt_objects": list(self.adapt_objects) if self.adapt_objects is not None else None,
+                **({} if self.pose_noise is None else {"pose_noise": dict(zip(NOISE_KEYS, map(float, self.pose_noise)))})}
 
     def to_dict(self) -> dict:
         d = asdict(self)
         d["methods"], d["budgets"] = list(self.methods), [float(b) for b in self.budgets]
         d["adapt_objects"] = list(self.adapt_objects) if self.adapt_objects is not None else None
+        d["pose_noise"] = list(self.pose_noise) if self.pose_noise is not None else None
         return d
 
     def cells(self):

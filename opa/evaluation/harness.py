@@ -52,9 +52,12 @@ def _init_worker(work: Workload) -> None:
 
 
 def _make_method(name: str, seed: int, work: Workload):
+    from opa.evaluation.plugins import is_builtin_method, method_class_of
     from policies.baselines import make_method
 
     train = work.scenes[0]
+    if not is_builtin_method(name):  # an outside method: the contract's constructor (docs/benchmark.md)
+        return method_class_of(name)(seed=seed, preference=train.preference)
     if name != "opa":
         return make_method(name, seed=seed, preference=train.preference)
     global _OPA_POLICY
@@ -101,24 +104,63 @@ def score_plan(traj, sc, work: Workload) -> dict:
     return score_executed(traj, sc, ik, catalogue, tol, probe).to_dict()
 
 
-def run_cell(method: str, budget: float, trial: int, work: Optional[Workload] = None) -> dict:
-    """Adapt + plan + score one cell; returns its JSON record."""
-    from policies.baselines import Budget
+class CellFailed(ValueError):
+    """A method broke the contract in one cell (returned NaN, the wrong type, ...)."""
 
+
+def _checked_plan(traj, method: str, scene: str):
+    from policies.planning.trajopt import Trajectory
+
+    if not isinstance(traj, Trajectory):
+        raise CellFailed(f"plan() returned {type(traj).__name__} in scene {scene}, expected "
+                         "policies.planning.trajopt.Trajectory")
+    if len(traj) < 2:
+        raise CellFailed(f"plan() returned {len(traj)} waypoint(s) in scene {scene}, expected start ... goal")
+    if not (np.isfinite(traj.positions).all() and np.isfinite(traj.rotations).all()):
+        raise CellFailed(f"plan() returned a trajectory with non-finite values (NaN/inf) in scene {scene}")
+    return traj
+
+
+def run_cell(method: str, budget: float, trial: int, work: Optional[Workload] = None) -> dict:
+    """Adapt + plan + score one cell; returns its JSON record.
+
+    A method that raises, or returns what the contract does not allow (NaN plans, non-finite
+    metrics), fails the cell, not the run: the record says `"failed": true` with the error and the
+    end of the traceback, holds no scenes (the tables skip it and count it as failed), and is kept
+    on resume (a seeded cell fails again the same way; `--retry-failed` runs such cells again)."""
     work = work or _WORK
+    seed = method_seed(work.config.seed, trial, method)
+    try:
+        return _run_cell(method, budget, trial, seed, work)
+    except Exception as exc:  # not KeyboardInterrupt (opa.cli.framework.Interrupted): that stops the run
+        import traceback
+
+        tb = traceback.format_exception(type(exc), exc, exc.__traceback__)
+        return {"method": method, "budget": float(budget), "trial": int(trial), "seed": seed, "scenes": [],
+                "failed": True, "error": f"{type(exc).__name__}: {exc}", "traceback": "".join(tb[-3:])[-2000:]}
+
+
+def _run_cell(method: str, budget: float, trial: int, seed: int, work: Workload) -> dict:
+    from policies.baselines import AdaptReport, Budget
+
     cfg = work.config
-    seed = method_seed(cfg.seed, trial, method)
     m = _make_method(method, seed, work)
     train = work.scenes[0]
     perts = work.perturbations[trial][: m.n_perturbations]
     t0 = time.perf_counter()
     report = m.adapt(train.planning, perts, Budget(budget, cfg.clock))
     t_adapt = time.perf_counter() - t0
+    if not isinstance(report, AdaptReport):
+        raise CellFailed(f"adapt() returned {type(report).__name__}, expected policies.baselines.AdaptReport")
     scenes = []
     for sc in work.scenes:
         t1 = time.perf_counter()
-        traj = m.plan(sc.planning)
-        scenes.append({"kind": sc.kind, "scene": sc.label, "scene_seed": sc.scene_seed, **score_plan(traj, sc, work),
+        traj = _checked_plan(m.plan(sc.planning), method, sc.label)
+        scored = score_plan(traj, sc, work)
+        bad = [k for k, v in scored.items() if isinstance(v, float) and not np.isfinite(v)]
+        if bad:
+            raise CellFailed(f"metrics {bad} are not finite in scene {sc.label}")
+        scenes.append({"kind": sc.kind, "scene": sc.label, "scene_seed": sc.scene_seed, **scored,
                        "plan_wall_s": time.perf_counter() - t1, "waypoints": len(traj)})
     return {"method": method, "budget": float(budget), "trial": int(trial), "seed": seed, "scenes": scenes,
             "adapt": report.to_dict(), "adapt_wall_s": t_adapt, "n_perturbations": len(perts)}
@@ -143,6 +185,10 @@ def prepare(config: EvalConfig, perturbations_path: Optional[Path] = None, log=p
     t0 = time.perf_counter()
     scenes, report = build_scenes(config.task, config.scenes, config.seed, config.poses, pref, config.steps,
                                   config.scene_set)
+    if config.pose_noise is not None:  # `opa eval robustness`: the gt graphs, noised
+        from opa.evaluation.robustness import noised_scenes
+
+        scenes = noised_scenes(scenes, config.pose_noise, config.seed)
     log(f"built {len(scenes)} feasible scenes ({config.poses} poses, scene set {config.scene_set}) in "
         f"{time.perf_counter() - t0:.1f} s; {len(report.rejected)} infeasible scene(s) replaced")
     for sc in scenes:
@@ -233,6 +279,12 @@ def run_identity(config: EvalConfig, checkpoint_sha256: Optional[str]) -> dict:
     if config.perturbations != "kinematic" and not config.perturbations.endswith(".h5"):  # 'auto' of a prepared workload
         config = resolve_config(config)
     identity = dict(config.identity(), perturbations=config.perturbations)
+    from opa.evaluation.plugins import method_identities, poses_identity
+
+    identity["poses"] = poses_identity(config.poses)  # an outside estimator: by its code, not its name
+    plugins = method_identities(config.methods)
+    if plugins:  # outside methods: by their code (merged with a resumed file's, results.ResultsFile)
+        identity["plugins"] = plugins
     return normalised_identity(identity, checkpoint_sha256=checkpoint_sha256,
                                dataset_sha256=dataset_sha256(config.perturbations),
                                default_preference=task_default_preference(config.task).to_dict())

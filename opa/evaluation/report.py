@@ -48,6 +48,10 @@ def markdown_table(doc: dict, title: str = "") -> str:
                          f"{_fmt(r['new']['rotation_at_closest_rad'])} | {_fmt(r['new']['rotation_loss_half_angle_rad'])} | "
                          f"{'–' if comb is None else f'{comb[0]:.3f}'} | {_pair(r, 'collision_rate', True)} | "
                          f"{_pair(r, 'goal_reached_rate', True)} |")
+    failed = doc.get("failed") or {}
+    if failed:  # their scenes are not in the means above (n in the JSON says how many are)
+        lines += ["", f"{len(failed)} failed cell(s), left out of the means (rerun with `--retry-failed`):"]
+        lines += [f"- `{k}`: {err}" for k, err in failed.items()]
     return "\n".join(lines).strip() + "\n"
 
 

@@ -4,7 +4,12 @@
      "scenes": <how the new scenes were chosen: kept / rejected (infeasible) labels>,
      "cells": {"<method>|<budget>|<trial>": {"scenes": [...], "adapt": {...}}},
      "results": {method: {budget: {"original"|"new": {metric: {"mean", "std", "n"}}}}},
-     "wall_time_s": ...}
+     "failed": {"<method>|<budget>|<trial>": "<error>"}, "wall_time_s": ...}
+
+Failed cells (a method that raised or returned NaN, `harness.run_cell`) are kept in "cells" with
+`"failed": true`, the error and no scenes: the aggregates skip them (n says how many scenes
+count) and "failed" lists them. Resuming does not run them again (the same seed fails the same
+way); `opa eval adaptation --retry-failed` removes them first (`forget_failed_cells`).
 
 metric: `opa.evaluation.metrics.METRICS` (preference_success, position_loss_m, rotation_loss_rad,
 rotation_at_closest_rad, rotation_loss_half_angle_rad, collision_rate, goal_reached_rate).
@@ -122,12 +127,15 @@ class ResultsFile:
             raise ValueError(f"--json {self.path}: exists but is not a results file of `opa eval adaptation` "
                              f"(format {FORMAT}); move it away or choose another --json")
         mine = self.identity
+        stored_plugins = dict(doc["config"].get("plugins") or {})
         theirs = self._comparable(dict(doc["config"]), doc.get("cells", {}))
         if theirs != json.loads(json.dumps(mine)):
             diff = sorted(k for k in set(mine) | set(theirs) if json.dumps(mine.get(k)) != json.dumps(theirs.get(k)))
             raise ValueError(f"--json {self.path} holds results of another configuration (differs in {diff}: file "
                              f"{ {k: theirs.get(k) for k in diff} } vs this run { {k: mine.get(k) for k in diff} }); "
                              "nothing was overwritten. Use the same options to resume, or another --json")
+        if stored_plugins:  # keep the code identity of outside methods resumed into this file
+            self.identity["plugins"] = {**stored_plugins, **mine.get("plugins", {})}
         self.cells = dict(doc.get("cells", {}))
         self.scenes = doc.get("scenes")
         self.wall_time_s = float(doc.get("wall_time_s", 0.0))
@@ -144,6 +152,11 @@ class ResultsFile:
             theirs["checkpoint"] = self.identity["checkpoint"]
         elif isinstance(theirs.get("checkpoint"), str) and isinstance(self.identity.get("checkpoint"), dict):
             theirs["checkpoint"] = {"unverified": theirs["checkpoint"]}  # OPA cells of weights known by name only
+        # outside methods (plugins.method_identities): only those of this run are compared (their
+        # cells would be reused); others' cells stay in the file untouched, new ones are added
+        mine_plugins, their_plugins = self.identity.get("plugins") or {}, theirs.pop("plugins", None) or {}
+        if mine_plugins:
+            theirs["plugins"] = {k: their_plugins.get(k, v) for k, v in mine_plugins.items()}
         if theirs.get("preference") is None:  # recorded before defaults were made explicit
             from opa.evaluation.config import task_default_preference
 
@@ -163,10 +176,14 @@ class ResultsFile:
         budgets = list(dict.fromkeys([*map(float, self.config.budgets), *(float(c["budget"]) for c in self.cells.values())]))
         return aggregate(self.cells.values(), methods, sorted(budgets), self.config.trials)
 
+    def failed(self) -> Dict[str, str]:
+        """{cell key: error} of the cells whose method failed (`harness.run_cell`)."""
+        return failed_cells(self.cells)
+
     def save(self) -> None:
         doc = {"format": FORMAT, "config": self.identity, "run": self.config.to_dict(),
-               "scenes": self.scenes, "results": self.aggregate(), "wall_time_s": self.wall_time_s,
-               "cells": dict(sorted(self.cells.items()))}
+               "scenes": self.scenes, "results": self.aggregate(), "failed": self.failed(),
+               "wall_time_s": self.wall_time_s, "cells": dict(sorted(self.cells.items()))}
         self.path.parent.mkdir(parents=True, exist_ok=True)
         tmp = self.path.with_name(f".{self.path.name}.{os.getpid()}.tmp")
         try:
@@ -175,6 +192,34 @@ class ResultsFile:
         except BaseException:
             tmp.unlink(missing_ok=True)
             raise
+
+
+def failed_cells(cells: Dict[str, dict]) -> Dict[str, str]:
+    """{cell key: error text} of the failed cells (they hold no scenes: every table skips them)."""
+    return {k: c.get("error", "?") for k, c in sorted(cells.items()) if c.get("failed")}
+
+
+def forget_failed_cells(path: Path) -> int:
+    """Remove the failed cells from results file `path` (`--retry-failed`), under its lock, so the
+    next run computes them again; returns how many. A missing file: 0."""
+    path = Path(path)
+    if not path.exists():
+        return 0
+    with results_lock(path):
+        try:
+            doc = json.loads(path.read_text())
+        except (OSError, json.JSONDecodeError) as exc:
+            raise ValueError(f"--json {path}: exists but is not a readable results file ({exc})") from exc
+        cells = doc.get("cells", {}) if isinstance(doc, dict) else {}
+        bad = [k for k, c in cells.items() if isinstance(c, dict) and c.get("failed")]
+        if bad:
+            for k in bad:
+                del cells[k]
+            doc["failed"] = {}
+            tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+            tmp.write_text(json.dumps(doc, indent=1))
+            os.replace(tmp, path)
+    return len(bad)
 
 
 def _stats(values) -> dict:

@@ -135,11 +135,13 @@ def feasible(scene: EvalScene, ik, catalogue, tolerances) -> Tuple[bool, dict]:
     return met.preference_success, met.to_dict()
 
 
-def _eval_scene(env, obs, kind: str, seed: Optional[int], label: str, perceive: bool, steps: int) -> EvalScene:
-    from perception.pipeline import ground_truth_scene_graph, scene_graph_from_observation
+def _eval_scene(env, obs, kind: str, seed: Optional[int], label: str, estimator, poses: str, steps: int,
+                run_seed: int) -> EvalScene:
+    """estimator: the `--poses` one (`opa.evaluation.plugins.load_estimator`): what the method sees."""
+    from opa.evaluation.plugins import estimate_graph
 
     u = env.unwrapped
-    graph = scene_graph_from_observation(obs, u.catalogue) if perceive else ground_truth_scene_graph(env)
+    graph = estimate_graph(estimator, poses, env, obs, label, run_seed)
     planning = PlanningScene(graph, u.start_tcp_pose, u.goal_tcp_pose, u.carried_name, u.carried_offset,
                              steps=steps, name=label, roles={o.name: o.role for o in u.catalogue.objects})
     q0 = tuple(float(v) for v in u.agent.robot.get_qpos()[0, :7])
@@ -152,15 +154,17 @@ def build_scenes(task: str, n_new: int, seed: int, poses: str, preference: Optio
                  replace_infeasible: bool = True) -> Tuple[List[EvalScene], SceneSetReport]:
     """The training scene and `n_new` feasible new scenes (a fixed set: all of its scenes); with
     `replace_infeasible=False` exactly the first `n_new` candidate seeds, infeasible ones reported
-    (and kept out of the list) instead of replaced (`opa tasks stats`); with
-    poses="perception" every scene graph comes from one RGB-D frame of the task's cameras at reset
-    (the robot at its start pose)."""
+    (and kept out of the list) instead of replaced (`opa tasks stats`). poses: "gt", "perception"
+    or an outside estimator (`opa.evaluation.plugins`); an estimator that uses cameras gets one
+    RGB-D frame of the task's cameras at reset (the robot at its start pose)."""
     from opa.dataset.record import make_env
     from opa.evaluation.metrics import Tolerances
+    from opa.evaluation.plugins import load_estimator
     from policies.planning.ik import PandaIK
 
     check_scene_set(task, scene_set)
-    env = make_env(task, obs_mode="rgbd" if poses == "perception" else "state")
+    estimator, _ = load_estimator(poses)
+    env = make_env(task, obs_mode="rgbd" if getattr(estimator, "uses_cameras", True) else "state")
     report = SceneSetReport(scene_set)
     try:
         u = env.unwrapped
@@ -170,7 +174,7 @@ def build_scenes(task: str, n_new: int, seed: int, poses: str, preference: Optio
 
         def make(kind, opts, s, label):
             obs, _ = env.reset(seed=int(seed), options={**opts, **base})
-            sc = _eval_scene(env, obs, kind, s, label, poses == "perception", steps)
+            sc = _eval_scene(env, obs, kind, s, label, estimator, poses, steps, seed)
             if progress is not None:
                 progress(kind, label)
             return sc

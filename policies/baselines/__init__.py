@@ -1,6 +1,7 @@
 """Adaptation methods compared by `opa eval adaptation`: one module each, one interface (`base.py`).
 
-`make_method(name, seed, preference)` builds one; `METHODS` lists the names the CLI accepts.
+`make_method(name, seed, preference)` builds one; `METHODS` lists the built-in names the CLI accepts
+(outside methods are loaded by `opa.evaluation.plugins` and checked with `contract_problems`).
 """
 from __future__ import annotations
 
@@ -8,7 +9,7 @@ import importlib
 from typing import Optional
 
 from opa_tasks.preference import Preference
-from policies.baselines.base import AdaptationMethod, AdaptReport, Budget, PlanningScene
+from policies.baselines.base import AdaptationMethod, AdaptReport, Budget, PlanningScene, contract_problems
 
 # name -> "module:Class"; imported on demand so listing methods stays cheap
 _REGISTRY = {
@@ -32,4 +33,5 @@ def make_method(name: str, seed: int = 0, preference: Optional[Preference] = Non
     return method_class(name)(seed=seed, preference=preference, **kwargs)
 
 
-__all__ = ["AdaptationMethod", "AdaptReport", "Budget", "PlanningScene", "METHODS", "make_method", "method_class"]
+__all__ = ["AdaptationMethod", "AdaptReport", "Budget", "PlanningScene", "METHODS", "contract_problems", "make_method",
+           "method_class"]

@@ -173,6 +173,29 @@ class AdaptationMethod(ABC):
         return ps[: self.n_perturbations]
 
 
+def contract_problems(cls) -> Tuple[str, ...]:
+    """What keeps `cls` from being an adaptation method the harness can run (empty: nothing):
+    the checks `opa eval adaptation` makes on an outside method before any cell runs. A subclass
+    of `AdaptationMethod` is not required; the same interface is (docs/benchmark.md)."""
+    import inspect
+
+    if not isinstance(cls, type):
+        return (f"is a {type(cls).__name__}, not a class (the harness builds one instance per trial)",)
+    problems = [f"has no method {name}()" for name in ("adapt", "plan") if not callable(getattr(cls, name, None))]
+    if inspect.isabstract(cls):
+        problems.append(f"is abstract (unimplemented: {sorted(getattr(cls, '__abstractmethods__', ()))})")
+    n = getattr(cls, "n_perturbations", None)
+    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
+        problems.append(f"n_perturbations must be an int >= 1 (corrections it adapts from), got {n!r}")
+    try:
+        inspect.signature(cls).bind(seed=0, preference=None)
+    except TypeError as exc:
+        problems.append(f"cannot be built as {cls.__name__}(seed=..., preference=...): {exc}")
+    except ValueError:  # no signature to inspect (a builtin): let the call decide
+        pass
+    return tuple(problems)
+
+
 # ------------------------------------------------------------------------------------------------
 # trajectories built from perturbations
 

@@ -1,0 +1,152 @@
+"""`opa eval report`: results files of one protocol merged into one table per task (a leaderboard).
+
+Files are grouped by task. Within a task every file must share the protocol — what decides the
+scenes, corrections and scoring: `PROTOCOL_KEYS` of the stored identity — or the merge is refused
+(ValueError naming both files and the fields that differ): numbers of different scenes or rules
+are not comparable. What may differ between files is the pipeline under test: the methods, the
+poses (gt, perception, an outside estimator, a robustness noise level), the OPA checkpoint, and
+the outside methods' code. A row is a method and, when not plain gt, its poses ("online @
+mypkg.perception:Est"); the same row at the same budget and trial in two files is refused too
+(two answers to one question). Failed cells are carried over and listed under the table.
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Dict, List, Optional, Sequence, Tuple
+
+from opa.evaluation.config import cell_key
+
+PROTOCOL_KEYS = ("protocol", "task", "scenes", "seed", "preference", "clock", "perturbations", "steps", "scene_set")
+
+
+@dataclass
+class Merged:
+    """One task's merged results: a document `report.markdown_table` and the plots accept."""
+
+    task: str
+    doc: dict
+    sources: Dict[str, List[str]]  # row label -> files
+
+
+def _read(path: Path) -> dict:
+    try:
+        doc = json.loads(Path(path).read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise ValueError(f"opa eval report: {path} is not a readable JSON file ({exc})") from None
+    if not isinstance(doc, dict):
+        raise ValueError(f"opa eval report: {path} is not a results file (expected a JSON object)")
+    return doc
+
+
+def load_results(paths: Sequence[str]) -> List[Tuple[str, dict]]:
+    """(path, results document) of every file; a `--task all` combined file and an `opa eval
+    robustness` summary stand for the results files they list. ValueError for anything else."""
+    from opa.evaluation.results import FORMAT
+
+    out = []
+    for p in paths:
+        doc = _read(Path(p))
+        if doc.get("kind") == "combined":
+            out += load_results([t["json"] for t in doc.get("tasks", {}).values()])
+            continue
+        if doc.get("kind") == "robustness":
+            out += load_results(list(doc.get("levels", {}).values()))
+            continue
+        if doc.get("format") != FORMAT or "config" not in doc or "cells" not in doc:
+            raise ValueError(f"opa eval report: {p} is not a results file of `opa eval adaptation` (format {FORMAT} with "
+                             f"'config' and 'cells'; got format {doc.get('format')!r})")
+        out.append((str(p), doc))
+    if not out:
+        raise ValueError("opa eval report: give at least one results file")
+    return out
+
+
+def row_label(method: str, identity: dict, run: dict) -> str:
+    """The table row of `method` in a file: the method, plus its poses unless plain gt."""
+    poses = run.get("poses", identity.get("poses", "gt"))
+    noise = identity.get("pose_noise")
+    suffix = ""
+    if poses != "gt":
+        suffix = f" @ {poses}"
+    if noise:
+        suffix += " @ gt+noise " + "/".join(f"{noise[k]:g}" for k in ("noise_pos_mm", "noise_rot_deg", "drop_rate"))
+    return method + suffix
+
+
+def merge(files: List[Tuple[str, dict]]) -> List[Merged]:
+    """One `Merged` per task, in the order first met (ValueError: another protocol, a duplicate cell)."""
+    from opa.evaluation.results import aggregate, failed_cells
+
+    by_task: Dict[str, List[Tuple[str, dict]]] = {}
+    for path, doc in files:
+        by_task.setdefault(doc["config"].get("task"), []).append((path, doc))
+    out = []
+    for task, group in by_task.items():
+        ref_path, ref = group[0]
+        proto = {k: ref["config"].get(k) for k in PROTOCOL_KEYS}
+        cells: Dict[str, dict] = {}
+        origin: Dict[str, str] = {}
+        sources: Dict[str, List[str]] = {}
+        budgets, trials = set(), 1
+        for path, doc in group:
+            mine = {k: doc["config"].get(k) for k in PROTOCOL_KEYS}
+            diff = [k for k in PROTOCOL_KEYS if json.dumps(mine[k], sort_keys=True) != json.dumps(proto[k], sort_keys=True)]
+            if diff:
+                raise ValueError(f"opa eval report: {path} and {ref_path} are results of different protocols of {task} "
+                                 f"(differ in {diff}: { {k: mine[k] for k in diff} } vs { {k: proto[k] for k in diff} }); "
+                                 "only runs of the same protocol are comparable. Nothing was written")
+            run = doc.get("run", {})
+            trials = max(trials, int(run.get("trials", 1)))
+            for key, c in doc["cells"].items():
+                label = row_label(c["method"], doc["config"], run)
+                new_key = cell_key(label, float(c["budget"]), int(c["trial"]))
+                if new_key in cells:
+                    raise ValueError(f"opa eval report: cell {new_key} is in both {origin[new_key]} and {path}; merge "
+                                     "files of different methods or pipelines (or different trials), not the same run twice. "
+                                     "Nothing was written")
+                cells[new_key] = dict(c, method=label)
+                origin[new_key] = path
+                budgets.add(float(c["budget"]))
+                sources.setdefault(label, [])
+                if path not in sources[label]:
+                    sources[label].append(path)
+        labels = list(sources)
+        ref_run = ref.get("run", {})
+        doc = {"config": proto, "cells": cells, "scenes": ref.get("scenes"), "failed": failed_cells(cells),
+               "run": {"task": task, "poses": "per row", "scene_set": proto.get("scene_set", "random"),
+                       "scenes": proto.get("scenes"), "trials": trials, "seed": proto.get("seed"),
+                       "clock": proto.get("clock"), "steps": proto.get("steps"),
+                       "checkpoint": ref_run.get("checkpoint")},
+               "results": aggregate(cells.values(), labels, sorted(budgets), trials), "sources": sources}
+        out.append(Merged(task, doc, sources))
+    return out
+
+
+def markdown(merged: List[Merged]) -> str:
+    from opa.evaluation.report import markdown_table
+
+    parts = []
+    for m in merged:
+        parts.append(markdown_table(m.doc, f"{m.task} (merged)"))
+        parts.append("\nrows from: " + "; ".join(f"`{label}`: {', '.join(files)}" for label, files in m.sources.items())
+                     + "\n")
+    return "\n".join(parts)
+
+
+def write_merged(merged: List[Merged], markdown_path: Path, plots_dir: Optional[Path]) -> Dict[str, object]:
+    from opa.evaluation.report import plot_generalisation, plot_loss_vs_time
+
+    markdown_path.parent.mkdir(parents=True, exist_ok=True)
+    markdown_path.write_text(markdown(merged))
+    out: Dict[str, object] = {"markdown": str(markdown_path)}
+    if plots_dir is not None:
+        plots = []
+        for m in merged:
+            folder = Path(plots_dir) / m.task
+            plot_generalisation(m.doc, folder / "generalization.png")
+            plot_loss_vs_time(m.doc, folder / "loss_vs_time.png")
+            plots += [str(folder / "generalization.png"), str(folder / "loss_vs_time.png")]
+        out["plots"] = plots
+    return out
