@@ -166,6 +166,7 @@ def _robustness_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--clock", default="work", choices=("work", "wall"), help="budget clock (default work)")
     p.add_argument("--steps", type=int, default=30, help="waypoints of a baseline's planned trajectory")
     p.add_argument("--checkpoint", default="opa_3d", help="OPA policy checkpoint (manifest name or file)")
+    p.add_argument("--workers", type=int, default=1, help="parallel worker processes (each single-threaded)")
     p.add_argument("--json", required=True,
                    help="summary file (rows + configuration); each noise level's cells go to <stem>.levels/<level>.json, "
                         "resumed if they exist")
@@ -186,6 +187,7 @@ def _robustness_run(args: argparse.Namespace) -> int:
     check_int(args.seed, "--seed", 0, MAX_SEED)
     check_int(args.scenes, "--scenes", 0, 1000)
     check_int(args.trials, "--trials", 1, 1000)
+    check_int(args.workers, "--workers", 1, 256)
     task_class(args.task)
     levels = grid(parse_levels(args.noise_pos_mm, "--noise-pos-mm", 1000.0, "mm"),
                   parse_levels(args.noise_rot_deg, "--noise-rot-deg", 180.0, "degrees"),
@@ -196,7 +198,8 @@ def _robustness_run(args: argparse.Namespace) -> int:
     base = EvalConfig(task=args.task, methods=parse_methods(args.methods), budgets=parse_budgets(args.budgets),
                       scenes=args.scenes, trials=args.trials, seed=args.seed, poses="gt",
                       preference=pref.to_dict() if pref is not None else None, clock=args.clock,
-                      perturbations=args.perturbations, steps=args.steps, checkpoint=args.checkpoint)
+                      perturbations=args.perturbations, steps=args.steps, checkpoint=args.checkpoint,
+                      workers=args.workers)
     json_path = Path(args.json)
     md = Path(args.markdown) if args.markdown else json_path.with_suffix(".md")
     check_output_file(json_path, "--json")

@@ -1,10 +1,10 @@
 """`opa eval robustness`: how much perception error a method tolerates.
 
-The harness run on noised ground-truth scene graphs, one noise level at a time: the scenes and
-corrections are built once (`harness.prepare` with gt poses), then for every level of the grid
-(product of the position, rotation and drop-rate lists) every object the method sees, except the
-carried one, in every scene (the training scene too: a perceived scene is perceived everywhere)
-gets
+The harness run on noised ground-truth scene graphs, one noise level at a time: every level of
+the grid (product of the position, rotation and drop-rate lists) is an `opa eval adaptation` run
+with gt poses whose `EvalConfig.pose_noise` makes `harness.prepare` noise the scene graphs: every
+object the method sees, except the carried one, in every scene (the training scene too: a
+perceived scene is perceived everywhere) gets
 
     position += noise_pos_mm / 1000 * z,  z ~ N(0, I3)         (per-axis std, metres)
     rotation  = exp(radians(noise_rot_deg) * w) * rotation,  w ~ N(0, I3)   (world frame)
@@ -140,24 +140,17 @@ def rows_of(doc: dict, level: NoiseLevel) -> List[dict]:
 
 def run_robustness(base: EvalConfig, levels: List[NoiseLevel], json_path: Path, *, progress: bool = True,
                    log=print) -> dict:
-    """Every level of the grid (resuming finished cells), then the summary document."""
-    from opa.evaluation.harness import Workload, prepare, run
+    """Every level of the grid, each a plain `harness.run` of `level_config` (resuming finished
+    cells; the same worker processes as `opa eval adaptation`), then the summary document."""
+    from opa.evaluation.harness import run
 
     json_path = Path(json_path)
-    todo = []
+    rows, files = [], {}
     for lv in levels:
         path = level_path(json_path, lv)
-        todo.append((lv, path))
-    base_work = prepare(base, json_path.with_name(json_path.stem + ".perturbations.json"), log)
-    rows, files = [], {}
-    for lv, path in todo:
-        cfg = level_config(base, lv)
-        work = Workload(cfg, noised_scenes(base_work.scenes, cfg.pose_noise, cfg.seed), base_work.perturbations,
-                        base_work.checkpoint_path, base_work.scene_report)
         log(f"noise level {lv.label()}: {path}")
-        run(cfg, path, progress=progress, log=log, work=work)
-        doc = json.loads(path.read_text())
-        rows += rows_of(doc, lv)
+        run(level_config(base, lv), path, progress=progress, log=log)
+        rows += rows_of(json.loads(path.read_text()), lv)
         files[lv.label()] = str(path)
     config = dict(base.to_dict(), noise_pos_mm=sorted({lv.pos_mm for lv in levels}),
                   noise_rot_deg=sorted({lv.rot_deg for lv in levels}), drop_rate=sorted({lv.drop_rate for lv in levels}))
