@@ -1,0 +1,63 @@
+"""`opa eval report`: results files of one protocol merged per task; other protocols, the same cells
+twice and foreign files refused before anything is written."""
+import json
+
+import pytest
+
+from opa.cli import main
+from opa.evaluation.config import EvalConfig
+from opa.evaluation.harness import prepare, run
+from opa.evaluation.report import markdown_table
+
+TASK = "OPA-CanInspection-v1"
+
+
+def _run(tmp_path, name, **kw):
+    cfg = EvalConfig(**{"task": TASK, "methods": ("online_star",), "budgets": (0.2,), "scenes": 1, "trials": 1,
+                        "steps": 20, **kw})
+    path = tmp_path / f"{name}.json"
+    run(cfg, path, progress=False, log=lambda *_: None, work=prepare(cfg, None, log=lambda *_: None))
+    return path
+
+
+@pytest.fixture(scope="module")
+def files(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("merge")
+    return {"star": _run(tmp, "star"), "unified": _run(tmp, "unified", methods=("unified",)),
+            "seed1": _run(tmp, "seed1", seed=1),
+            "scan": _run(tmp, "scan", task="OPA-ScanItem-v1")}
+
+
+def test_runs_of_one_protocol_merge_into_one_table_per_task(files, tmp_path, capsys):
+    md = tmp_path / "board.md"
+    assert main(["eval", "report", str(files["star"]), str(files["unified"]), str(files["scan"]),
+                 "--markdown", str(md), "--plots", str(tmp_path / "plots")]) == 0
+    text = md.read_text()
+    can, scan = text.split(f"## OPA-ScanItem-v1 (merged)")
+    assert f"## {TASK} (merged)" in can and "| Online* | 0.2 |" in can and "| Unified | 0.2 |" in can
+    assert "| Online* | 0.2 |" in scan and "Unified" not in scan.split("rows from")[0]
+    # a merged row is the file's own row: the same cells, the same aggregation
+    own = markdown_table(json.loads(files["star"].read_text()))
+    row = next(line for line in own.splitlines() if line.startswith("| Online* |"))
+    assert row in can
+    for task in (TASK, "OPA-ScanItem-v1"):
+        assert (tmp_path / "plots" / task / "generalization.png").stat().st_size > 10_000
+
+
+@pytest.mark.parametrize("which, message", [
+    (("star", "seed1"), "are results of different protocols of OPA-CanInspection-v1 (differ in ['seed']"),
+    (("star", "star"), "is in both"),
+])
+def test_other_protocols_and_the_same_cells_twice_are_refused(files, which, message, tmp_path, capsys):
+    md = tmp_path / "out" / "board.md"
+    assert main(["eval", "report", *(str(files[w]) for w in which), "--markdown", str(md)]) == 2
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
+
+
+def test_a_file_that_is_not_a_results_file_is_refused(tmp_path, capsys):
+    other = tmp_path / "other.json"
+    other.write_text(json.dumps({"format": 1, "rows": []}))
+    assert main(["eval", "report", str(other), "--markdown", str(tmp_path / "b.md")]) == 2
+    assert "is not a results file of `opa eval adaptation`" in capsys.readouterr().err
+    assert not (tmp_path / "b.md").exists()
