@@ -5,7 +5,8 @@ import numpy as np
 import pytest
 
 from opa.cli import main
-from opa.evaluation.robustness import NoiseLevel, level_path, noised_graph
+from opa.evaluation.noise import noised_graph
+from opa.evaluation.robustness import NoiseLevel, level_path
 from opa_tasks.poses import Pose
 from perception.scene_graph import ObjectNode, SceneGraph
 

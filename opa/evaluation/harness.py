@@ -186,7 +186,7 @@ def prepare(config: EvalConfig, perturbations_path: Optional[Path] = None, log=p
     scenes, report = build_scenes(config.task, config.scenes, config.seed, config.poses, pref, config.steps,
                                   config.scene_set)
     if config.pose_noise is not None:  # `opa eval robustness`: the gt graphs, noised
-        from opa.evaluation.robustness import noised_scenes
+        from opa.evaluation.noise import noised_scenes
 
         scenes = noised_scenes(scenes, config.pose_noise, config.seed)
     log(f"built {len(scenes)} feasible scenes ({config.poses} poses, scene set {config.scene_set}) in "

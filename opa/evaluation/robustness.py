@@ -2,16 +2,8 @@
 
 The harness run on noised ground-truth scene graphs, one noise level at a time: every level of
 the grid (product of the position, rotation and drop-rate lists) is an `opa eval adaptation` run
-with gt poses whose `EvalConfig.pose_noise` makes `harness.prepare` noise the scene graphs: every
-object the method sees, except the carried one, in every scene (the training scene too: a
-perceived scene is perceived everywhere) gets
-
-    position += noise_pos_mm / 1000 * z,  z ~ N(0, I3)         (per-axis std, metres)
-    rotation  = exp(radians(noise_rot_deg) * w) * rotation,  w ~ N(0, I3)   (world frame)
-    dropped (moved to graph.missing) if u < drop_rate,  u ~ U(0, 1)
-
-z, w, u are drawn once per (run seed, scene, object), the same at every level (common random
-numbers: the curves differ by the noise scale only, not by a new draw). Metrics are always
+with gt poses whose `EvalConfig.pose_noise` makes `harness.prepare` noise the scene graphs (the
+model: `opa.evaluation.noise`). Metrics are always
 against ground truth. The zero level is no noise at all: the very scenes of `opa eval adaptation
 --poses gt`, so it reproduces its numbers exactly. Each level is its own results file
 (`<json stem>.levels/<level>.json`, resumable like any results file; its identity records the
@@ -20,10 +12,9 @@ noise), and the summary `--json` holds `rows` (see `rows_of`).
 from __future__ import annotations
 
 import json
-import zlib
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Dict, List, Optional, Sequence, Tuple
+from typing import Dict, List, Sequence, Tuple
 
 import numpy as np
 
@@ -68,46 +59,6 @@ def parse_levels(text: str, flag: str, hi: float, unit: str) -> Tuple[float, ...
 
 def grid(pos_mm: Sequence[float], rot_deg: Sequence[float], drop: Sequence[float]) -> List[NoiseLevel]:
     return [NoiseLevel(p, r, d) for p in pos_mm for r in rot_deg for d in drop]
-
-
-def _draws(seed: int, scene: str, name: str) -> Tuple[np.ndarray, np.ndarray, float]:
-    ss = np.random.SeedSequence([int(seed), zlib.crc32(scene.encode()), zlib.crc32(name.encode()), 0x5E])
-    rng = np.random.default_rng(ss)
-    return rng.standard_normal(3), rng.standard_normal(3), float(rng.uniform())
-
-
-def noised_graph(graph, carried: str, noise: Tuple[float, float, float], seed: int, scene: str):
-    """`graph` with every object but `carried` moved, turned or dropped (see the module doc)."""
-    from scipy.spatial.transform import Rotation
-
-    from opa_tasks.poses import Pose
-
-    pos_mm, rot_deg, drop = noise
-    nodes, dropped = [], []
-    for node in graph.nodes:
-        if node.name == carried:
-            nodes.append(node)
-            continue
-        z, w, u = _draws(seed, scene, node.name)
-        if u < drop:
-            dropped.append(node.name)
-            continue
-        turn = Rotation.from_rotvec(np.radians(rot_deg) * w)
-        pose = Pose.from_rotation(turn * node.pose.rotation, node.pose.p + pos_mm / 1000.0 * z)
-        nodes.append(replace(node, pose=pose))
-    missing = tuple(graph.missing) + tuple(dropped)
-    return replace(graph, nodes=tuple(nodes), missing=missing)
-
-
-def noised_scenes(scenes, noise: Optional[Tuple[float, float, float]], seed: int) -> tuple:
-    """The scenes with noised graphs; no noise (None or all zero): the very same scene objects."""
-    if noise is None or not any(noise):
-        return tuple(scenes)
-    out = []
-    for sc in scenes:
-        g = noised_graph(sc.planning.graph, sc.planning.carried, noise, seed, sc.label)
-        out.append(replace(sc, planning=replace(sc.planning, graph=g)))
-    return tuple(out)
 
 
 def level_config(base: EvalConfig, level: NoiseLevel) -> EvalConfig:
@@ -205,5 +156,5 @@ def plot(summary: dict, path: Path) -> None:
     plt.close(fig)
 
 
-__all__ = ["NOISE_KEYS", "NoiseLevel", "grid", "markdown", "noised_scenes", "parse_levels", "plot", "rows_of",
-           "run_robustness"]
+__all__ = ["NOISE_KEYS", "NoiseLevel", "grid", "level_config", "level_path", "markdown", "parse_levels", "plot",
+           "rows_of", "run_robustness"]
