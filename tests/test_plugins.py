@@ -100,6 +100,13 @@ class NoPlan:
 
 class NoEstimate:
     pass
+
+
+class BadGraph:
+    uses_cameras = False
+
+    def estimate(self, observation, catalogue):
+        return {name: pose for name, pose in observation.ground_truth.items()}
 '''
 
 
@@ -110,6 +117,9 @@ class NoEstimate:
     (["--methods", "not_installed_name"], "unknown method"),
     (["--poses", "badplugins:NoEstimate"], "does not satisfy the pose-estimator contract"),
     (["--poses", "nosuch_estimator"], "not a built-in name (gt, perception)"),
+    # what the estimator returns is checked on the first scene, before any cell
+    (["--methods", "online_star", "--poses", "badplugins:BadGraph"],
+     "--poses badplugins:BadGraph, scene original: estimate() returned dict, expected perception.scene_graph.SceneGraph"),
 ])
 def test_bad_plugins_are_clear_errors_before_anything_runs(argv, message, tmp_path, capsys, monkeypatch):
     (tmp_path / "badplugins.py").write_text(BAD)
@@ -117,7 +127,7 @@ def test_bad_plugins_are_clear_errors_before_anything_runs(argv, message, tmp_pa
     out = tmp_path / "out" / "bad.json"
     assert main(["eval", "adaptation", "--json", str(out), *SMALL, *argv]) == 2
     assert message in capsys.readouterr().err
-    assert not (tmp_path / "out").exists()
+    assert not out.exists() and not list(tmp_path.glob("out/*.json"))
 
 
 FLAKY = '''

@@ -128,10 +128,15 @@ def run_cell(method: str, budget: float, trial: int, work: Optional[Workload] = 
     metrics), fails the cell, not the run: the record says `"failed": true` with the error and the
     end of the traceback, holds no scenes (the tables skip it and count it as failed), and is kept
     on resume (a seeded cell fails again the same way; `--retry-failed` runs such cells again)."""
+    from opa.evaluation.plugins import is_builtin_method
+
     work = work or _WORK
     seed = method_seed(work.config.seed, trial, method)
+    # a built-in that cannot be built (e.g. opa without a checkpoint) is a configuration error: it
+    # stops the run; an outside method's constructor is the method's own code, like adapt and plan
+    m = _make_method(method, seed, work) if is_builtin_method(method) else None
     try:
-        return _run_cell(method, budget, trial, seed, work)
+        return _run_cell(method, budget, trial, seed, work, m)
     except Exception as exc:  # not KeyboardInterrupt (opa.cli.framework.Interrupted): that stops the run
         import traceback
 
@@ -140,11 +145,11 @@ def run_cell(method: str, budget: float, trial: int, work: Optional[Workload] = 
                 "failed": True, "error": f"{type(exc).__name__}: {exc}", "traceback": "".join(tb[-3:])[-2000:]}
 
 
-def _run_cell(method: str, budget: float, trial: int, seed: int, work: Workload) -> dict:
+def _run_cell(method: str, budget: float, trial: int, seed: int, work: Workload, m=None) -> dict:
     from policies.baselines import AdaptReport, Budget
 
     cfg = work.config
-    m = _make_method(method, seed, work)
+    m = m if m is not None else _make_method(method, seed, work)
     train = work.scenes[0]
     perts = work.perturbations[trial][: m.n_perturbations]
     t0 = time.perf_counter()
@@ -191,6 +196,8 @@ def prepare(config: EvalConfig, perturbations_path: Optional[Path] = None, log=p
         scenes = noised_scenes(scenes, config.pose_noise, config.seed)
     log(f"built {len(scenes)} feasible scenes ({config.poses} poses, scene set {config.scene_set}) in "
         f"{time.perf_counter() - t0:.1f} s; {len(report.rejected)} infeasible scene(s) replaced")
+    if config.pose_noise is not None:
+        log("pose noise (position mm, rotation deg, drop rate) {} on every scene graph".format(config.pose_noise))
     for sc in scenes:
         if sc.planning.graph.missing:
             log(f"  scene {sc.planning.name}: not perceived: {list(sc.planning.graph.missing)}")
