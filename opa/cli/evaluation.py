@@ -35,7 +35,15 @@ def _args(p: argparse.ArgumentParser) -> None:
                    help="budget clock: 'work' (deterministic, calibrated seconds; default) or 'wall' (wall-clock time)")
     p.add_argument("--steps", type=int, default=30, help="waypoints of a baseline's planned trajectory")
     p.add_argument("--checkpoint", default="opa_3d", help="OPA policy checkpoint (manifest name or file)")
-    p.add_argument("--workers", type=int, default=1, help="parallel worker processes (each single-threaded)")
+    p.add_argument("--workers", type=int, default=1,
+                   help="parallel worker processes (each single-threaded); with --backend ray and no --address: "
+                        "the CPUs of the private local Ray instance")
+    p.add_argument("--backend", default="local", choices=("local", "ray"),
+                   help="where the cells run: 'local' worker processes (default) or 'ray' (one Ray task per cell, "
+                        "docs/scale.md); the numbers are the same")
+    p.add_argument("--address", default=None,
+                   help="--backend ray: the Ray cluster ('auto': the one `ray start` started on this node, or "
+                        "HOST:PORT of its head); default: a private local Ray instance of --workers CPUs")
     p.add_argument("--json", required=True, help="results file (resumed if it exists with the same configuration)")
     p.add_argument("--plots", default=None, help="folder for generalization.png and loss_vs_time.png")
     p.add_argument("--markdown", default=None, help="markdown table (default: the --json path with .md)")
@@ -53,6 +61,9 @@ def check_args(args: argparse.Namespace) -> None:
     check_int(args.scenes, "--scenes", 0, 1000)
     check_int(args.trials, "--trials", 1, 1000)
     check_int(args.workers, "--workers", 1, 256)
+    from opa.backends import make_backend
+
+    make_backend(args.backend, args.address, args.workers)  # the combination and the --address format
     check_output_file(args.json, "--json")
     md = args.markdown if args.markdown else str(Path(args.json).with_suffix(".md"))
     check_output_file(md, "--markdown")
@@ -107,19 +118,23 @@ def _run(args: argparse.Namespace) -> int:
         paths = [task_results_path(json_path, t) for t in tasks]
         for path in paths:
             check_output_file(path, "--json (its per-task results file)")
+    from opa.backends import make_backend
+
     docs, wall = {}, 0.0
-    for cfg, path in zip(configs, paths):
-        res = run(cfg, path, progress=not args.no_progress)
-        wall += res.wall_time_s
-        docs[cfg.task] = json.loads(path.read_text())
-        if args.task != "all":
-            outs = write_outputs(docs[cfg.task], path, Path(args.plots) if args.plots else None,
-                                 Path(args.markdown) if args.markdown else None, title=f"{cfg.task}, {args.poses} poses")
-            print(Path(outs["markdown"]).read_text())
-            print(f"results: {path}; " + "; ".join(f"{k}: {v}" for k, v in outs.items()))
-        else:
-            plots = Path(args.plots) / cfg.task if args.plots else None
-            write_outputs(docs[cfg.task], path, plots, None, title=f"{cfg.task}, {args.poses} poses")
+    with make_backend(args.backend, args.address, args.workers) as backend:  # one connection for every task
+        for cfg, path in zip(configs, paths):
+            res = run(cfg, path, progress=not args.no_progress, backend=backend)
+            wall += res.wall_time_s
+            docs[cfg.task] = json.loads(path.read_text())
+            if args.task != "all":
+                outs = write_outputs(docs[cfg.task], path, Path(args.plots) if args.plots else None,
+                                     Path(args.markdown) if args.markdown else None,
+                                     title=f"{cfg.task}, {args.poses} poses")
+                print(Path(outs["markdown"]).read_text())
+                print(f"results: {path}; " + "; ".join(f"{k}: {v}" for k, v in outs.items()))
+            else:
+                plots = Path(args.plots) / cfg.task if args.plots else None
+                write_outputs(docs[cfg.task], path, plots, None, title=f"{cfg.task}, {args.poses} poses")
     if args.task == "all":
         md = Path(args.markdown) if args.markdown else json_path.with_suffix(".md")
         md.parent.mkdir(parents=True, exist_ok=True)

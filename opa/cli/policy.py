@@ -20,18 +20,34 @@ def _data_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=None, help="default: 1 for pos, 2 for rot (with --kind all, rot uses seed+1)")
     p.add_argument("--out", type=Path, default=None, help="directory (default runs/synthetic/{dim}d_{kind}); with --kind all a parent "
                    "directory that gets {dim}d_pos and {dim}d_rot")
-    p.add_argument("--workers", type=int, default=2, help="processes (the data do not depend on it)")
+    p.add_argument("--workers", type=int, default=2, help="processes (the data do not depend on it); with --backend ray "
+                   "and no --address: the CPUs of the private local Ray instance")
+    p.add_argument("--backend", default="local", choices=("local", "ray"),
+                   help="where the trajectories are generated: 'local' processes (default) or 'ray' (one Ray task per "
+                        "shard of 64 trajectories, docs/scale.md); the data are the same")
+    p.add_argument("--address", default=None,
+                   help="--backend ray: the Ray cluster ('auto' or HOST:PORT of its head); default: a private local "
+                        "Ray instance of --workers CPUs")
     p.add_argument("--no-progress", action="store_true")
 
 
 def _data_run(args: argparse.Namespace) -> int:
-    from policies.opa.data import DEFAULT_N, DEFAULT_SEED, default_data_dir, generate
+    from opa.backends import make_backend
 
     check_int(args.n, "--n", 1, 1_000_000)
     check_int(args.seed, "--seed", 0, MAX_SEED - 1)
     check_int(args.workers, "--workers", 1, 256)
+    backend = make_backend(args.backend, args.address, args.workers)
     check_output_dir(args.out, "--out")
     kinds = ("pos", "rot") if args.kind == "all" else (args.kind,)
+    with backend:  # Ray: connected (or refused) before anything is generated or written
+        _generate_kinds(args, kinds, None if args.backend == "local" else backend)
+    return 0
+
+
+def _generate_kinds(args: argparse.Namespace, kinds, backend) -> None:
+    from policies.opa.data import DEFAULT_N, DEFAULT_SEED, default_data_dir, generate
+
     for i, kind in enumerate(kinds):
         seed = DEFAULT_SEED[kind] if args.seed is None else args.seed + (i if args.kind == "all" else 0)
         if args.out is None:
@@ -40,7 +56,7 @@ def _data_run(args: argparse.Namespace) -> int:
             out = args.out / f"{args.dim}d_{kind}" if args.kind == "all" else args.out
         try:
             meta = generate(args.dim, kind, DEFAULT_N[kind] if args.n is None else args.n, seed, out,
-                            workers=args.workers, progress=not args.no_progress)
+                            workers=args.workers, progress=not args.no_progress, backend=backend)
         except Interrupted as exc:
             done = [str(default_data_dir(args.dim, k) if args.out is None else
                         (args.out / f"{args.dim}d_{k}" if args.kind == "all" else args.out)) for k in kinds[:i]]
@@ -49,7 +65,6 @@ def _data_run(args: argparse.Namespace) -> int:
                                 "again to generate them") from None
         print(f"{out}: {meta['n_train']} train / {meta['n_test']} test steps from {meta['n']} trajectories "
               f"(seed {seed}) in {meta['wall_time_s']:.1f} s")
-    return 0
 
 
 def _train_args(p: argparse.ArgumentParser) -> None:

@@ -5,7 +5,8 @@ training scene within the budget, plans in the training scene and every new scen
 plan with `opa.evaluation.metrics` against ground truth. Cells run in `workers` spawned worker
 processes (single-threaded BLAS and torch, so results are bit-identical for a seed), with a
 progress bar; each finished cell is written to the results file at once, so an interrupted run
-resumes where it stopped.
+resumes where it stopped. Where the cells run is an `opa.backends` backend: local worker processes
+(`LocalBackend`, the default) or a Ray cluster (`RayBackend`, docs/scale.md); the numbers are the same.
 """
 from __future__ import annotations
 
@@ -13,10 +14,9 @@ import os
 import sys
 import time
 import zlib
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Dict, Optional, Tuple
+from typing import Any, Dict, Optional, Tuple
 
 import numpy as np
 
@@ -44,11 +44,23 @@ _OPA_POLICY = None
 
 
 def _init_worker(work: Workload) -> None:
-    global _WORK
+    """Make `work` this process's workload: torch single-threaded (bit-identical numbers), and the
+    policy cached for the previous workload dropped (a Ray worker process serves many runs)."""
+    global _WORK, _OPA_POLICY
     import torch
 
     torch.set_num_threads(1)
+    if work is not _WORK:
+        _OPA_POLICY = None
     _WORK = work
+
+
+def _cell_task(work: Workload, cell: tuple) -> dict:
+    """One cell in a backend's worker process (`opa.backends`: `fn(shared, item)`), the workload
+    set up once per process."""
+    if work is not _WORK:
+        _init_worker(work)
+    return run_cell(*cell, work=work)
 
 
 def _make_method(name: str, seed: int, work: Workload):
@@ -122,10 +134,6 @@ def run_cell(method: str, budget: float, trial: int, work: Optional[Workload] = 
                        "plan_wall_s": time.perf_counter() - t1, "waypoints": len(traj)})
     return {"method": method, "budget": float(budget), "trial": int(trial), "seed": seed, "scenes": scenes,
             "adapt": report.to_dict(), "adapt_wall_s": t_adapt, "n_perturbations": len(perts)}
-
-
-def _run_cell_star(args) -> dict:
-    return run_cell(*args)
 
 
 def prepare(config: EvalConfig, perturbations_path: Optional[Path] = None, log=print,
@@ -239,29 +247,40 @@ def run_identity(config: EvalConfig, checkpoint_sha256: Optional[str]) -> dict:
 
 
 def run(config: EvalConfig, json_path: Path, *, progress: bool = True, log=print,
-        work: Optional[Workload] = None) -> ResultsFile:
+        work: Optional[Workload] = None, backend: Any = None) -> ResultsFile:
     """Run every cell of `config` not yet in `json_path` (resuming), saving after each.
+
+    backend: where the cells run (`opa.backends.LocalBackend` / `RayBackend`); default: local
+    worker processes (`config.workers`), or with a prepared `work` and no backend, this process.
+    The backend is connected first, so an unreachable Ray cluster is refused before anything is
+    prepared or written.
 
     The results file is locked for the whole run (a second run on it is refused); the checkpoint
     is copied into a temporary folder that is removed on every exit path. On the first SIGINT /
     SIGTERM (`opa.cli.framework.Interrupted`, raised by the CLI's handlers) pending cells are cancelled,
     the workers terminated, the finished cells written, and Interrupted is re-raised saying so."""
     import tempfile
+    from contextlib import nullcontext
 
-    json_path = Path(json_path)
+    from opa.backends import LocalBackend
     from opa.cli.framework import remove_stale_temp_dirs
 
+    json_path = Path(json_path)
     remove_stale_temp_dirs(Path(tempfile.gettempdir()), "opa-eval-")
-    with results_lock(json_path), tempfile.TemporaryDirectory(prefix=f"opa-eval-{os.getpid()}-") as tmp:
-        return _run_locked(config, json_path, progress, log, work, Path(tmp))
+    if backend is None and work is None:
+        backend = LocalBackend(config.workers)
+    with (backend if backend is not None else nullcontext()), results_lock(json_path), \
+            tempfile.TemporaryDirectory(prefix=f"opa-eval-{os.getpid()}-") as tmp:
+        return _run_locked(config, json_path, progress, log, work, Path(tmp), backend)
 
 
-def _run_locked(config: EvalConfig, json_path: Path, progress: bool, log, work: Optional[Workload], tmp: Path) -> ResultsFile:
+def _run_locked(config: EvalConfig, json_path: Path, progress: bool, log, work: Optional[Workload], tmp: Path,
+                backend: Any) -> ResultsFile:
     from opa.cli.framework import Interrupted
 
-    in_process = work is not None  # a prepared workload (tests): run here; the CLI: worker processes
+    prepared = work is not None  # a prepared workload (tests, calibration) fixes the perturbation source
     ckpt_copy = None
-    if work is None:
+    if not prepared:
         config = resolve_config(config)
         if "opa" in config.methods:  # load and verify it before anything is prepared or written
             ckpt_copy, ckpt_sha = _snapshot_checkpoint(config.checkpoint, tmp, log)
@@ -292,15 +311,16 @@ def _run_locked(config: EvalConfig, json_path: Path, progress: bool, log, work: 
         from tqdm import tqdm
 
         bar = tqdm(total=len(todo), desc="cells", unit="cell", disable=not progress, file=sys.stderr)
-        if in_process:
+        if backend is None:  # a prepared workload and no backend (tests): this process
             _init_worker(work)
             for c in todo:
-                results.add(run_cell(*c, work=work))
-                results.save()
-                bar.set_postfix_str(f"{c[0]} {budget_key(c[1])}s t{c[2]}")
-                bar.update()
+                _add_cell(results, c, run_cell(*c, work=work), bar)
         else:
-            _run_pool(config, work, todo, results, bar)
+            from contextlib import closing
+
+            with closing(backend.map_unordered(_cell_task, work, todo)) as finished:
+                for c, record in finished:
+                    _add_cell(results, c, record, bar)
     except Interrupted as exc:
         new = len(results.cells) - n_before
         left = len(todo) - new
@@ -316,86 +336,12 @@ def _run_locked(config: EvalConfig, json_path: Path, progress: bool, log, work: 
     return results
 
 
-def _run_pool(config: EvalConfig, work: Workload, todo, results: ResultsFile, bar) -> None:
-    """The cells in `config.workers` spawned processes; any exit from here (a cell's error, an
-    interrupt) cancels what is pending and terminates the workers before it propagates."""
-    import multiprocessing as mp
-
-    from opa.cli.framework import on_second_signal
-
-    # single-threaded BLAS in the workers (set before they start): the same summation order
-    # on every run, so a seed gives bit-identical numbers
-    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-        os.environ[var] = "1"
-    pool = ProcessPoolExecutor(max_workers=config.workers, mp_context=mp.get_context("spawn"),
-                               initializer=_init_worker_process, initargs=(work, os.getpid()))
-    unregister = on_second_signal(lambda: _kill_workers(pool, hard=True))
-    futures = {}
-    try:
-        futures = {pool.submit(_run_cell_star, c): c for c in todo}
-        for fut in as_completed(futures):
-            c = futures[fut]
-            results.add(fut.result())
-            results.save()
-            bar.set_postfix_str(f"{c[0]} {budget_key(c[1])}s t{c[2]}")
-            bar.update()
-    except BaseException:
-        # no Future.cancel() here: the pool's manager thread marks every pending future broken once
-        # the workers are gone (cancelling them first makes it raise InvalidStateError, CPython 3.11)
-        _kill_workers(pool)
-        pool.shutdown(wait=True)
-        raise
-    else:
-        pool.shutdown(wait=True)
-    finally:
-        unregister()
-        del pool
-        stop_resource_tracker()
-
-
-def stop_resource_tracker() -> None:
-    """Stop (and reap) multiprocessing's resource tracker once no worker needs it, so it outlives
-    nothing: it would otherwise linger until the interpreter exits and then be left unreaped."""
-    import gc
-    from multiprocessing import resource_tracker
-
-    gc.collect()  # the pool's queues unregister their semaphores when collected
-    try:
-        resource_tracker._resource_tracker._stop()
-    except Exception:
-        pass
-
-
-def _kill_workers(pool: ProcessPoolExecutor, hard: bool = False) -> None:
-    procs = list((getattr(pool, "_processes", None) or {}).values())
-    for p in procs:
-        try:
-            p.kill() if hard else p.terminate()
-        except Exception:
-            pass
-    if hard:
-        return
-    for p in procs:
-        p.join(timeout=5)
-        if p.is_alive():
-            p.kill()
-            p.join(timeout=5)
-
-
-def _init_worker_process(work: Workload, parent_pid: int) -> None:
-    """A worker: SIGINT ignored (a terminal's Ctrl-C reaches the whole process group; the parent
-    decides and terminates the workers), and it exits by itself if the parent dies (kill -9)."""
-    import signal
-    import threading
-
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    signal.signal(signal.SIGTERM, signal.SIG_DFL)
-
-    def watch_parent() -> None:
-        while True:
-            time.sleep(0.5)
-            if os.getppid() != parent_pid:
-                os._exit(1)
-
-    threading.Thread(target=watch_parent, name="opa-parent-watch", daemon=True).start()
-    _init_worker(work)
+def _add_cell(results: ResultsFile, cell: tuple, record: dict, bar) -> None:
+    """Write one finished cell: exactly once (a second result for a cell would be a backend's bug,
+    e.g. a retried task counted twice, and is refused rather than silently overwriting)."""
+    if results.done(*cell):
+        raise RuntimeError(f"cell {cell} finished twice in one run; the results file keeps the first")
+    results.add(record)
+    results.save()
+    bar.set_postfix_str(f"{cell[0]} {budget_key(cell[1])}s t{cell[2]}")
+    bar.update()

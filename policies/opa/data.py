@@ -18,6 +18,11 @@ kind "rot" arrays (nodes = [object, start, goal]; node_type 0 ignore / 1 care, 2
 
 Trajectory i of seed S is drawn from ``np.random.default_rng([S, i])``, so the data do not depend on
 the number of worker processes. Trajectories are split into train/test by a permutation of seed S.
+
+Scale-out (`opa data generate --backend ray`): the trajectories are cut into shards of `SHARD`
+consecutive indices (`shards`); a shard's seeds are those of its trajectories, ``[S, i]`` for i in
+the shard, so neither the shard size nor where a shard runs changes a byte of the arrays, and the
+data set of a Ray run is the one of a local run with any --workers.
 """
 from __future__ import annotations
 
@@ -26,7 +31,7 @@ import time
 import multiprocessing as mp
 from functools import partial
 from pathlib import Path
-from typing import Dict, List, Optional, Union
+from typing import Any, Dict, List, Optional, Union
 
 import numpy as np
 
@@ -118,6 +123,19 @@ def _one(index: int, dim: int, kind: str, seed: int, step: float) -> Dict[str, n
     return fn(dim, seed, index, step)
 
 
+SHARD = 64  # trajectories per shard of a distributed run (one Ray task: ~ seconds of work)
+
+
+def shards(n: int, size: int = SHARD) -> List[range]:
+    """Consecutive index ranges covering range(n), each at most `size` long."""
+    return [range(a, min(n, a + size)) for a in range(0, n, size)]
+
+
+def _shard(spec: Dict[str, Any], indices: range) -> List[Dict[str, np.ndarray]]:
+    """The trajectories of one shard (`spec`: dim, kind, seed, step), in index order."""
+    return [_one(i, **spec) for i in indices]
+
+
 def _stack(trajs: List[Dict[str, np.ndarray]], ids: np.ndarray) -> Dict[str, np.ndarray]:
     out = {k: np.concatenate([trajs[i][k] for i in ids]) for k in trajs[0]}
     out["traj"] = np.concatenate([np.full(len(trajs[i]["agent"]), i, dtype=np.int32) for i in ids])
@@ -138,8 +156,12 @@ def _worker_signals() -> None:
 
 
 def generate(dim: int, kind: str, n: int, seed: int, out: Union[str, Path], workers: int = 2,
-             step: float = syn.DEFAULT_STEP, progress: bool = True) -> Dict:
-    """Generate `n` expert trajectories into directory `out`; returns the meta dict."""
+             step: float = syn.DEFAULT_STEP, progress: bool = True, backend: Any = None) -> Dict:
+    """Generate `n` expert trajectories into directory `out`; returns the meta dict.
+
+    backend: None: `workers` local processes; else a connected scale-out backend (the application
+    layer's `opa.backends.RayBackend`: anything with `map_unordered(fn, shared, items)` yielding
+    `(item, result)` as each finishes) that runs the `shards`. Same arrays either way."""
     _check(dim, kind)
     if n < 2:
         raise ValueError(f"--n must be >= 2 (at least one train and one test trajectory), got {n}")
@@ -149,7 +171,19 @@ def generate(dim: int, kind: str, n: int, seed: int, out: Union[str, Path], work
     job = partial(_one, dim=dim, kind=kind, seed=seed, step=step)
     bar = tqdm(total=n, desc=f"data {dim}d {kind}", disable=not progress, unit="traj")
     trajs: List[Dict[str, np.ndarray]] = []
-    if workers > 1:
+    if backend is not None:
+        from contextlib import closing
+
+        trajs = [None] * n  # type: ignore[list-item]
+        spec = dict(dim=dim, kind=kind, seed=seed, step=step)
+        with closing(backend.map_unordered(_shard, spec, shards(n))) as finished:
+            for indices, shard in finished:
+                for i, t in zip(indices, shard):
+                    if trajs[i] is not None:  # a retried shard must not be counted twice
+                        raise RuntimeError(f"trajectory {i} arrived twice")
+                    trajs[i] = t
+                bar.update(len(indices))
+    elif workers > 1:
         with mp.get_context("fork").Pool(workers, initializer=_worker_signals) as pool:
             for t in pool.imap(job, range(n), chunksize=16):
                 trajs.append(t)
@@ -171,7 +205,8 @@ def generate(dim: int, kind: str, n: int, seed: int, out: Union[str, Path], work
             "test_fraction": TEST_FRACTION, "agent_radius": DEFAULT_AGENT_RADIUS, "goal_radius": DEFAULT_GOAL_RADIUS,
             "units_per_metre": UNITS_PER_METRE, "n_train": int(len(train["agent"])), "n_test": int(len(test["agent"])),
             "n_train_traj": int(len(train_ids)), "n_test_traj": int(len(test_ids)),
-            "workers": workers, "wall_time_s": round(time.perf_counter() - t0, 2)}
+            "workers": workers, "backend": getattr(backend, "name", "local"),
+            "wall_time_s": round(time.perf_counter() - t0, 2)}
     if kind == "rot":
         off = syn.true_care_offset(dim)
         meta["true_care_offset"] = float(off) if dim == 2 else off.as_rotvec().tolist()

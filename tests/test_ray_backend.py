@@ -1,0 +1,121 @@
+"""`--backend ray`: the same numbers as the local backend, a killed Ray worker's cell retried and
+written once, the same data set bytes, and an unreachable --address refused quickly, nothing written.
+
+One local Ray instance (2 CPUs, small object store) serves the whole module; no mock of Ray."""
+import json
+import os
+import signal
+import threading
+import time
+
+import numpy as np
+import pytest
+
+ray = pytest.importorskip("ray")
+
+from opa.backends import LocalBackend, RayBackend  # noqa: E402
+from opa.cli import main  # noqa: E402
+from opa.evaluation.config import EvalConfig  # noqa: E402
+from opa.evaluation.harness import prepare, run  # noqa: E402
+from policies.opa import data as pdata  # noqa: E402
+
+CFG = EvalConfig(task="OPA-CanInspection-v1", methods=("online_star", "unified"), budgets=(0.2, 0.4), scenes=1,
+                 trials=1, seed=0, steps=20)
+QUIET = dict(progress=False, log=lambda *_: None)
+
+
+@pytest.fixture(scope="module")
+def ray_instance():
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, object_store_memory=100 * 1024**2)
+    yield
+    ray.shutdown()
+
+
+@pytest.fixture(scope="module")
+def work():
+    return prepare(CFG, None, log=lambda *_: None)
+
+
+def _busy_ray_workers():
+    """Pids of Ray worker processes running one of our tasks now (Ray titles them `ray::opa_task`)."""
+    from pathlib import Path
+
+    out = []
+    for d in Path("/proc").iterdir():
+        try:
+            if d.name.isdigit() and (d / "cmdline").read_bytes().startswith(b"ray::opa_task"):
+                out.append(int(d.name))
+        except OSError:  # gone meanwhile
+            pass
+    return out
+
+
+def _metrics(doc):
+    """Every cell's per-scene numbers without the wall times (which no backend can repeat)."""
+    return {k: [{m: v for m, v in s.items() if not m.endswith("wall_s")} for s in c["scenes"]]
+            for k, c in doc["cells"].items()}
+
+
+def test_ray_results_equal_local_ones_and_a_killed_worker_is_retried_once(ray_instance, work, tmp_path):
+    local = tmp_path / "local.json"
+    run(CFG, local, work=work, backend=LocalBackend(workers=2), **QUIET)
+    killed = []
+
+    def kill_one_busy_worker():  # a real SIGKILL of the process running a cell, mid-cell
+        deadline = time.monotonic() + 120
+        while not killed and time.monotonic() < deadline:
+            pids = _busy_ray_workers()
+            if pids:
+                os.kill(pids[0], signal.SIGKILL)
+                killed.append(pids[0])
+            time.sleep(0.02)
+
+    killer = threading.Thread(target=kill_one_busy_worker, daemon=True)
+    killer.start()
+    on_ray = tmp_path / "ray.json"
+    res = run(CFG, on_ray, work=work, backend=RayBackend(), **QUIET)
+    killer.join(timeout=5)
+    assert killed, "no Ray worker was seen running a cell"
+    a, b = json.loads(local.read_text()), json.loads(on_ray.read_text())
+    assert json.dumps(b["results"]) == json.dumps(a["results"])  # byte-identical table
+    assert _metrics(b) == _metrics(a)
+    assert sorted(b["cells"]) == sorted(a["cells"]) and len(res.cells) == len(CFG.cells())
+    assert ray.is_initialized()  # a Ray instance the backend did not start is left running
+
+
+def test_data_set_is_the_same_on_ray_as_locally(ray_instance, tmp_path):
+    n = pdata.SHARD + 6  # two shards, the second one short
+    pdata.generate(2, "pos", n, 5, tmp_path / "local", workers=1, progress=False)
+    with RayBackend() as backend:
+        meta = pdata.generate(2, "pos", n, 5, tmp_path / "ray", workers=1, progress=False, backend=backend)
+    assert meta["backend"] == "ray" and meta["n_train_traj"] + meta["n_test_traj"] == n
+    for split in ("train", "test"):
+        with np.load(tmp_path / "local" / f"{split}.npz") as x, np.load(tmp_path / "ray" / f"{split}.npz") as y:
+            assert x.files == y.files
+            for k in x.files:
+                assert x[k].dtype == y[k].dtype and x[k].tobytes() == y[k].tobytes(), k
+
+
+@pytest.mark.parametrize("argv", [
+    ["eval", "adaptation", "--methods", "online_star", "--budgets", "0.2", "--scenes", "1", "--trials", "1"],
+    ["data", "generate", "--dim", "2", "--kind", "pos", "--n", "20"],
+])
+def test_unreachable_address_is_a_clear_error_and_writes_nothing(ray_instance, argv, tmp_path, capsys):
+    import socket
+
+    with socket.socket() as s:  # a port nobody listens on
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    out = ["--json", str(tmp_path / "r.json")] if argv[0] == "eval" else ["--out", str(tmp_path / "d")]
+    t0 = time.monotonic()
+    code = main([*argv, *out, "--backend", "ray", "--address", f"127.0.0.1:{port}", "--no-progress"])
+    assert code == 2 and time.monotonic() - t0 < 30
+    err = capsys.readouterr().err
+    assert f"--address 127.0.0.1:{port}" in err and "ray start --head" in err
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_address_without_ray_backend_is_refused(tmp_path, capsys):
+    assert main(["eval", "adaptation", "--json", str(tmp_path / "r.json"), "--address", "auto"]) == 2
+    assert "--backend ray" in capsys.readouterr().err
+    assert list(tmp_path.iterdir()) == []
