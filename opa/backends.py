@@ -27,7 +27,11 @@ BACKENDS = ("local", "ray")
 # single-threaded BLAS in every worker (set before the worker starts): the same summation order on
 # every run, so a seed gives bit-identical numbers whatever the backend
 SINGLE_THREAD_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
-CONNECT_PROBE_S = 5.0  # TCP probe of --address before Ray's own connect (which can wait minutes)
+# --address is checked in two steps before this process connects, since Ray's own connect can wait
+# minutes (and, blocked in C++, not even see Ctrl-C): a TCP connect to HOST:PORT (a closed port fails
+# at once), then a trial `ray.init` in a child process that is killed at the deadline.
+CONNECT_PROBE_S = 5.0
+CONNECT_DEADLINE_S = 20.0
 
 
 # --- local processes ------------------------------------------------------------------------------
@@ -170,8 +174,9 @@ class RayBackend:
             import ray
         except ImportError:
             raise ValueError("--backend ray needs the ray package: pip install -e \".[ray]\"") from None
-        if self.address is not None:
+        if self.address is not None:  # checked even when this process is connected already
             probe_address(self.address)
+            try_connect(self.address)
         if ray.is_initialized():
             return
         # ray.init replaces the driver's SIGTERM handler with its own exit; the CLI's (Interrupted:
@@ -248,6 +253,25 @@ def probe_address(address: str) -> None:
     except OSError as exc:
         raise ValueError(f"--address {address}: no Ray head answers there ({exc.strerror or exc}); start one with "
                          "`ray start --head` on that node, or give the address it printed") from None
+
+
+def try_connect(address: str, deadline_s: float = CONNECT_DEADLINE_S) -> None:
+    """`ray.init(address)` in a child process, killed after `deadline_s`: ValueError if it does not
+    connect (a port that is open but no Ray head, a firewall dropping packets, a version mismatch)."""
+    import subprocess
+    import sys
+
+    code = "import sys, ray; ray.init(address=sys.argv[1], log_to_driver=False); ray.shutdown()"
+    try:
+        proc = subprocess.run([sys.executable, "-c", code, address], capture_output=True, text=True,
+                              timeout=deadline_s)
+    except subprocess.TimeoutExpired:
+        raise ValueError(f"--address {address}: no Ray cluster answered within {deadline_s:.0f} s; check that "
+                         "`ray start --head` runs there and the port is the one it printed") from None
+    if proc.returncode != 0:
+        lines = [ln for ln in proc.stderr.strip().splitlines() if ln.strip()]
+        raise ValueError(f"--address {address}: could not connect to a Ray cluster there "
+                         f"({lines[-1] if lines else f'exit {proc.returncode}'}); start one with `ray start --head`")
 
 
 def split_address(address: str) -> Optional[Tuple[str, int]]:

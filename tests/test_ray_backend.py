@@ -96,21 +96,32 @@ def test_data_set_is_the_same_on_ray_as_locally(ray_instance, tmp_path):
                 assert x[k].dtype == y[k].dtype and x[k].tobytes() == y[k].tobytes(), k
 
 
-@pytest.mark.parametrize("argv", [
-    ["eval", "adaptation", "--methods", "online_star", "--budgets", "0.2", "--scenes", "1", "--trials", "1"],
-    ["data", "generate", "--dim", "2", "--kind", "pos", "--n", "20"],
-])
-def test_unreachable_address_is_a_clear_error_and_writes_nothing(ray_instance, argv, tmp_path, capsys):
+EVAL = ["eval", "adaptation", "--methods", "online_star", "--budgets", "0.2", "--scenes", "1", "--trials", "1"]
+DATA = ["data", "generate", "--dim", "2", "--kind", "pos", "--n", "20"]
+
+
+@pytest.mark.parametrize("argv, listening", [(EVAL, False), (DATA, False), (EVAL, True)],
+                         ids=["eval-closed-port", "data-closed-port", "eval-port-open-but-no-ray"])
+def test_unreachable_address_is_a_clear_error_within_30_s_and_writes_nothing(ray_instance, argv, listening, tmp_path,
+                                                                              capsys):
+    """A closed port, or a port that accepts connections and never answers (where Ray's own connect
+    waits for minutes): refused with the option named, nothing written. The Ray instance this module
+    started is not used: an --address given is always checked."""
     import socket
 
-    with socket.socket() as s:  # a port nobody listens on
-        s.bind(("127.0.0.1", 0))
+    with socket.socket() as s:
+        s.bind(("0.0.0.0", 0))
         port = s.getsockname()[1]
-    out = ["--json", str(tmp_path / "r.json")] if argv[0] == "eval" else ["--out", str(tmp_path / "d")]
-    t0 = time.monotonic()
-    code = main([*argv, *out, "--backend", "ray", "--address", f"127.0.0.1:{port}", "--no-progress"])
-    assert code == 2 and time.monotonic() - t0 < 30
+        if listening:
+            s.listen(8)
+        else:
+            s.close()  # a port nobody listens on
+        out = ["--json", str(tmp_path / "r.json")] if argv[0] == "eval" else ["--out", str(tmp_path / "d")]
+        t0 = time.monotonic()
+        code = main([*argv, *out, "--backend", "ray", "--address", f"127.0.0.1:{port}", "--no-progress"])
+        took = time.monotonic() - t0
     err = capsys.readouterr().err
+    assert code == 2 and took < 30, (code, took, err)
     assert f"--address 127.0.0.1:{port}" in err and "ray start --head" in err
     assert list(tmp_path.iterdir()) == []
 
