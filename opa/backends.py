@@ -187,7 +187,7 @@ class RayBackend:
             if self.address is not None:
                 ray.init(address=self.address, log_to_driver=False)
             else:
-                ray.init(num_cpus=self.local_cpus, include_dashboard=False, log_to_driver=False,
+                ray.init(address="local", num_cpus=self.local_cpus, include_dashboard=False, log_to_driver=False,
                          object_store_memory=self.object_store_memory)
         except ConnectionError as exc:
             raise ValueError(f"--address {self.address}: could not connect to a Ray cluster there ({exc}); start one "
@@ -198,6 +198,8 @@ class RayBackend:
         self._owned = True
 
     def map_unordered(self, fn: Callable[[Any, Any], Any], shared: Any, items: Iterable) -> Iterator[Tuple[Any, Any]]:
+        from concurrent.futures import as_completed
+
         import ray
 
         if not ray.is_initialized():
@@ -208,16 +210,17 @@ class RayBackend:
         box = [ray.put(pickle.dumps(shared, protocol=pickle.HIGHEST_PROTOCOL))]
         task = ray.remote(opa_task).options(num_cpus=self.cpus_per_task, max_retries=self.max_retries,
                                            runtime_env={"env_vars": dict(SINGLE_THREAD_ENV)})
-        pending = {task.remote(fn, box, item): item for item in items}
+        refs = {task.remote(fn, box, item): item for item in items}
+        # waited on as concurrent.futures in Python, not in ray.wait: a signal arriving inside Ray's
+        # C++ wait comes out as a bare KeyboardInterrupt and the CLI's Interrupted (which signal,
+        # what was kept) would be lost
+        futures = {ref.future(): ref for ref in refs}
         try:
-            while pending:
-                # a short timeout: the driver's signal handlers run between waits
-                done, _ = ray.wait(list(pending), num_returns=1, timeout=0.5)
-                for ref in done:
-                    item = pending.pop(ref)
-                    yield item, ray.get(ref)
+            for fut in as_completed(futures):
+                ref = futures.pop(fut)
+                yield refs[ref], fut.result()
         except BaseException:
-            for ref in pending:
+            for ref in futures.values():
                 try:
                     ray.cancel(ref, force=True)
                 except Exception:

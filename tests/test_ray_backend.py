@@ -26,7 +26,8 @@ QUIET = dict(progress=False, log=lambda *_: None)
 
 @pytest.fixture(scope="module")
 def ray_instance():
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, object_store_memory=100 * 1024**2)
+    ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False,
+             object_store_memory=100 * 1024**2)  # "local": a private instance even if `ray start` runs here
     yield
     ray.shutdown()
 
