@@ -19,7 +19,8 @@ from opa.evaluation.config import EvalConfig  # noqa: E402
 from opa.evaluation.harness import prepare, run  # noqa: E402
 from policies.opa import data as pdata  # noqa: E402
 
-CFG = EvalConfig(task="OPA-CanInspection-v1", methods=("online_star", "unified"), budgets=(0.2, 0.4), scenes=1,
+# opa too: its checkpoint travels with the workload (a worker on another node has no driver's snapshot)
+CFG = EvalConfig(task="OPA-CanInspection-v1", methods=("opa", "online_star", "unified"), budgets=(0.2, 0.4), scenes=1,
                  trials=1, seed=0, steps=20)
 QUIET = dict(progress=False, log=lambda *_: None)
 
