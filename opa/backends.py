@@ -148,6 +148,7 @@ class RayBackend:
     name: str = field(default="ray", init=False)
     _depth: int = field(default=0, init=False, repr=False)
     _owned: bool = field(default=False, init=False, repr=False)
+    _unregister: Callable[[], None] = field(default=lambda: None, init=False, repr=False)
 
     def __enter__(self) -> "RayBackend":
         """Connect (or start the local instance); nested `with` blocks share one connection. An
@@ -164,6 +165,7 @@ class RayBackend:
 
             ray.shutdown()
             self._owned = False
+            self._unregister()
         return False
 
     def _connect(self) -> None:
@@ -196,6 +198,10 @@ class RayBackend:
             if main and old is not None:
                 signal.signal(signal.SIGTERM, old)
         self._owned = True
+        if self.address is None:  # a private instance: a second Ctrl-C (exit at once) must not orphan it
+            from opa.cli.framework import on_second_signal
+
+            self._unregister = on_second_signal(_kill_private_instance)
 
     def map_unordered(self, fn: Callable[[Any, Any], Any], shared: Any, items: Iterable) -> Iterator[Tuple[Any, Any]]:
         from concurrent.futures import as_completed
@@ -226,6 +232,36 @@ class RayBackend:
                 except Exception:
                     pass
             raise
+
+
+def _kill_private_instance() -> None:
+    """SIGKILL the processes of the Ray instance this process started and all their descendants
+    (workers, agents): what a second signal does instead of `ray.shutdown()`, which needs RPCs."""
+    import signal
+
+    import ray
+
+    node = getattr(ray._private.worker, "_global_node", None)
+    if node is None:
+        return
+    roots = {int(info.process.pid) for infos in node.all_processes.values() for info in infos if info.process}
+    parent = {}
+    for d in os.listdir("/proc"):
+        if d.isdigit():
+            try:
+                with open(f"/proc/{d}/stat") as f:
+                    parent[int(d)] = int(f.read().rsplit(")", 1)[1].split()[1])
+            except (OSError, IndexError, ValueError):
+                pass
+    doomed, frontier = set(roots), set(roots)
+    while frontier:
+        frontier = {pid for pid, pp in parent.items() if pp in frontier and pid not in doomed}
+        doomed |= frontier
+    for pid in doomed:
+        try:
+            os.kill(pid, signal.SIGKILL)
+        except OSError:
+            pass
 
 
 _RAY_SHARED: dict = {}  # a Ray worker's `shared`, by object id: fetched once per process and run
