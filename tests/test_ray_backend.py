@@ -132,3 +132,66 @@ def test_address_without_ray_backend_is_refused(tmp_path, capsys):
     assert main(["eval", "adaptation", "--json", str(tmp_path / "r.json"), "--address", "auto"]) == 2
     assert "--backend ray" in capsys.readouterr().err
     assert list(tmp_path.iterdir()) == []
+
+
+def _ray_processes(session: int = None):
+    """Pids of Ray's processes on this machine, or of every process of `session` (a session id)."""
+    from pathlib import Path
+
+    out = set()
+    for d in Path("/proc").iterdir():
+        try:
+            stat = (d / "stat").read_text()
+            cmd = (d / "cmdline").read_bytes()
+        except OSError:
+            continue
+        fields = stat[stat.rindex(")") + 2:].split()
+        if fields[0] == "Z":
+            continue
+        if (session is not None and int(fields[3]) == session) or \
+                (session is None and (b"ray::" in cmd or b"raylet" in cmd or b"gcs_server" in cmd or b"default_worker" in cmd)):
+            out.add(int(d.name))
+    return out
+
+
+def test_ctrl_c_on_a_ray_run_keeps_finished_cells_cancels_the_rest_and_leaves_no_ray_process(ray_instance, tmp_path):
+    """The CLI on a private Ray instance: the first SIGINT cancels pending cells, keeps the finished
+    ones, stops the instance (no process of it left), exit 130; the same command then resumes."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    out = tmp_path / "r.json"
+    argv = [sys.executable, "-m", "opa.cli", "eval", "adaptation", "--methods", "online_star", "--budgets", "0.2",
+            "--scenes", "1", "--trials", "6", "--steps", "10", "--json", str(out), "--backend", "ray", "--workers", "1",
+            "--no-progress"]
+    env = dict(os.environ, PYTHONPATH=str(root))
+    before = _ray_processes()
+    proc = subprocess.Popen(argv, cwd=root, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)
+    deadline = time.monotonic() + 180
+    while time.monotonic() < deadline and proc.poll() is None:
+        try:
+            if json.loads(out.read_text())["cells"]:
+                break
+        except (OSError, ValueError, KeyError):
+            pass
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGINT)
+    try:
+        _, err = proc.communicate(timeout=30)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        pytest.fail("still running 30 s after SIGINT")
+    kept = len(json.loads(out.read_text())["cells"])
+    assert proc.returncode == 130 and "Traceback" not in err, err[-2000:]
+    assert f"kept {kept} finished cell(s)" in err and 1 <= kept < 6
+    t0 = time.monotonic()
+    while (_ray_processes(proc.pid) or _ray_processes() - before) and time.monotonic() - t0 < 15:
+        time.sleep(0.2)
+    assert not _ray_processes(proc.pid) and not (_ray_processes() - before)
+    again = subprocess.run(argv, cwd=root, env=env, capture_output=True, text=True, timeout=300)
+    assert again.returncode == 0, again.stderr[-2000:]
+    assert f"{kept} of 6 cells already in" in again.stdout + again.stderr
+    assert len(json.loads(out.read_text())["cells"]) == 6
