@@ -63,50 +63,6 @@ def _cell_task(work: Workload, cell: tuple) -> dict:
     return run_cell(*cell, work=work)
 
 
-@dataclass(frozen=True)
-class ShippedWorkload:
-    """A workload for workers on other machines (Ray): the checkpoint's bytes travel with it, since
-    its path is the driver's private snapshot, which no other node has."""
-
-    work: Workload
-    checkpoint_bytes: Optional[bytes]
-    checkpoint_sha256: Optional[str]
-
-
-_LOCALISED: Optional[Tuple[ShippedWorkload, Workload]] = None
-
-
-def ship(work: Workload) -> ShippedWorkload:
-    from checkpoints.download import sha256_file
-
-    if work.checkpoint_path is None:
-        return ShippedWorkload(work, None, None)
-    return ShippedWorkload(work, Path(work.checkpoint_path).read_bytes(), sha256_file(Path(work.checkpoint_path)))
-
-
-def _shipped_cell_task(shipped: ShippedWorkload, cell: tuple) -> dict:
-    """One cell on a remote worker: the checkpoint written once per process to this node's temp
-    folder (named by its sha256, checked), then the cell as on a local worker."""
-    global _LOCALISED
-    if _LOCALISED is None or _LOCALISED[0] is not shipped:
-        work = shipped.work
-        if shipped.checkpoint_bytes is not None:
-            import hashlib
-            import tempfile
-            from dataclasses import replace
-
-            if hashlib.sha256(shipped.checkpoint_bytes).hexdigest() != shipped.checkpoint_sha256:
-                raise ValueError("the checkpoint shipped to this worker does not match its sha256")
-            path = Path(tempfile.gettempdir()) / f"opa-checkpoint-{shipped.checkpoint_sha256}.pt"
-            if not path.is_file() or path.stat().st_size != len(shipped.checkpoint_bytes):
-                tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-                tmp.write_bytes(shipped.checkpoint_bytes)
-                os.replace(tmp, path)
-            work = replace(work, checkpoint_path=str(path))
-        _LOCALISED = (shipped, work)
-    return _cell_task(_LOCALISED[1], cell)
-
-
 def _make_method(name: str, seed: int, work: Workload):
     from policies.baselines import make_method
 
@@ -362,8 +318,10 @@ def _run_locked(config: EvalConfig, json_path: Path, progress: bool, log, work: 
         else:
             from contextlib import closing
 
+            from opa.evaluation.shipping import run_shipped, ship
+
             local = getattr(backend, "name", "") == "local"  # same file system: the workload as it is
-            fn, shared = (_cell_task, work) if local else (_shipped_cell_task, ship(work))
+            fn, shared = (_cell_task, work) if local else (run_shipped, ship(work, _cell_task))
             with closing(backend.map_unordered(fn, shared, todo)) as finished:
                 for c, record in finished:
                     _add_cell(results, c, record, bar)
