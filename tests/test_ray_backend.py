@@ -91,11 +91,11 @@ def test_data_set_is_the_same_on_ray_as_locally(ray_instance, tmp_path):
     with RayBackend() as backend:
         meta = pdata.generate(2, "pos", n, 5, tmp_path / "ray", workers=1, progress=False, backend=backend)
     assert meta["backend"] == "ray" and meta["n_train_traj"] + meta["n_test_traj"] == n
-    for split in ("train", "test"):
-        with np.load(tmp_path / "local" / f"{split}.npz") as x, np.load(tmp_path / "ray" / f"{split}.npz") as y:
-            assert x.files == y.files
-            for k in x.files:
-                assert x[k].dtype == y[k].dtype and x[k].tobytes() == y[k].tobytes(), k
+    for split in ("train.npz", "test.npz"):  # the files, byte for byte
+        assert (tmp_path / "local" / split).read_bytes() == (tmp_path / "ray" / split).read_bytes(), split
+    with np.load(tmp_path / "ray" / "train.npz") as z:  # both shards' trajectories are in it
+        ids = set(z["traj"].tolist())
+    assert len(ids) == meta["n_train_traj"] and min(ids) < pdata.SHARD <= max(ids)
 
 
 EVAL = ["eval", "adaptation", "--methods", "online_star", "--budgets", "0.2", "--scenes", "1", "--trials", "1"]
