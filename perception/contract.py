@@ -16,7 +16,7 @@ import numpy as np
 
 from opa_tasks.poses import Pose
 from perception.camera import CameraView
-from perception.scene_graph import ObjectNode, SceneGraph
+from perception.scene_graph import ObjectNode, SceneGraph, graph_from_poses
 
 
 @dataclass(frozen=True)
@@ -39,15 +39,6 @@ class CameraObservation:
     ground_truth: Dict[str, Pose] = field(default_factory=dict)
     scene: str = ""
     seed: int = 0
-
-
-def graph_from_poses(catalogue, poses: Dict[str, Pose], source: str, step: int = 0) -> SceneGraph:
-    """A fresh, fully confident graph of the catalogue objects in `poses` (others: missing)."""
-    nodes = tuple(ObjectNode(object_id=i, name=o.name, pose=poses[o.name], radius=float(o.radius), confidence=1.0,
-                             cameras=(), fresh=True)
-                  for i, o in enumerate(catalogue.objects) if o.name in poses)
-    return SceneGraph(nodes=nodes, source=source, step=step,
-                      missing=tuple(n for n in catalogue.names() if n not in poses))
 
 
 class GroundTruthEstimator:

@@ -21,7 +21,7 @@ from perception.depth import DEFAULT_VALID_RANGE_M, backproject, check_depth, de
 from perception.marker_detection import MarkerDetection, detect_markers
 from perception.marker_pose import object_corner_points, solve_points_pnp, solve_tag_pnp
 from perception.refinement import IcpConfig, IcpResult, ModelCloud, refine_icp
-from perception.scene_graph import ObjectNode, SceneGraph
+from perception.scene_graph import ObjectNode, SceneGraph, graph_from_poses
 from perception.tracker import Measurement, Tracker
 
 STAGES = ("detect", "pnp", "backproject", "icp")
@@ -403,10 +403,4 @@ def scene_graph_from_observation(observation: dict, catalogue, tracker: Optional
 def ground_truth_scene_graph(env, step: int = 0) -> SceneGraph:
     """The same graph from simulator state (``env.unwrapped.ground_truth_poses()``)."""
     u = env.unwrapped
-    cat, poses = u.catalogue, u.ground_truth_poses()
-    nodes = tuple(
-        ObjectNode(object_id=i, name=o.name, pose=poses[o.name], radius=float(o.radius), confidence=1.0, cameras=(), fresh=True)
-        for i, o in enumerate(cat.objects) if o.name in poses
-    )
-    missing = tuple(n for n in cat.names() if n not in poses)
-    return SceneGraph(nodes=nodes, source="ground_truth", step=step, missing=missing)
+    return graph_from_poses(u.catalogue, u.ground_truth_poses(), "ground_truth", step)

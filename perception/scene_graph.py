@@ -57,3 +57,12 @@ class SceneGraph:
 
     def poses(self) -> Dict[str, Pose]:
         return {n.name: n.pose for n in self.nodes}
+
+
+def graph_from_poses(catalogue, poses: Dict[str, Pose], source: str, step: int = 0) -> SceneGraph:
+    """A fresh, fully confident graph of the catalogue objects in `poses` (others: missing)."""
+    nodes = tuple(ObjectNode(object_id=i, name=o.name, pose=poses[o.name], radius=float(o.radius), confidence=1.0,
+                             cameras=(), fresh=True)
+                  for i, o in enumerate(catalogue.objects) if o.name in poses)
+    return SceneGraph(nodes=nodes, source=source, step=step,
+                      missing=tuple(n for n in catalogue.names() if n not in poses))

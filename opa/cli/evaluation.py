@@ -6,7 +6,7 @@ import argparse
 import json
 from pathlib import Path
 
-from opa.cli.framework import MAX_SEED, Command, add_checkpoint_argument, check_int, check_output_dir, check_output_file
+from opa.cli.framework import MAX_SEED, Command, add_backend_arguments, add_checkpoint_argument, check_int, check_output_dir, check_output_file
 
 
 def _args(p: argparse.ArgumentParser) -> None:
@@ -42,12 +42,7 @@ def _args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--workers", type=int, default=1,
                    help="parallel worker processes (each single-threaded); with --backend ray and no --address: "
                         "the CPUs of the private local Ray instance")
-    p.add_argument("--backend", default="local", choices=("local", "ray"),
-                   help="where the cells run: 'local' worker processes (default) or 'ray' (one Ray task per cell, "
-                        "docs/scale.md); the numbers are the same")
-    p.add_argument("--address", default=None,
-                   help="--backend ray: the Ray cluster ('auto': the one `ray start` started on this node, or "
-                        "HOST:PORT of its head); default: a private local Ray instance of --workers CPUs")
+    add_backend_arguments(p, "cell", "the numbers")
     p.add_argument("--json", required=True, help="results file (resumed if it exists with the same configuration)")
     p.add_argument("--plots", default=None, help="folder for generalization.png and loss_vs_time.png")
     p.add_argument("--markdown", default=None, help="markdown table (default: the --json path with .md)")
@@ -60,13 +55,18 @@ MAX_STEPS = 500  # waypoints of a planned baseline trajectory (memory grows quic
 MAX_PREFERENCE_DISTANCE_M = 2.0  # the tasks' check_preference bound, checked here before any cell runs
 
 
-def check_args(args: argparse.Namespace) -> None:
-    """Every argument and output path of `opa eval adaptation`, before the scenes are built."""
+def check_run_size(args: argparse.Namespace) -> None:
+    """The counts shared by `opa eval adaptation` and `opa eval robustness`."""
     check_int(args.steps, "--steps", 3, MAX_STEPS)
     check_int(args.seed, "--seed", 0, MAX_SEED)
     check_int(args.scenes, "--scenes", 0, 1000)
     check_int(args.trials, "--trials", 1, 1000)
     check_int(args.workers, "--workers", 1, 256)
+
+
+def check_args(args: argparse.Namespace) -> None:
+    """Every argument and output path of `opa eval adaptation`, before the scenes are built."""
+    check_run_size(args)
     from opa.backends import make_backend
 
     make_backend(args.backend, args.address, args.workers)  # the combination and the --address format
@@ -81,7 +81,8 @@ def check_args(args: argparse.Namespace) -> None:
 def _config(args: argparse.Namespace, task: str):
     from opa.evaluation.config import (EvalConfig, parse_adapt_objects, parse_budgets, parse_methods,
                                        parse_preference_json)
-    from opa.evaluation.scenes import check_scene_set, task_class
+    from opa.evaluation.scenes import check_scene_set
+    from opa_tasks import task_class
 
     task_class(task)  # unknown task -> ValueError listing the known ones
     pref = parse_preference_json(args.preference, task)
@@ -196,13 +197,9 @@ def _robustness_run(args: argparse.Namespace) -> int:
     from opa.cli.framework import write_json
     from opa.evaluation.config import EvalConfig, parse_budgets, parse_methods, parse_preference_json
     from opa.evaluation.robustness import grid, level_path, markdown, parse_levels, plot, run_robustness
-    from opa.evaluation.scenes import task_class
+    from opa_tasks import task_class
 
-    check_int(args.steps, "--steps", 3, MAX_STEPS)
-    check_int(args.seed, "--seed", 0, MAX_SEED)
-    check_int(args.scenes, "--scenes", 0, 1000)
-    check_int(args.trials, "--trials", 1, 1000)
-    check_int(args.workers, "--workers", 1, 256)
+    check_run_size(args)
     task_class(args.task)
     levels = grid(parse_levels(args.noise_pos_mm, "--noise-pos-mm", 1000.0, "mm"),
                   parse_levels(args.noise_rot_deg, "--noise-rot-deg", 180.0, "degrees"),
@@ -269,7 +266,8 @@ def _stats_args(p: argparse.ArgumentParser) -> None:
 
 def _stats_run(args: argparse.Namespace) -> int:
     from opa.cli.framework import write_json
-    from opa.evaluation.scenes import build_scenes, new_scene_seeds, task_class
+    from opa.evaluation.scenes import build_scenes, new_scene_seeds
+    from opa_tasks import task_class
     from opa_tasks.registration import TASKS
     from opa_tasks.scene_stats import scene_stats
 
@@ -313,7 +311,7 @@ def _calibrate_args(p: argparse.ArgumentParser) -> None:
 def _calibrate_run(args: argparse.Namespace) -> int:
     from opa.cli.framework import write_json
     from opa.evaluation.config import parse_methods
-    from opa.evaluation.scenes import task_class
+    from opa_tasks import task_class
     from opa.evaluation.work_costs import measure_work_costs
 
     task_class(args.task)

@@ -237,3 +237,14 @@ def add_checkpoint_argument(parser: argparse.ArgumentParser, default: str, help:
     name or a policy file; the command passes the value to `checkpoints.load` / `checkpoints.resolve`).
     Each command keeps its own default and help text."""
     parser.add_argument("--checkpoint", default=default, help=help)
+
+
+def add_backend_arguments(parser: argparse.ArgumentParser, unit: str, same: str) -> None:
+    """The one `--backend local|ray` / `--address` pair (docs/scale.md). `unit`: what one Ray task
+    does ("cell", "shard of 64 trajectories"); `same`: what stays identical across backends."""
+    parser.add_argument("--backend", default="local", choices=("local", "ray"),
+                        help=f"where the work runs: 'local' worker processes (default) or 'ray' (one Ray task per "
+                             f"{unit}, docs/scale.md); {same} are the same")
+    parser.add_argument("--address", default=None,
+                        help="--backend ray: the Ray cluster ('auto': the one `ray start` started on this node, or "
+                             "HOST:PORT of its head); default: a private local Ray instance of --workers CPUs")

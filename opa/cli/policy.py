@@ -9,7 +9,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from opa.cli.framework import MAX_SEED, Command, add_checkpoint_argument, Interrupted, check_int, check_output_dir, check_output_file, write_json
+from opa.cli.framework import MAX_SEED, Command, add_backend_arguments, add_checkpoint_argument, Interrupted, check_int, check_output_dir, check_output_file, write_json
 
 
 def _data_args(p: argparse.ArgumentParser) -> None:
@@ -22,12 +22,7 @@ def _data_args(p: argparse.ArgumentParser) -> None:
                    "directory that gets {dim}d_pos and {dim}d_rot")
     p.add_argument("--workers", type=int, default=2, help="processes (the data do not depend on it); with --backend ray "
                    "and no --address: the CPUs of the private local Ray instance")
-    p.add_argument("--backend", default="local", choices=("local", "ray"),
-                   help="where the trajectories are generated: 'local' processes (default) or 'ray' (one Ray task per "
-                        "shard of 64 trajectories, docs/scale.md); the data are the same")
-    p.add_argument("--address", default=None,
-                   help="--backend ray: the Ray cluster ('auto' or HOST:PORT of its head); default: a private local "
-                        "Ray instance of --workers CPUs")
+    add_backend_arguments(p, "shard of 64 trajectories", "the data")
     p.add_argument("--no-progress", action="store_true")
 
 

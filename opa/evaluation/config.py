@@ -20,20 +20,26 @@ def budget_key(b: float) -> str:
     return format(float(b), "g")
 
 
-def parse_budgets(text: str) -> Tuple[float, ...]:
+def parse_number_list(text: str, flag: str, ok, rule: str, example: str) -> Tuple[float, ...]:
+    """A comma-separated list of numbers, each passing `ok` (ValueError naming `flag`, the `rule`
+    and an `example`); duplicates dropped, order kept."""
     out = []
     for tok in str(text).split(","):
         tok = tok.strip()
         try:
-            b = float(tok)
+            v = float(tok)
         except ValueError:
-            raise ValueError(f"--budgets: {tok!r} is not a number of seconds (e.g. --budgets 1,10,30,60,120)") from None
-        if not (np.isfinite(b) and b > 0):
-            raise ValueError(f"--budgets: every budget must be > 0 seconds, got {tok}")
-        out.append(b)
+            raise ValueError(f"{flag}: {tok!r} is not a number (e.g. {flag} {example})") from None
+        if not (np.isfinite(v) and ok(v)):
+            raise ValueError(f"{flag}: every value must be {rule}, got {tok}")
+        out.append(v)
     if not out:
-        raise ValueError("--budgets: give at least one budget, e.g. --budgets 1,120")
+        raise ValueError(f"{flag}: give at least one value, e.g. {flag} {example}")
     return tuple(dict.fromkeys(out))
+
+
+def parse_budgets(text: str) -> Tuple[float, ...]:
+    return parse_number_list(text, "--budgets", lambda b: b > 0, "> 0 seconds", "1,10,30,60,120")
 
 
 def parse_methods(text: str) -> Tuple[str, ...]:
@@ -151,7 +157,7 @@ def parse_adapt_objects(text: Optional[str], task: str) -> Optional[Tuple[str, .
     """--adapt-objects NAMES (comma-separated catalogue objects) -> tuple, None when not given."""
     if text is None:
         return None
-    from opa.evaluation.scenes import task_class
+    from opa_tasks import task_class
 
     cat = task_class(task).CATALOGUE
     allowed = [o.name for o in cat.objects if o.role != "carried"]
@@ -163,7 +169,7 @@ def parse_adapt_objects(text: Optional[str], task: str) -> Optional[Tuple[str, .
 
 
 def task_default_preference(task: str):
-    from opa.evaluation.scenes import task_class
+    from opa_tasks import task_class
 
     return task_class(task).DEFAULT_PREFERENCE
 

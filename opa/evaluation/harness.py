@@ -98,7 +98,7 @@ def _scoring(work: Workload):
     global _SCORING
     if _SCORING is None or _SCORING[0] is not work.config:
         from opa.evaluation.metrics import Tolerances
-        from opa.evaluation.scenes import task_class
+        from opa_tasks import task_class
         from opa_tasks.collision import CollisionProbe
         from policies.planning.ik import PandaIK
 

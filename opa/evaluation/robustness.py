@@ -42,19 +42,9 @@ class NoiseLevel:
 
 def parse_levels(text: str, flag: str, hi: float, unit: str) -> Tuple[float, ...]:
     """A comma-separated list of noise values in [0, hi] (ValueError naming `flag`)."""
-    out = []
-    for tok in str(text).split(","):
-        tok = tok.strip()
-        try:
-            v = float(tok)
-        except ValueError:
-            raise ValueError(f"{flag}: {tok!r} is not a number ({unit}), e.g. {flag} 0,5,10") from None
-        if not (np.isfinite(v) and 0 <= v <= hi):
-            raise ValueError(f"{flag}: every value must be in [0, {hi:g}] {unit}, got {tok}")
-        out.append(v)
-    if not out:
-        raise ValueError(f"{flag}: give at least one value, e.g. {flag} 0")
-    return tuple(dict.fromkeys(out))
+    from opa.evaluation.config import parse_number_list
+
+    return parse_number_list(text, flag, lambda v: 0 <= v <= hi, f"in [0, {hi:g}] {unit}", "0,5,10")
 
 
 def grid(pos_mm: Sequence[float], rot_deg: Sequence[float], drop: Sequence[float]) -> List[NoiseLevel]:

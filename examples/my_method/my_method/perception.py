@@ -10,7 +10,8 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from opa_tasks.poses import Pose
-from perception.contract import CameraObservation, graph_from_poses
+from perception.contract import CameraObservation
+from perception.scene_graph import graph_from_poses
 from perception.scene_graph import SceneGraph
 
 
