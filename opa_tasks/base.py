@@ -151,6 +151,12 @@ def moves_start_goal(scene_seed: Optional[int], rng: np.random.Generator) -> boo
     return bool(rng.random() < 0.5)
 
 
+def moved_or_kept(scene_seed: Optional[int], rng: np.random.Generator, draw, keep):
+    """What a new scene uses for its start and goal (and what moves with them): in the scenes that move
+    them (`moves_start_goal`) the first passing `draw(rng)` (None if none passes), else `keep`."""
+    return draw_until(rng, draw) if moves_start_goal(scene_seed, rng) else keep
+
+
 def _exact_pose(v: np.ndarray) -> Pose:
     """Pose from a stored [x y z qw qx qy qz] without re-normalising (a restored goal stays bit-exact)."""
     pose = object.__new__(Pose)

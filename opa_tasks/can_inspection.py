@@ -17,7 +17,7 @@ from opa_tasks.base import (
     draw_until,
     footprint,
     is_clear,
-    moves_start_goal,
+    moved_or_kept,
     rects_overlap,
     segment_points,
     tcp_down,
@@ -295,13 +295,10 @@ class CanInspectionEnv(OPATaskEnv):
     def _draw_layout(self, rng) -> Optional[SceneLayout]:
         """One draw of a new scene; None when it breaks a rule (the caller draws again)."""
         train = self._train_layout()
-        if moves_start_goal(self.scene_seed, rng):
-            pair = draw_until(rng, lambda r: _carry_pair(r, train))
-            if pair is None:
-                return None
-            start, goal = pair
-        else:
-            start, goal = train.start_tcp, train.goal_tcp
+        ends = moved_or_kept(self.scene_seed, rng, lambda r: _carry_pair(r, train), (train.start_tcp, train.goal_tcp))
+        if ends is None:
+            return None
+        start, goal = ends
         inspector = draw_until(rng, self._draw_inspector)
         if inspector is None:
             return None

@@ -14,7 +14,7 @@ from opa_tasks.base import (
     clearance,
     displaced_xy,
     draw_until,
-    moves_start_goal,
+    moved_or_kept,
     rects_overlap,
     segment_points,
     tcp_down,
@@ -255,14 +255,11 @@ class ScanItemEnv(OPATaskEnv):
     def _draw_layout(self, rng) -> Optional[SceneLayout]:
         """One draw of a new scene; None when it breaks a rule (the caller draws again)."""
         train = self._train_layout()
-        if moves_start_goal(self.scene_seed, rng):
-            fixtures = draw_until(rng, lambda r: _draw_fixtures(r, train))
-            if fixtures is None:
-                return None
-            printer, bin_, start_z, start_yaw, goal_z, goal_yaw = fixtures
-        else:
-            printer, bin_ = train.object_poses["printer"], train.object_poses["bin"]
-            start_z, start_yaw, goal_z, goal_yaw = train.start_tcp.p[2], 0.0, train.goal_tcp.p[2], 0.0
+        kept = (train.object_poses["printer"], train.object_poses["bin"], train.start_tcp.p[2], 0.0, train.goal_tcp.p[2], 0.0)
+        fixtures = moved_or_kept(self.scene_seed, rng, lambda r: _draw_fixtures(r, train), kept)
+        if fixtures is None:
+            return None
+        printer, bin_, start_z, start_yaw, goal_z, goal_yaw = fixtures
         scanner = draw_until(rng, lambda r: _draw_scanner(r, printer, bin_))
         if scanner is None:
             return None
