@@ -128,10 +128,24 @@ def test_unreachable_address_is_a_clear_error_within_30_s_and_writes_nothing(ray
     assert list(tmp_path.iterdir()) == []
 
 
-def test_address_without_ray_backend_is_refused(tmp_path, capsys):
-    assert main(["eval", "adaptation", "--json", str(tmp_path / "r.json"), "--address", "auto"]) == 2
+@pytest.mark.parametrize("command", ["adaptation", "robustness"])
+def test_address_without_ray_backend_is_refused(command, tmp_path, capsys):
+    assert main(["eval", command, "--json", str(tmp_path / "r.json"), "--address", "auto"]) == 2
     assert "--backend ray" in capsys.readouterr().err
     assert list(tmp_path.iterdir()) == []
+
+
+def test_robustness_levels_on_ray_equal_local_ones(ray_instance, tmp_path):
+    from opa.evaluation.robustness import grid, run_robustness
+
+    base = EvalConfig(task="OPA-CanInspection-v1", methods=("online_star",), budgets=(0.2,), scenes=1, trials=1, seed=0,
+                      steps=20)
+    levels = grid((0.0,), (0.0, 20.0), (0.0,))
+    local = run_robustness(base, levels, tmp_path / "local.json", backend=LocalBackend(workers=1), **QUIET)
+    on_ray = run_robustness(base, levels, tmp_path / "ray.json", backend=RayBackend(), **QUIET)
+    assert len(local["rows"]) == 2 and local["rows"] == on_ray["rows"]
+    for label, path in local["levels"].items():
+        assert json.loads(open(path).read())["results"] == json.loads(open(on_ray["levels"][label]).read())["results"]
 
 
 def _ray_processes(session: int = None):

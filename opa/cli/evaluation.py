@@ -56,20 +56,20 @@ MAX_PREFERENCE_DISTANCE_M = 2.0  # the tasks' check_preference bound, checked he
 
 
 def check_run_size(args: argparse.Namespace) -> None:
-    """The counts shared by `opa eval adaptation` and `opa eval robustness`."""
+    """The counts and the backend shared by `opa eval adaptation` and `opa eval robustness`."""
+    from opa.backends import make_backend
+
     check_int(args.steps, "--steps", 3, MAX_STEPS)
     check_int(args.seed, "--seed", 0, MAX_SEED)
     check_int(args.scenes, "--scenes", 0, 1000)
     check_int(args.trials, "--trials", 1, 1000)
     check_int(args.workers, "--workers", 1, 256)
+    make_backend(args.backend, args.address, args.workers)  # the combination and the --address format
 
 
 def check_args(args: argparse.Namespace) -> None:
     """Every argument and output path of `opa eval adaptation`, before the scenes are built."""
     check_run_size(args)
-    from opa.backends import make_backend
-
-    make_backend(args.backend, args.address, args.workers)  # the combination and the --address format
     check_output_file(args.json, "--json")
     md = args.markdown if args.markdown else str(Path(args.json).with_suffix(".md"))
     check_output_file(md, "--markdown")
@@ -181,8 +181,11 @@ def _robustness_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--perturbations", default="auto", help="'auto', 'kinematic' or a dataset PATH.h5, as for `opa eval adaptation`")
     p.add_argument("--clock", default="work", choices=("work", "wall"), help="budget clock (default work)")
     p.add_argument("--steps", type=int, default=30, help="waypoints of a baseline's planned trajectory")
-    p.add_argument("--checkpoint", default="opa_3d", help="OPA policy checkpoint (manifest name or file)")
-    p.add_argument("--workers", type=int, default=1, help="parallel worker processes (each single-threaded)")
+    add_checkpoint_argument(p, "opa_3d", "OPA policy checkpoint (manifest name or file)")
+    p.add_argument("--workers", type=int, default=1,
+                   help="parallel worker processes (each single-threaded); with --backend ray and no --address: "
+                        "the CPUs of the private local Ray instance")
+    add_backend_arguments(p, "cell", "the numbers")
     p.add_argument("--json", required=True,
                    help="summary file (rows + configuration); each noise level's cells go to <stem>.levels/<level>.json, "
                         "resumed if they exist")
@@ -196,6 +199,7 @@ def _robustness_run(args: argparse.Namespace) -> int:
 
     from opa.cli.framework import write_json
     from opa.evaluation.config import EvalConfig, parse_budgets, parse_methods, parse_preference_json
+    from opa.backends import make_backend
     from opa.evaluation.robustness import grid, level_path, markdown, parse_levels, plot, run_robustness
     from opa_tasks import task_class
 
@@ -224,7 +228,8 @@ def _robustness_run(args: argparse.Namespace) -> int:
     import torch
 
     torch.set_num_threads(1)
-    summary = run_robustness(base, levels, json_path, progress=not args.no_progress)
+    with make_backend(args.backend, args.address, args.workers) as backend:  # one connection for every level
+        summary = run_robustness(base, levels, json_path, progress=not args.no_progress, backend=backend)
     write_json(json_path, summary)
     md.parent.mkdir(parents=True, exist_ok=True)
     md.write_text(markdown(summary))

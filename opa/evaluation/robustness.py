@@ -80,9 +80,10 @@ def rows_of(doc: dict, level: NoiseLevel) -> List[dict]:
 
 
 def run_robustness(base: EvalConfig, levels: List[NoiseLevel], json_path: Path, *, progress: bool = True,
-                   log=print) -> dict:
+                   log=print, backend=None) -> dict:
     """Every level of the grid, each a plain `harness.run` of `level_config` (resuming finished
-    cells; the same worker processes as `opa eval adaptation`), then the summary document."""
+    cells; on `backend`, as `opa eval adaptation`: local worker processes by default, or Ray), then
+    the summary document."""
     from opa.evaluation.harness import run
 
     json_path = Path(json_path)
@@ -90,7 +91,7 @@ def run_robustness(base: EvalConfig, levels: List[NoiseLevel], json_path: Path, 
     for lv in levels:
         path = level_path(json_path, lv)
         log(f"noise level {lv.label()}: {path}")
-        run(level_config(base, lv), path, progress=progress, log=log)
+        run(level_config(base, lv), path, progress=progress, log=log, backend=backend)
         rows += rows_of(json.loads(path.read_text()), lv)
         files[lv.label()] = str(path)
     config = dict(base.to_dict(), noise_pos_mm=sorted({lv.pos_mm for lv in levels}),
