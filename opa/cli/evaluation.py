@@ -9,6 +9,16 @@ from pathlib import Path
 from opa.cli.framework import MAX_SEED, Command, add_backend_arguments, add_checkpoint_argument, check_int, check_output_dir, check_output_file
 
 
+def _execution_args(p: argparse.ArgumentParser) -> None:
+    """How the cells run, shared by `eval adaptation` and `eval robustness`: plan size, policy, workers, backend."""
+    p.add_argument("--steps", type=int, default=30, help="waypoints of a baseline's planned trajectory")
+    add_checkpoint_argument(p, "opa_3d", "OPA policy checkpoint (manifest name or file)")
+    p.add_argument("--workers", type=int, default=1,
+                   help="parallel worker processes (each single-threaded); with --backend ray and no --address: "
+                        "the CPUs of the private local Ray instance")
+    add_backend_arguments(p, "cell", "the numbers")
+
+
 def _args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--task", default="OPA-CanInspection-v1",
                    help="task id, or 'all': the three tasks, one results file each (<json stem>_<task>.json) "
@@ -37,12 +47,7 @@ def _args(p: argparse.ArgumentParser) -> None:
                    help="'auto' (shipped dataset if it matches the preference, else kinematic), 'kinematic', or a dataset PATH.h5")
     p.add_argument("--clock", default="work", choices=("work", "wall"),
                    help="budget clock: 'work' (deterministic, calibrated seconds; default) or 'wall' (wall-clock time)")
-    p.add_argument("--steps", type=int, default=30, help="waypoints of a baseline's planned trajectory")
-    add_checkpoint_argument(p, "opa_3d", "OPA policy checkpoint (manifest name or file)")
-    p.add_argument("--workers", type=int, default=1,
-                   help="parallel worker processes (each single-threaded); with --backend ray and no --address: "
-                        "the CPUs of the private local Ray instance")
-    add_backend_arguments(p, "cell", "the numbers")
+    _execution_args(p)
     p.add_argument("--json", required=True, help="results file (resumed if it exists with the same configuration)")
     p.add_argument("--plots", default=None, help="folder for generalization.png and loss_vs_time.png")
     p.add_argument("--markdown", default=None, help="markdown table (default: the --json path with .md)")
@@ -180,12 +185,7 @@ def _robustness_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--preference", default=None, help="hidden preference as JSON, as for `opa eval adaptation`")
     p.add_argument("--perturbations", default="auto", help="'auto', 'kinematic' or a dataset PATH.h5, as for `opa eval adaptation`")
     p.add_argument("--clock", default="work", choices=("work", "wall"), help="budget clock (default work)")
-    p.add_argument("--steps", type=int, default=30, help="waypoints of a baseline's planned trajectory")
-    add_checkpoint_argument(p, "opa_3d", "OPA policy checkpoint (manifest name or file)")
-    p.add_argument("--workers", type=int, default=1,
-                   help="parallel worker processes (each single-threaded); with --backend ray and no --address: "
-                        "the CPUs of the private local Ray instance")
-    add_backend_arguments(p, "cell", "the numbers")
+    _execution_args(p)
     p.add_argument("--json", required=True,
                    help="summary file (rows + configuration); each noise level's cells go to <stem>.levels/<level>.json, "
                         "resumed if they exist")
