@@ -54,14 +54,12 @@ def shipped_dataset(task: str) -> Path:
 
 def parse_preference(task: str, text: str):
     """`--preference` JSON -> `Preference`, keys missing from `text` taken from the task's default
-    (`Preference.from_json`, the one parser); a target that is not a non-carried object of the task
-    is a ValueError listing the allowed ones."""
+    (`Preference.from_json`, the one parser), checked by the task's own rule (`check_preference`:
+    a ValueError naming --preference and the allowed targets / distance)."""
     from opa_tasks.preference import Preference
 
     cls = task_class(task)
     pref = Preference.from_json(text, base=cls.DEFAULT_PREFERENCE)
-    allowed = [o.name for o in cls.CATALOGUE.objects if o.role != "carried"]
-    if pref.target not in allowed:
-        raise ValueError(f"--preference 'target' {pref.target!r} is not an object of {task}; allowed: {allowed}")
+    cls.check_preference(pref, "--preference")
     return pref
 

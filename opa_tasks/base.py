@@ -30,7 +30,7 @@ from opa_tasks.arrays import to_numpy
 from opa_tasks.building import build_object
 from opa_tasks.catalogue import TaskCatalogue
 from opa_tasks.poses import Pose, quat_about
-from opa_tasks.preference import ANGLE_TOLERANCE_RAD, DISTANCE_TOLERANCE_M, GOAL_RADIUS_M, Preference
+from opa_tasks.preference import ANGLE_TOLERANCE_RAD, DISTANCE_TOLERANCE_M, GOAL_RADIUS_M, MAX_DISTANCE_M, Preference
 
 ROBOT_BASE = Pose(np.array([-0.615, 0.0, 0.0]), np.array([1.0, 0.0, 0.0, 0.0]))
 # TCP pointing straight down, fingers closing along world y (the Panda's usual top grasp)
@@ -364,12 +364,16 @@ class OPATaskEnv(BaseEnv):
             self.check_preference(pref)
         return {"scene": scene, "scene_seed": scene_seed, "layout": layout, "preference": pref, "randomize_preference": bool(randomize)}
 
-    def check_preference(self, pref: Preference) -> None:
-        names = [n for n in self.catalogue.names() if n != self.carried_name]
+    @classmethod
+    def check_preference(cls, pref: Preference, label: str = "preference") -> None:
+        """The one rule for a preference of this task (reset options, `opa_tasks.parse_preference`):
+        its target is a non-carried object, its distance at most MAX_DISTANCE_M. `label` names it
+        in the error ("--preference" for the command line)."""
+        names = [n for n in cls.CATALOGUE.names() if n != cls.CATALOGUE.carried.name]
         if pref.target not in names:
-            raise ValueError(f"preference 'target' {pref.target!r} is not an object of {self.catalogue.task_id}; allowed: {names}")
-        if pref.distance > 2.0:
-            raise ValueError(f"preference 'distance' must be in [0, 2.0] m, got {pref.distance}")
+            raise ValueError(f"{label} 'target' {pref.target!r} is not an object of {cls.CATALOGUE.task_id}; allowed: {names}")
+        if pref.distance > MAX_DISTANCE_M:
+            raise ValueError(f"{label} 'distance' must be in [0, {MAX_DISTANCE_M}] m, got {pref.distance}")
 
     def _check_layout(self, layout: SceneLayout) -> None:
         expected = {o.name for o in self.catalogue.objects if o.role != "carried"}

@@ -15,6 +15,7 @@ _JSON_KEYS = ("target", "distance", "relative_orientation_wxyz")
 GOAL_RADIUS_M = 0.05  # carried object within this of its goal position -> goal reached
 DISTANCE_TOLERANCE_M = 0.05  # |distance - preference.distance| below this (and the angle below ...)
 ANGLE_TOLERANCE_RAD = 0.35  # ... this, 20 deg, when the preference cares) -> preference met
+MAX_DISTANCE_M = 2.0  # a preferred distance beyond this is refused (no task's workspace is larger)
 
 
 @dataclass(frozen=True)

@@ -57,7 +57,6 @@ def _args(p: argparse.ArgumentParser) -> None:
 
 
 MAX_STEPS = 500  # waypoints of a planned baseline trajectory (memory grows quickly with it)
-MAX_PREFERENCE_DISTANCE_M = 2.0  # the tasks' check_preference bound, checked here before any cell runs
 
 
 def check_run_size(args: argparse.Namespace) -> None:
@@ -91,8 +90,6 @@ def _config(args: argparse.Namespace, task: str):
 
     task_class(task)  # unknown task -> ValueError listing the known ones
     pref = parse_preference_json(args.preference, task)
-    if pref is not None and pref.distance > MAX_PREFERENCE_DISTANCE_M:
-        raise ValueError(f"--preference 'distance' must be in [0, {MAX_PREFERENCE_DISTANCE_M}] m, got {pref.distance}")
     from opa.evaluation.plugins import check_poses
 
     return EvalConfig(task=task, methods=parse_methods(args.methods), budgets=parse_budgets(args.budgets),
@@ -209,8 +206,6 @@ def _robustness_run(args: argparse.Namespace) -> int:
                   parse_levels(args.noise_rot_deg, "--noise-rot-deg", 180.0, "degrees"),
                   parse_levels(args.drop_rate, "--drop-rate", 1.0, "(a probability)"))
     pref = parse_preference_json(args.preference, args.task)
-    if pref is not None and pref.distance > MAX_PREFERENCE_DISTANCE_M:
-        raise ValueError(f"--preference 'distance' must be in [0, {MAX_PREFERENCE_DISTANCE_M}] m, got {pref.distance}")
     base = EvalConfig(task=args.task, methods=parse_methods(args.methods), budgets=parse_budgets(args.budgets),
                       scenes=args.scenes, trials=args.trials, seed=args.seed, poses="gt",
                       preference=pref.to_dict() if pref is not None else None, clock=args.clock,
