@@ -16,7 +16,7 @@ import numpy as np
 
 from opa_tasks.poses import Pose
 from perception.camera import CameraView
-from perception.scene_graph import ObjectNode, SceneGraph, graph_from_poses
+from perception.scene_graph import SceneGraph, graph_from_poses
 
 
 @dataclass(frozen=True)
@@ -39,6 +39,11 @@ class CameraObservation:
     ground_truth: Dict[str, Pose] = field(default_factory=dict)
     scene: str = ""
     seed: int = 0
+
+
+def uses_cameras(estimator) -> bool:
+    """Whether `estimator` needs the camera views (rendered RGB-D): its `uses_cameras`, default yes."""
+    return bool(getattr(estimator, "uses_cameras", True))
 
 
 class GroundTruthEstimator:

@@ -2,16 +2,17 @@
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from typing import Optional, Tuple
 
 import numpy as np
+
+from policies.budget import CLOCKS
 
 POSES = ("gt", "perception")
 # Version of the evaluation protocol: scenes, rules and metrics. 2: paper-scale feasible new scenes,
 # metrics on every method's executed-feasible plan, no warm start from the training correction.
 PROTOCOL = 2
-CLOCKS = ("work", "wall")
 NOISE_KEYS = ("noise_pos_mm", "noise_rot_deg", "drop_rate")  # of EvalConfig.pose_noise
 
 
@@ -122,6 +123,12 @@ class EvalConfig:
         d["pose_noise"] = list(self.pose_noise) if self.pose_noise is not None else None
         return d
 
+    def hidden_preference(self):
+        """The preference the simulated human holds: the given one, else the task's default."""
+        from opa_tasks.preference import Preference
+
+        return Preference.from_dict(self.preference) if self.preference is not None else task_default_preference(self.task)
+
     def cells(self):
         """(method, budget, trial) of every cell, in a fixed order."""
         return [(m, b, t) for b in self.budgets for m in self.methods for t in range(self.trials)]
@@ -175,4 +182,5 @@ def task_default_preference(task: str):
 
 
 def canonical_json(d) -> str:
+    """One text per value whatever the key order: how stored configurations are compared."""
     return json.dumps(d, sort_keys=True)

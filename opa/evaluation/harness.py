@@ -189,12 +189,10 @@ def prepare(config: EvalConfig, perturbations_path: Optional[Path] = None, log=p
 
     checkpoint_path: the (verified, snapshotted) checkpoint file `opa` uses; default: the file
     `config.checkpoint` resolves to, used in place."""
-    from opa.evaluation.config import task_default_preference
     from opa.evaluation.perturbations import dataset_trials, kinematic_trials, resolve_source, save_perturbations
     from opa.evaluation.scenes import build_scenes
-    from opa_tasks.preference import Preference
 
-    pref = Preference.from_dict(config.preference) if config.preference is not None else task_default_preference(config.task)
+    pref = config.hidden_preference()
     t0 = time.perf_counter()
     scenes, report = build_scenes(config.task, config.scenes, config.seed, config.poses, pref, config.steps,
                                   config.scene_set)
@@ -279,12 +277,9 @@ def resolve_config(config: EvalConfig) -> EvalConfig:
     results file records the source actually used."""
     from dataclasses import replace
 
-    from opa.evaluation.config import task_default_preference
     from opa.evaluation.perturbations import resolve_source
-    from opa_tasks.preference import Preference
 
-    pref = Preference.from_dict(config.preference) if config.preference is not None else task_default_preference(config.task)
-    return replace(config, perturbations=resolve_source(config.perturbations, config.task, pref))
+    return replace(config, perturbations=resolve_source(config.perturbations, config.task, config.hidden_preference()))
 
 
 def run_identity(config: EvalConfig, checkpoint_sha256: Optional[str]) -> dict:
@@ -337,7 +332,7 @@ def _run_locked(config: EvalConfig, json_path: Path, progress: bool, log, work: 
                 backend: Any) -> ResultsFile:
     from opa.cli.framework import Interrupted
 
-    prepared = work is not None  # a prepared workload (tests, calibration) fixes the perturbation source
+    prepared = work is not None
     ckpt_copy = None
     if not prepared:
         config = resolve_config(config)

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Dict, List, Optional, Sequence, Tuple
 
-from opa.evaluation.config import cell_key
+from opa.evaluation.config import canonical_json, cell_key
 
 PROTOCOL_KEYS = ("protocol", "task", "scenes", "seed", "preference", "clock", "perturbations", "steps", "scene_set")
 
@@ -92,7 +92,7 @@ def merge(files: List[Tuple[str, dict]]) -> List[Merged]:
         budgets, trials = set(), 1
         for path, doc in group:
             mine = {k: doc["config"].get(k) for k in PROTOCOL_KEYS}
-            diff = [k for k in PROTOCOL_KEYS if json.dumps(mine[k], sort_keys=True) != json.dumps(proto[k], sort_keys=True)]
+            diff = [k for k in PROTOCOL_KEYS if canonical_json(mine[k]) != canonical_json(proto[k])]
             if diff:
                 raise ValueError(f"opa eval report: {path} and {ref_path} are results of different protocols of {task} "
                                  f"(differ in {diff}: { {k: mine[k] for k in diff} } vs { {k: proto[k] for k in diff} }); "
@@ -136,17 +136,11 @@ def markdown(merged: List[Merged]) -> str:
 
 
 def write_merged(merged: List[Merged], markdown_path: Path, plots_dir: Optional[Path]) -> Dict[str, object]:
-    from opa.evaluation.report import plot_generalisation, plot_loss_vs_time
+    from opa.evaluation.report import write_plots
 
     markdown_path.parent.mkdir(parents=True, exist_ok=True)
     markdown_path.write_text(markdown(merged))
     out: Dict[str, object] = {"markdown": str(markdown_path)}
     if plots_dir is not None:
-        plots = []
-        for m in merged:
-            folder = Path(plots_dir) / m.task
-            plot_generalisation(m.doc, folder / "generalization.png")
-            plot_loss_vs_time(m.doc, folder / "loss_vs_time.png")
-            plots += [str(folder / "generalization.png"), str(folder / "loss_vs_time.png")]
-        out["plots"] = plots
+        out["plots"] = [p for m in merged for p in write_plots(m.doc, Path(plots_dir) / m.task)]
     return out

@@ -176,10 +176,9 @@ def scene_seed(seed: int, label: str) -> int:
 def estimate_graph(estimator, spec: str, env, obs: Optional[dict], label: str, seed: int):
     """The scene graph `estimator` makes of the env's current scene, checked (ValueError naming
     `--poses spec` and the scene when it breaks the contract)."""
-    from perception.contract import check_scene_graph, observation_for
+    from perception.contract import check_scene_graph, observation_for, uses_cameras
 
-    uses_cameras = bool(getattr(estimator, "uses_cameras", True))
-    observation = observation_for(env, obs, label, scene_seed(seed, label), uses_cameras)
+    observation = observation_for(env, obs, label, scene_seed(seed, label), uses_cameras(estimator))
     catalogue = env.unwrapped.catalogue
     who = f"--poses {spec}, scene {label}"
     try:
@@ -187,7 +186,3 @@ def estimate_graph(estimator, spec: str, env, obs: Optional[dict], label: str, s
     except Exception as exc:
         raise ValueError(f"{who}: estimate() raised {type(exc).__name__}: {exc}") from exc
     return check_scene_graph(graph, catalogue, who)
-
-
-def uses_cameras(spec: str) -> bool:
-    return bool(getattr(load_estimator(spec)[0], "uses_cameras", True))

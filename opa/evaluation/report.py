@@ -6,7 +6,6 @@ from typing import Dict, List, Optional
 
 import numpy as np
 
-from opa.evaluation.config import budget_key
 from opa.evaluation.results import scene_records
 
 LABELS = {"online_star": "Online*", "online": "Online", "opa": "OPA (ours)", "unified": "Unified", "ferl": "FERL"}
@@ -140,8 +139,13 @@ def write_outputs(doc: dict, json_path: Path, plots_dir: Optional[Path], markdow
     md.write_text(markdown_table(doc, title))
     out["markdown"] = str(md)
     if plots_dir is not None:
-        plots_dir = Path(plots_dir)
-        plot_generalisation(doc, plots_dir / "generalization.png")
-        plot_loss_vs_time(doc, plots_dir / "loss_vs_time.png")
-        out["plots"] = [str(plots_dir / "generalization.png"), str(plots_dir / "loss_vs_time.png")]
+        out["plots"] = write_plots(doc, Path(plots_dir))
     return out
+
+
+def write_plots(doc: dict, folder: Path) -> List[str]:
+    """Fig. 5 and Fig. 6 style plots of one results document into `folder`; their paths."""
+    paths = [folder / "generalization.png", folder / "loss_vs_time.png"]
+    plot_generalisation(doc, paths[0])
+    plot_loss_vs_time(doc, paths[1])
+    return [str(p) for p in paths]

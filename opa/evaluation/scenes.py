@@ -149,11 +149,12 @@ def build_scenes(task: str, n_new: int, seed: int, poses: str, preference: Optio
     RGB-D frame of the task's cameras at reset (the robot at its start pose)."""
     from opa.evaluation.metrics import Tolerances
     from opa.evaluation.plugins import load_estimator
+    from perception.contract import uses_cameras
     from policies.planning.ik import PandaIK
 
     check_scene_set(task, scene_set)
     estimator, _ = load_estimator(poses)
-    env = make(task, obs_mode="rgbd" if getattr(estimator, "uses_cameras", True) else "state")
+    env = make(task, obs_mode="rgbd" if uses_cameras(estimator) else "state")
     report = SceneSetReport(scene_set)
     try:
         u = env.unwrapped
