@@ -273,9 +273,7 @@ class _Episode:
                 continue
             if self.step > 0 and self.step % self.config.perception_every == 0:
                 self.perceive()
-            t0 = time.perf_counter()
-            action = self.ik.joint_action(self.command(), self.grip)
-            self.timings["control_step"].append((time.perf_counter() - t0) * 1e3)
+            action = self.timed("control_step", lambda: self.ik.joint_action(self.command(), self.grip))
             if self.execute(action):
                 self.finished = True
                 break

@@ -41,7 +41,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from typing import Dict, List, Optional, Sequence, Tuple, Union
+from typing import Dict, List, NamedTuple, Optional, Sequence, Tuple, Union
 
 import numpy as np
 import torch
@@ -280,9 +280,21 @@ def _reset_moments(opt: torch.optim.Adam, rows: torch.Tensor) -> None:
                     state[key][rows] = 0.0
 
 
-def _descend(params: List[torch.Tensor], lrs: List[float], loss_fn, project, limit: _PhaseLimit, cfg: AdaptConfig):
+class _Descent(NamedTuple):
+    """What one phase's descent found: per parameter the best values, their objective (G, R) and
+    side loss, the history of the best objective, the iterations done and why it stopped."""
+
+    best: List[torch.Tensor]
+    loss: torch.Tensor
+    side: torch.Tensor
+    history: List[float]
+    iterations: int
+    stop_reason: str
+
+
+def _descend(params: List[torch.Tensor], lrs: List[float], loss_fn, project, limit: _PhaseLimit, cfg: AdaptConfig) -> _Descent:
     """Batched Adam over restarts. loss_fn() -> (objective (G, R), side (G, R)); project() after each
-    step. Returns best params, best objective, side loss at the best, history, iterations, stop reason."""
+    step. Returns the `_Descent`."""
     opt = _adam(params, lrs)
     best = [p.detach().clone() for p in params]
     best_l = best_side = None
@@ -304,11 +316,11 @@ def _descend(params: List[torch.Tensor], lrs: List[float], loss_fn, project, lim
         history.append(float(best_l.min()))
         sums.append(float(best_l[torch.isfinite(best_l)].sum()))
         if time.perf_counter() >= limit.deadline:
-            return best, best_l, best_side, history, it, "budget"
+            return _Descent(best, best_l, best_side, history, it, "budget")
         if len(sums) > cfg.patience and sums[-1 - cfg.patience] - sums[-1] <= cfg.tol * max(abs(sums[-1 - cfg.patience]), 1e-6):
-            return best, best_l, best_side, history, it, "converged"
+            return _Descent(best, best_l, best_side, history, it, "converged")
         if limit.iters is not None and it >= limit.iters:
-            return best, best_l, best_side, history, it, limit.iters_reason
+            return _Descent(best, best_l, best_side, history, it, limit.iters_reason)
         opt.zero_grad(set_to_none=True)
         obj[fin].sum().backward()
         with torch.no_grad():
@@ -464,7 +476,7 @@ def _run(agent_or_policy, graph: SceneGraph, perturbation: Perturbation, limits:
         pos = None
         if moved:
             pos = _position_phase(pb, current, policy.ignore_features(), limits[0], gen)
-        rot = _rotation_phase(pb, limits[1].after(pos[4] if pos is not None else 0), gen)
+        rot = _rotation_phase(pb, limits[1].after(pos.iterations if pos is not None else 0), gen)
     finally:
         for p, rg in zip(policy.parameters(), frozen):
             p.requires_grad_(rg)
@@ -481,11 +493,11 @@ def _finish(agent, scene, current, groups, mode, pos, rot, base_p, base_r, srd_e
     is no attribution."""
     G = len(groups)
     ar = torch.arange(G)
-    kr = torch.argmin(rot[1], dim=1)  # best rotation restart per group
-    lr_best = rot[1][ar, kr]
+    kr = torch.argmin(rot.loss, dim=1)  # best rotation restart per group
+    lr_best = rot.loss[ar, kr]
     d_r = (base_r - lr_best).clamp(min=0.0)
-    kp = torch.argmin(pos[1], dim=1) if pos is not None else torch.zeros(G, dtype=torch.long)
-    d_p = (base_p - pos[1][ar, kp]).clamp(min=0.0) if pos is not None else torch.zeros(G)
+    kp = torch.argmin(pos.loss, dim=1) if pos is not None else torch.zeros(G, dtype=torch.long)
+    d_p = (base_p - pos.loss[ar, kp]).clamp(min=0.0) if pos is not None else torch.zeros(G)
     d_p, d_r = torch.nan_to_num(d_p), torch.nan_to_num(d_r)
     share = lambda d, floor: d / d.max() if float(d.max()) > floor else torch.ones_like(d)
     s_p, s_r = share(d_p, 1e-3), share(d_r, 1e-4)
@@ -499,10 +511,10 @@ def _finish(agent, scene, current, groups, mode, pos, rot, base_p, base_r, srd_e
     rel = torch.maximum(d_p / (base_p + 1e-6), d_r / (base_r + 1e-6))
     scores = {n: float(dec[i]) for i, grp in enumerate(groups) for n in grp}
     parts = {n: (float(d_p[i]), float(d_r[i])) for i, grp in enumerate(groups) for n in grp}
-    pos_hist = pos[3] if pos is not None else []
-    history = [h + base_r for h in pos_hist] + [(pos_hist[-1] if pos_hist else 0.0) + h for h in rot[3]]
-    iters = (pos[4] if pos is not None else 0) + rot[4]
-    reasons = ([pos[5]] if pos is not None else []) + [rot[5]]
+    pos_hist = pos.history if pos is not None else []
+    history = [h + base_r for h in pos_hist] + [(pos_hist[-1] if pos_hist else 0.0) + h for h in rot.history]
+    iters = (pos.iterations if pos is not None else 0) + rot.iterations
+    reasons = ([pos.stop_reason] if pos is not None else []) + [rot.stop_reason]
     if mode == "auto" and float(rel[g]) < cfg.min_score:
         res = AdaptResult({n: f.copy() for n, f in current.items()}, history, time.perf_counter() - t0, False, iters,
                           cfg.restarts, (0, 0), float("nan"), float("nan"), "no_improvement",
@@ -512,16 +524,16 @@ def _finish(agent, scene, current, groups, mode, pos, rot, base_p, base_r, srd_e
     names = list(scene.names)
     for n in groups[g]:
         j = names.index(n)
-        c_p = pos[0][0][g, int(kp[g]), j].numpy().astype(np.float64) if pos is not None else current[n].c_p.copy()
-        o = rot[0][1][g, int(kr[g]), j].numpy().astype(np.float64)
+        c_p = pos.best[0][g, int(kp[g]), j].numpy().astype(np.float64) if pos is not None else current[n].c_p.copy()
+        o = rot.best[1][g, int(kr[g]), j].numpy().astype(np.float64)
         if len(o) == 4:
             o = o / np.linalg.norm(o)
             o = o if o[0] >= 0 else -o
-        out[n] = ObjectFeatures(c_p.copy(), rot[0][0][g, int(kr[g]), j].numpy().astype(np.float64).copy(), o.copy())
+        out[n] = ObjectFeatures(c_p.copy(), rot.best[0][g, int(kr[g]), j].numpy().astype(np.float64).copy(), o.copy())
     if agent:
         agent.features.update({n: out[n] for n in groups[g]})
     stop = next((r for r in reasons if r != "converged"), "converged")
-    p_loss = float(pos[1][g, int(kp[g])]) if pos is not None else 0.0
+    p_loss = float(pos.loss[g, int(kp[g])]) if pos is not None else 0.0
     return AdaptResult(out, history, time.perf_counter() - t0, stop == "converged", iters, cfg.restarts,
                        (int(kp[g]), int(kr[g])), p_loss, float(lr_best[g]), stop, time.process_time() - cpu0,
                        tuple(groups[g]), tuple(n for grp in groups for n in grp), scores, mode, parts)
