@@ -224,3 +224,36 @@ def test_demo_prints_and_records_the_attributed_object(tmp_path, capsys):
     table = json.loads((tmp_path / "demo.json").read_text())
     assert table["adapt_mode"] == "oracle" and table["adapt_attributed"] == ["inspector"]
     assert main(["demo", "--no-perception", "--new-scenes", "1", "--no-video", "--out", str(tmp_path), "--adapt-objects", " , "]) == 2
+
+
+def test_hold_term_charges_only_coming_nearer_than_the_correction_ended(policy):
+    """AdaptConfig.hold_steps: past the correction's end the rollout pays for coming nearer to the
+    object than the human left it. Off (0, the authors' loss) it adds nothing; on, a feature that
+    passes deeper (strong attract, shell 0.25 reach) pays for it, one that passes outside the end
+    distance (repel) pays nothing, and a correction that pushes away from the object has no hold."""
+    from policies.opa.adapt import AdaptationProblem
+    from policies.opa.encoding import SceneTensors
+
+    ra = policy.config.agent_radius
+    radius = 3.0
+    reach = radius + ra
+    p = np.array([4.0, 1.1 * reach, 0.0])
+    graph = SceneGraph(nodes=(ObjectNode(0, "big", _pose(p), float(to_metres(radius))),), source="synthetic")
+    scene = SceneTensors.from_graph(graph, DIM)
+    s, g = np.zeros(DIM), np.array([8.0, 0.0, 0.0])
+    toward = Perturbation(poses=(_pose([2.0, 0.0, 0.0]), _pose(p - np.array([0.0, 0.7 * reach, 0.0]))), start_step=0, end_step=1)
+    away = Perturbation(poses=(_pose([2.0, 0.0, 0.0]), _pose([2.0, -1.0, 0.0])), start_step=0, end_step=1)
+    current = {"big": policy.ignore_features()}
+    c_p = {k: torch.tensor(policy.typed_features(k, "ignore").c_p, dtype=torch.float32).view(1, 1, 1, -1)
+           for k in ("strong_attract", "repel")}
+
+    def loss(pert, hold, kind):
+        pb = AdaptationProblem(policy, scene, current, [["big"]], pert, _pose(s), _pose(g), AdaptConfig(hold_steps=hold))
+        return float(pb.position_losses(c_p[kind]).detach())
+
+    assert loss(toward, 4, "strong_attract") > loss(toward, 0, "strong_attract") + 1e-3
+    assert loss(toward, 4, "repel") == pytest.approx(loss(toward, 0, "repel"), abs=1e-6)
+    for kind in c_p:
+        assert loss(away, 4, kind) == pytest.approx(loss(away, 0, kind), abs=1e-6)
+    with pytest.raises(ValueError, match="hold_steps"):
+        AdaptConfig(hold_steps=-1)

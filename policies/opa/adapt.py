@@ -11,7 +11,11 @@ Losses, per candidate and random restart (the two parts are separate problems wi
   position: the policy is rolled out open-loop from x*_0 for T-1 differentiable steps of
       |x*_{T-1} - x*_0| / (T-1); L_P = mean_t | |x_t - o| - |x*_t - o| | over the adapted object(s) o
       (the authors' distance-to-object profile: it asks for the preferred *distance*, not for the
-      world-frame path, which is what carries over to a new scene).
+      world-frame path, which is what carries over to a new scene). Our addition: the rollout goes on
+      `hold_steps` steps past the correction's end and, for an object the correction brought the
+      robot nearer to, pays mean_t relu(|x*_{T-1} - o| - |x_t - o|), coming nearer than the human
+      left it (the profile alone does not say "stop there": an adapted pass matched it and went on
+      into the object). A correction that pushes away from an object says nothing of this kind.
   rotation: at the correction's states x*_0..x*_{T-2} the desired orientation should be the final
       one: L_R = mean_t rot_loss(w(x*_t), R*) (3-D: 2 - <x,x*> - <y,y*>; 2-D: 1 - <w,w*>).
 
@@ -73,11 +77,15 @@ class AdaptConfig:
     lr: float = 0.25  # Adam step, as a fraction of each feature's learned span (offsets: quaternion units / rad)
     max_iters: Optional[int] = 150  # per phase; None: only the budget and convergence stop a phase
     waypoints: int = 5  # T, as the authors
+    # Steps the position rollout goes on past the correction's end, penalised for coming closer to
+    # the object than the correction ended (see the module docstring); 0: the authors' loss alone.
+    hold_steps: int = 4
     pos_budget_fraction: float = 0.5
     feature_bound: float = 1.5  # |c - centre| <= feature_bound * |span| of the learned types
     min_translation_m: float = 0.02  # shorter corrections carry no position information (one policy step)
     min_score: float = 0.05  # relative loss decrease a candidate must reach to be attributed
     explain_fraction: float = 0.25  # a candidate "explains" the correction if each part's decrease is >= this x the best
+    rotation_floor_deg: float = 4.0  # a rotation decrease below this turn's loss is no evidence (attribution)
     tol: float = 5e-3
     patience: int = 5
     seed: int = 0
@@ -86,6 +94,8 @@ class AdaptConfig:
         for name in ("restarts", "rot_restarts", "max_iters"):
             if getattr(self, name) is not None and getattr(self, name) < 1:
                 raise ValueError(f"adapt {name} must be >= 1, got {getattr(self, name)}")
+        if self.hold_steps < 0:
+            raise ValueError(f"adapt hold_steps must be >= 0, got {self.hold_steps}")
         if self.waypoints < 2:
             raise ValueError(f"adapt waypoints must be >= 2, got {self.waypoints}")
         if not 0.0 < self.pos_budget_fraction < 1.0:
@@ -183,6 +193,8 @@ class AdaptationProblem:
         self.w_star = f32(encode_pose_rotation(perturbation.end, self.dim))
         self.obj_p = scene.positions
         self.gt_dist = (self.xs[1:, None] - self.obj_p[None]).norm(dim=-1)  # (T-1, N)
+        # objects the correction brought the robot nearer to: where it ends is how near (the hold term)
+        self.approached = (self.gt_dist[-1] < (self.xs[0] - self.obj_p).norm(dim=-1)).float()  # (N,)
         srd = self.gt_dist[-1] / (scene.radii + policy.config.agent_radius)  # the correction's end, per object
         self.srd_end = torch.stack([srd[self.mask[g]].min() for g in range(self.G)])  # per group (its nearest member)
         self.nt_args = (f32(pose_position(start, self.dim)), f32(pose_rotation(start, self.dim)),
@@ -207,8 +219,16 @@ class AdaptationProblem:
             x = x + self.step * v
             d = (x[:, None] - self.obj_p[None]).norm(dim=-1)  # (B, N)
             prof = prof + (d - self.gt_dist[t - 1][None]).abs()
+        prof = prof / (len(self.xs) - 1)
+        hold = 0.0
+        for _ in range(self.cfg.hold_steps):  # past the end: no nearer than the human left it
+            v, _ = self.policy.position_action(x, nt.pos_p, nt.pos_r, fp, nt.goal)
+            x = x + self.step * v
+            d = (x[:, None] - self.obj_p[None]).norm(dim=-1)
+            hold = hold + torch.relu(self.gt_dist[-1][None] - d)
+        prof = prof + self.approached * hold / max(1, self.cfg.hold_steps)
         m = self.mask.float()[:, None].expand(G, R, self.N).reshape(G * R, self.N)
-        return ((prof * m).sum(-1) / m.sum(-1) / (len(self.xs) - 1)).reshape(G, R)
+        return ((prof * m).sum(-1) / m.sum(-1)).reshape(G, R)
 
     def rotation_losses(self, c_r: torch.Tensor, off: torch.Tensor) -> torch.Tensor:
         """Desired orientation at x*_0..x*_{T-2} vs the final orientation; (G, R)."""
@@ -500,7 +520,10 @@ def _finish(agent, scene, current, groups, mode, pos, rot, base_p, base_r, srd_e
     d_p = (base_p - pos.loss[ar, kp]).clamp(min=0.0) if pos is not None else torch.zeros(G)
     d_p, d_r = torch.nan_to_num(d_p), torch.nan_to_num(d_r)
     share = lambda d, floor: d / d.max() if float(d.max()) > floor else torch.ones_like(d)
-    s_p, s_r = share(d_p, 1e-3), share(d_r, 1e-4)
+    # A part no group lowers by more than its floor says nothing about which object is meant (it
+    # must not gate attribution): position 1e-3 units; rotation the loss of a `rotation_floor_deg`
+    # turn (the cup's correction asks for no new orientation: its ~1-deg decreases were noise).
+    s_p, s_r = share(d_p, 1e-3), share(d_r, 2.0 * (1.0 - np.cos(np.radians(cfg.rotation_floor_deg))))
     dec = s_p + s_r
     # Groups that explain the correction (each part lowered by >= explain_fraction of the best
     # group's decrease); of those, the one the correction ends nearest to, size-relative: a loss
