@@ -119,3 +119,25 @@ def test_perturbation_with_fewer_than_two_poses_or_nan_is_rejected():
         adapt(pol, _graph(), types.SimpleNamespace(poses=(p, bad)), start=p, goal=p)
     with pytest.raises(ValueError, match="NaN"):
         Perturbation.from_arrays(np.array([[0, 0, 0], [np.nan, 0, 0]]), np.array([[1, 0, 0, 0]] * 2), start_step=0, end_step=1)
+
+
+def test_long_range_kinds_pull_to_their_shell_from_outside_the_reach():
+    """The pre-training expert: an object 2 reaches off the line shapes the path only if it is of a
+    long-range kind (strong attract / far attract: to 0.25 / 0.9 of its reach); attract, repel and
+    none act inside one reach only; and every kind is in the position data with its own type id."""
+    from policies.opa import synthetic as syn
+
+    s, g = np.zeros(3), np.array([8.0, 0.0, 0.0])
+    radius = 3.0
+    reach = radius + syn.DEFAULT_AGENT_RADIUS
+    o = np.array([4.0, 2.0 * reach, 0.0])
+    closest = {}
+    for kind in ("attract", "repel", "none", "strong_attract", "far_attract"):
+        path = syn.elastic_band(s, g, [syn.BandObject(o, radius, kind)], shells=True)
+        closest[kind] = float(np.min(np.linalg.norm(path - o, axis=1)) / reach)
+    for kind in ("attract", "repel", "none"):
+        assert closest[kind] == pytest.approx(2.0, abs=0.02), closest
+    assert closest["strong_attract"] == pytest.approx(syn.ATTRACT_SHELL["strong_attract"], abs=0.05), closest
+    assert closest["far_attract"] == pytest.approx(syn.ATTRACT_SHELL["far_attract"], abs=0.05), closest
+    types = {int(t) for i in range(40) for t in pdata.position_trajectory(3, 1, i)["node_type"][0]}
+    assert types == {0, 1, 2, 3, 4, 5}

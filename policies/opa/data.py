@@ -6,7 +6,8 @@ On-disk format of a data set directory (one per dim x kind)::
                      "agent_radius", "goal_radius", "units_per_metre", "n_train", "n_test", ...}
     DIR/train.npz   one row per expert step (below); DIR/test.npz the same for held-out trajectories
 
-kind "pos" arrays (nodes = [object A, object B, goal]; node_type 0 repel, 1 attract, 2 goal, 3 strong attract, 4 none):
+kind "pos" arrays (nodes = [object A, object B, goal]; node_type 0 repel, 1 attract, 2 goal, 3 strong attract, 4 none,
+5 far attract):
     agent (M, d), goal (M, d), nodes_p (M, 3, d), nodes_r (M, 3), node_type (M, 3) int64,
     label (M, d) unit direction of the expert's next step, traj (M,) trajectory index. Each
     trajectory holds its expert steps followed by as many corrective samples (states displaced off
@@ -39,7 +40,7 @@ from policies.opa import synthetic as syn
 from policies.opa.paths import default_data_dir  # noqa: F401 (part of this module's API)
 from policies.units import DEFAULT_AGENT_RADIUS, DEFAULT_GOAL_RADIUS, UNITS_PER_METRE
 
-DATA_FORMAT = 2  # 2: strong-attract and none objects (node_type 3, 4), task-scale radii
+DATA_FORMAT = 3  # 2: strong-attract and none objects (node_type 3, 4), task-scale radii; 3: + far attract (5), long range
 KINDS = ("pos", "rot")
 DEFAULT_N = {"pos": 3000, "rot": 2000}  # pos: 3 kinds x task-scale radii need more scenes
 DEFAULT_SEED = {"pos": 1, "rot": 2}
@@ -53,20 +54,22 @@ def _check(dim: int, kind: str) -> None:
         raise ValueError(f"--kind must be one of {KINDS}, got {kind!r}")
 
 
-POS_KINDS = ("repel", "attract", "strong_attract", "none")
-POS_TYPE_ID = {"repel": 0, "attract": 1, "strong_attract": 3, "none": 4}  # policies.opa.model POS_TYPES indices (2 = goal)
+POS_KINDS = ("repel", "attract", "strong_attract", "none", "far_attract")
+POS_TYPE_ID = {"repel": 0, "attract": 1, "strong_attract": 3, "none": 4, "far_attract": 5}  # policies.opa.model POS_TYPES indices (2 = goal)
 # Objects of the pre-training scenes: the tasks' radii (log-uniform 3 cm .. 0.5 m), start and goal
-# outside every reach, lines that cross the reach or pass up to 1.6 reaches off (the edge of influence).
-OBJECT_KW = dict(radius_range=syn.TRAIN_RADIUS_RANGE, log_radius=True, ends_clear=True, max_lateral=1.6)
+# outside every reach, lines that cross the reach or pass up to 2.5 reaches off (outside the reach of
+# attract, repel and none - "beyond it, no effect" - inside the pull of the long-range kinds).
+OBJECT_KW = dict(radius_range=syn.TRAIN_RADIUS_RANGE, log_radius=True, ends_clear=True, max_lateral=2.5)
 
 
 def position_trajectory(dim: int, seed: int, index: int, step: float = syn.DEFAULT_STEP) -> Dict[str, np.ndarray]:
     """One elastic-band expert trajectory with two objects of two different kinds among repel,
-    attract, strong attract and none (the expert ignores it: the neutral type new objects start at)."""
+    attract, strong attract, far attract and none (the expert ignores it: the neutral type new
+    objects start at)."""
     rng = np.random.default_rng([seed, index])
     start, goal = syn.sample_start_goal(rng, dim, syn.TRAIN_START_GOAL_DISTANCE_RANGE)
-    (pa, ra), (pb, rb) = syn.sample_two_objects(rng, start, goal, **OBJECT_KW)
     kinds = [str(k) for k in rng.choice(POS_KINDS, size=2, replace=False)]
+    (pa, ra), (pb, rb) = syn.sample_two_objects(rng, start, goal, **OBJECT_KW)
     objs = [syn.BandObject(pa, ra, kinds[0]), syn.BandObject(pb, rb, kinds[1])]
     path = syn.elastic_band(start, goal, objs, step=step, shells=True)
     states, nxt = path[:-1], path[1:]
@@ -92,9 +95,9 @@ def rotation_trajectory(dim: int, seed: int, index: int, step: float = syn.DEFAU
     rng = np.random.default_rng([seed, index])
     start, goal = syn.sample_start_goal(rng, dim, syn.TRAIN_START_GOAL_DISTANCE_RANGE)
     po, ro = syn.sample_object_near_path(rng, start, goal, **OBJECT_KW)
-    # The path near the object is attract-, strong-attract-, repel- or un-shaped, so the network sees
-    # all the distances at which the eval and the tasks pass objects.
-    path_kind = ["attract", "strong_attract", "repel", "none"][int(rng.integers(4))]
+    # The path near the object is shaped by any position kind (or none), so the network sees all the
+    # distances at which the eval and the tasks pass objects.
+    path_kind = POS_KINDS[int(rng.integers(len(POS_KINDS)))]
     path = syn.elastic_band(start, goal, [syn.BandObject(po, ro, path_kind)], step=step, shells=True)
     care = bool(rng.random() < 0.5)
     rs = syn.random_orientation(rng, dim)

@@ -18,7 +18,7 @@ MLP, carries the relative rotation: a free MLP output absorbs a fixed rotation (
 and leaves the offset meaningless.
 
 Learned per-type tables are used in training (position: repel / attract / goal, and with
-config.pos_types = 5 strong attract / none; rotation: ignore / care / start / goal, plus one learned
+config.pos_types = 5 strong attract / none, 6 also far attract; rotation: ignore / care / start / goal, plus one learned
 care offset). The goal is the last position node; with config.goal_radius_scale > 0 its radius is
 that times the current goal distance (as the reference code). At test time every object gets its
 own adaptable (c_P, c_R, offset), initialised by `ignore_features()`:
@@ -42,11 +42,13 @@ from torch import nn
 from policies.geometry import angle_to_vec, gram_schmidt_6d, matrix_to_6d, quat_wxyz_to_matrix, safe_normalize
 from policies.units import DEFAULT_AGENT_RADIUS, DEFAULT_GOAL_RADIUS
 
-# The first 3 are the paper's; config.pos_types = 5 adds a strong attract (pulls from 2 reaches) and a
-# learned "none" (an object the expert ignores), which is then the neutral initialisation of new objects.
-POS_TYPES: Tuple[str, ...] = ("repel", "attract", "goal", "strong_attract", "none")
+# The first 3 are the paper's; config.pos_types = 5 adds a strong attract (pulls from afar to a near
+# shell) and a learned "none" (an object the expert ignores), which is then the neutral initialisation
+# of new objects; 6 adds a far attract (pulls from afar to a shell near the reach's edge).
+POS_TYPES: Tuple[str, ...] = ("repel", "attract", "goal", "strong_attract", "none", "far_attract")
+POS_TYPE_COUNTS = (3, 5, 6)
 ROT_TYPES: Tuple[str, ...] = ("ignore", "care", "start", "goal")
-REPEL, ATTRACT, POS_GOAL, STRONG_ATTRACT, POS_NONE = 0, 1, 2, 3, 4
+REPEL, ATTRACT, POS_GOAL, STRONG_ATTRACT, POS_NONE, FAR_ATTRACT = 0, 1, 2, 3, 4, 5
 IGNORE, CARE, ROT_START, ROT_GOAL = 0, 1, 2, 3
 LAMBDA_P = 0.5
 LAMBDA_R = 0.0
@@ -68,7 +70,7 @@ class PolicyConfig:
     # > 0: the goal node's radius is this times the current distance to the goal (as the reference
     # code), so the goal's size-relative distance stays ~1 however far it is; 0: fixed goal_radius.
     goal_radius_scale: float = 0.0
-    pos_types: int = 3  # 3: repel / attract / goal (paper); 5: + strong_attract + none (see POS_TYPES)
+    pos_types: int = 3  # 3: repel / attract / goal (paper); 5: + strong_attract + none; 6: + far_attract (see POS_TYPES)
 
     def __post_init__(self) -> None:
         if self.dim not in (2, 3):
@@ -84,8 +86,9 @@ class PolicyConfig:
         v = self.goal_radius_scale
         if not (isinstance(v, (int, float)) and np.isfinite(v) and v >= 0):
             raise ValueError(f"policy config 'goal_radius_scale' must be a finite number >= 0 (0: fixed goal_radius), got {v!r}")
-        if self.pos_types not in (3, 5):
-            raise ValueError(f"policy config 'pos_types' must be 3 (paper) or 5 (+ strong_attract, none), got {self.pos_types!r}")
+        if self.pos_types not in POS_TYPE_COUNTS:
+            raise ValueError(f"policy config 'pos_types' must be 3 (paper), 5 (+ strong_attract, none) or "
+                             f"6 (+ far_attract), got {self.pos_types!r}")
 
     @property
     def n_pos_types(self) -> int:

@@ -3,8 +3,9 @@
 Position expert: an elastic band from start to goal. Bubbles are pulled toward their neighbours
 (contraction); a *repel* object pushes a bubble out while it is inside the object's reach
 (distance < s_i + s_r, i.e. size-relative distance < 1); an *attract* object pulls it toward the
-object's centre while inside that reach; a *strong attract* object pulls from STRONG_REACH reaches
-away, so paths that pass near the edge of an object's influence are drawn in too. The relaxed band is smoothed and resampled at the policy
+object's centre while inside that reach; a *strong attract* and a *far attract* object pull from
+LONG_REACH reaches away (to a near and a far shell), so paths that pass well outside an object's
+reach are drawn in too: "go past that object at this distance" wherever the object stands. The relaxed band is smoothed and resampled at the policy
 step; labels are the unit directions between consecutive points.
 
 Rotation expert: the desired orientation at a point x is the chordal interpolation of start and
@@ -30,13 +31,19 @@ START_GOAL_DISTANCE_RANGE = (4.0, 8.0)
 # start-goal distances up to 1 m (the paper-scale new scenes move start and goal).
 TRAIN_RADIUS_RANGE = (0.3, 5.0)
 TRAIN_START_GOAL_DISTANCE_RANGE = (4.0, 10.0)
-STRONG_REACH = 2.0  # a strong-attract object pulls from this many reaches away (attract: 1)
+# Long-range kinds pull from this many reaches away (attract and repel act inside 1): a task's
+# preference object can stand 1.5-2 reaches off the straight carry (CanInspection's inspector).
+LONG_REACH = 3.0
+LONG_RANGE_KINDS = ("strong_attract", "far_attract")
 # Pre-training's attracting objects pull (and push) a bubble to a shell (fraction of the reach), not
 # into their centre: the objects of the tasks are solid bodies one passes *at a distance*, and the
 # shells of attract (0.5) and strong attract (0.25) with repel (>= 1) give a continuum of passing
 # distances for adaptation to interpolate (with centre-seeking attraction an adapted c_P that
-# matches a correction ending at the preferred distance goes on into the object).
-ATTRACT_SHELL = {"attract": 0.5, "strong_attract": 0.25}
+# matches a correction ending at the preferred distance goes on into the object). The long-range
+# shells (0.25 and 0.9 of the reach) bracket the tasks' preferred distances (0.25-1.0 reach), so an
+# adapted c_P between them is a long-range pull to an intermediate shell.
+ATTRACT_SHELL = {"attract": 0.5, "strong_attract": 0.25, "far_attract": 0.9}
+BAND_KINDS = ("attract", "repel") + LONG_RANGE_KINDS  # the kinds that shape a band ('none' does not)
 DEFAULT_STEP = 0.2  # policy step (units) the expert paths are resampled at (2 cm)
 CARE_FULL = 1.1
 CARE_ZERO = 1.4
@@ -49,7 +56,8 @@ TRUE_CARE_OFFSET_3D_ROTVEC = (2.0 * np.pi / 3.0) * np.array([1.0, 1.0, 1.0]) / n
 
 @dataclass(frozen=True)
 class BandObject:
-    """A sphere of influence in a synthetic scene: kind 'attract', 'strong_attract', 'repel' or 'none' (no pull/push)."""
+    """A sphere of influence in a synthetic scene: kind 'attract', 'strong_attract', 'far_attract',
+    'repel' or 'none' (no pull/push)."""
 
     p: np.ndarray
     radius: float
@@ -101,6 +109,7 @@ def sample_two_objects(rng: np.random.Generator, start: np.ndarray, goal: np.nda
     """Two objects in the first and second half of the path (random order) whose reaches do not
     overlap (`object_kw` go to `sample_object_near_path`; large radii shrink until they fit)."""
     kw = dict(object_kw)
+    first = rng.random() < 0.5  # whether the first returned object comes first along the path
     for _ in range(tries):
         a = sample_object_near_path(rng, start, goal, agent_radius, along=(0.2, 0.45), **kw)
         b = sample_object_near_path(rng, start, goal, agent_radius, along=(0.55, 0.8), **kw)
@@ -108,7 +117,7 @@ def sample_two_objects(rng: np.random.Generator, start: np.ndarray, goal: np.nda
             break
         lo, hi = kw.get("radius_range", RADIUS_RANGE)
         kw["radius_range"] = (lo, max(lo, 0.85 * hi))
-    return [a, b] if rng.random() < 0.5 else [b, a]
+    return [a, b] if first else [b, a]
 
 
 def elastic_band(start: np.ndarray, goal: np.ndarray, objects: Sequence[BandObject], step: float = DEFAULT_STEP,
@@ -116,10 +125,10 @@ def elastic_band(start: np.ndarray, goal: np.ndarray, objects: Sequence[BandObje
                  attract_gain: float = 0.3, shells: bool = False) -> np.ndarray:
     """Relaxed, smoothed band resampled every `step` from start to goal (both included): (T, d).
 
-    kind 'strong_attract' pulls like 'attract' but from STRONG_REACH reaches away. shells: attracting
+    kinds 'strong_attract' / 'far_attract' pull like 'attract' but from LONG_REACH reaches away. shells: attracting
     objects spring bubbles to ATTRACT_SHELL of their reach (pre-training); else pull to their centre."""
     x = np.linspace(start, goal, n_bubbles)
-    active = [o for o in objects if o.kind in ("attract", "repel", "strong_attract")]
+    active = [o for o in objects if o.kind in BAND_KINDS]
     for _ in range(iters):
         inner = x[1:-1]
         force = 0.5 * (0.5 * (x[:-2] + x[2:]) - inner)
@@ -127,7 +136,7 @@ def elastic_band(start: np.ndarray, goal: np.ndarray, objects: Sequence[BandObje
             rel = inner - o.p
             d = np.linalg.norm(rel, axis=1, keepdims=True) + 1e-9
             reach = o.radius + agent_radius
-            inside = d < reach * (STRONG_REACH if o.kind == "strong_attract" else 1.0)
+            inside = d < reach * (LONG_REACH if o.kind in LONG_RANGE_KINDS else 1.0)
             if o.kind == "repel":
                 force = force + inside * (reach - d) * rel / d
             else:

@@ -26,7 +26,7 @@ class TrainConfig:
     rot_feat_dim: int = 1
     changing_fraction: float = 0.5
     attn_warmup_epochs: int = 1  # epochs with uniform attention at the start of each phase (see RelationNetwork)
-    pos_types: int = 5  # learn the data's strong-attract and none position types (format 2; 3: the paper's)
+    pos_types: int = 6  # learn the data's strong-attract, none and far-attract position types (format 3; 3: the paper's)
     goal_radius_scale: float = 1.0  # goal node radius = this x the goal distance, as the reference code
 
     def __post_init__(self) -> None:
