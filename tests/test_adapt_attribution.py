@@ -249,7 +249,13 @@ def test_hold_term_charges_only_coming_nearer_than_the_correction_ended(policy):
 
     def loss(pert, hold, kind):
         pb = AdaptationProblem(policy, scene, current, [["big"]], pert, _pose(s), _pose(g), AdaptConfig(hold_steps=hold))
-        return float(pb.position_losses(c_p[kind]).detach())
+        with torch.no_grad():
+            objective, profile = pb.position_losses(c_p[kind])
+        # attribution compares the profile alone; the objective adds the hold term (none when off)
+        assert float(objective) >= float(profile) - 1e-6
+        if hold == 0:
+            assert float(objective) == pytest.approx(float(profile), abs=1e-6)
+        return float(objective)
 
     assert loss(toward, 4, "strong_attract") > loss(toward, 0, "strong_attract") + 1e-3
     assert loss(toward, 4, "repel") == pytest.approx(loss(toward, 0, "repel"), abs=1e-6)

@@ -16,6 +16,7 @@ Losses, per candidate and random restart (the two parts are separate problems wi
       robot nearer to, pays mean_t relu(|x*_{T-1} - o| - |x_t - o|), coming nearer than the human
       left it (the profile alone does not say "stop there": an adapted pass matched it and went on
       into the object). A correction that pushes away from an object says nothing of this kind.
+      Attribution compares the profile part alone.
   rotation: at the correction's states x*_0..x*_{T-2} the desired orientation should be the final
       one: L_R = mean_t rot_loss(w(x*_t), R*) (3-D: 2 - <x,x*> - <y,y*>; 2-D: 1 - <w,w*>).
 
@@ -206,8 +207,11 @@ class AdaptationProblem:
         f = torch.where(self.mask[:, None, :, None], own, self.fixed[k][None, None])
         return f.reshape(G * R, self.N, -1)
 
-    def position_losses(self, c_p: torch.Tensor) -> torch.Tensor:
-        """Rollout from x*_0; the distance-profile loss of each group's own object(s), (G, R)."""
+    def position_losses(self, c_p: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
+        """Rollout from x*_0; per group and restart (G, R): the objective (the distance-profile loss of
+        the group's own object(s) plus the hold term) and the profile loss alone (what attribution
+        compares: the hold term is paid only for objects the correction approached, so it would
+        favour the others)."""
         G, R = c_p.shape[:2]
         nt = node_tensors(self.policy, self.scene, *self.nt_args, batch=G * R)
         fp, _, _ = node_features(self.policy, self.full(0, c_p), self.fixed[1][None].expand(G * R, -1, -1),
@@ -226,9 +230,9 @@ class AdaptationProblem:
             x = x + self.step * v
             d = (x[:, None] - self.obj_p[None]).norm(dim=-1)
             hold = hold + torch.relu(self.gt_dist[-1][None] - d)
-        prof = prof + self.approached * hold / max(1, self.cfg.hold_steps)
         m = self.mask.float()[:, None].expand(G, R, self.N).reshape(G * R, self.N)
-        return ((prof * m).sum(-1) / m.sum(-1)).reshape(G, R)
+        per_group = lambda x: ((x * m).sum(-1) / m.sum(-1)).reshape(G, R)
+        return per_group(prof + self.approached * hold / max(1, self.cfg.hold_steps)), per_group(prof)
 
     def rotation_losses(self, c_r: torch.Tensor, off: torch.Tensor) -> torch.Tensor:
         """Desired orientation at x*_0..x*_{T-2} vs the final orientation; (G, R)."""
@@ -373,8 +377,7 @@ def _position_phase(pb: AdaptationProblem, current: Dict[str, ObjectFeatures], i
     c_p.requires_grad_(True)
     proj = lambda: c_p.copy_(_bounded(c_p, centre, cfg.feature_bound * radius))
     def losses():
-        lp = pb.position_losses(c_p)
-        return lp, lp
+        return pb.position_losses(c_p)
 
     return _descend([c_p], [cfg.lr * float(span.mean())], losses, proj, limit, cfg)
 
@@ -491,7 +494,7 @@ def _run(agent_or_policy, graph: SceneGraph, perturbation: Perturbation, limits:
     try:
         with torch.no_grad():
             own = lambda k: pb.fixed[k][None, None].expand(pb.G, 1, -1, -1)
-            base_p = pb.position_losses(own(0))[:, 0] if moved else torch.zeros(pb.G)  # own-object profile per group
+            base_p = pb.position_losses(own(0))[1][:, 0] if moved else torch.zeros(pb.G)  # own-object profile per group
             base_r = float(pb.rotation_losses(own(1), own(2))[0, 0])
         pos = None
         if moved:
@@ -517,7 +520,7 @@ def _finish(agent, scene, current, groups, mode, pos, rot, base_p, base_r, srd_e
     lr_best = rot.loss[ar, kr]
     d_r = (base_r - lr_best).clamp(min=0.0)
     kp = torch.argmin(pos.loss, dim=1) if pos is not None else torch.zeros(G, dtype=torch.long)
-    d_p = (base_p - pos.loss[ar, kp]).clamp(min=0.0) if pos is not None else torch.zeros(G)
+    d_p = (base_p - pos.side[ar, kp]).clamp(min=0.0) if pos is not None else torch.zeros(G)  # profile decrease
     d_p, d_r = torch.nan_to_num(d_p), torch.nan_to_num(d_r)
     share = lambda d, floor: d / d.max() if float(d.max()) > floor else torch.ones_like(d)
     # A part no group lowers by more than its floor says nothing about which object is meant (it
