@@ -60,6 +60,9 @@ POS_TYPE_ID = {"repel": 0, "attract": 1, "strong_attract": 3, "none": 4, "far_at
 # outside every reach, lines that cross the reach or pass up to 2.5 reaches off (outside the reach of
 # attract, repel and none - "beyond it, no effect" - inside the pull of the long-range kinds).
 OBJECT_KW = dict(radius_range=syn.TRAIN_RADIUS_RANGE, log_radius=True, ends_clear=True, max_lateral=2.5)
+# The rotation scenes' one object: its care weight is 0 beyond 1.4 reaches, so farther objects only
+# dilute the care examples.
+ROT_MAX_LATERAL = 1.6
 
 
 def position_trajectory(dim: int, seed: int, index: int, step: float = syn.DEFAULT_STEP) -> Dict[str, np.ndarray]:
@@ -94,7 +97,7 @@ def rotation_trajectory(dim: int, seed: int, index: int, step: float = syn.DEFAU
     """One rotation expert trajectory: one care or ignore object, start/goal orientation matching."""
     rng = np.random.default_rng([seed, index])
     start, goal = syn.sample_start_goal(rng, dim, syn.TRAIN_START_GOAL_DISTANCE_RANGE)
-    po, ro = syn.sample_object_near_path(rng, start, goal, **OBJECT_KW)
+    po, ro = syn.sample_object_near_path(rng, start, goal, **{**OBJECT_KW, "max_lateral": ROT_MAX_LATERAL})
     # The path near the object is shaped by any position kind (or none), so the network sees all the
     # distances at which the eval and the tasks pass objects.
     path_kind = POS_KINDS[int(rng.integers(len(POS_KINDS)))]
