@@ -217,21 +217,21 @@ class AdaptationProblem:
         fp, _, _ = node_features(self.policy, self.full(0, c_p), self.fixed[1][None].expand(G * R, -1, -1),
                                  self.fixed[2][None].expand(G * R, -1, -1))
         x = self.xs[0][None].expand(G * R, -1)
-        prof = 0.0
-        for t in range(1, len(self.xs)):  # open-loop, differentiable rollout: every object acts on every step
+        T1 = len(self.xs) - 1
+        prof = hold = 0.0
+        # open-loop, differentiable rollout (every object acts on every step): T-1 steps along the
+        # correction, then hold_steps past its end, where it may come no nearer than the human left it
+        for t in range(T1 + self.cfg.hold_steps):
             v, _ = self.policy.position_action(x, nt.pos_p, nt.pos_r, fp, nt.goal)
             x = x + self.step * v
             d = (x[:, None] - self.obj_p[None]).norm(dim=-1)  # (B, N)
-            prof = prof + (d - self.gt_dist[t - 1][None]).abs()
-        prof = prof / (len(self.xs) - 1)
-        hold = 0.0
-        for _ in range(self.cfg.hold_steps):  # past the end: no nearer than the human left it
-            v, _ = self.policy.position_action(x, nt.pos_p, nt.pos_r, fp, nt.goal)
-            x = x + self.step * v
-            d = (x[:, None] - self.obj_p[None]).norm(dim=-1)
-            hold = hold + torch.relu(self.gt_dist[-1][None] - d)
+            if t < T1:
+                prof = prof + (d - self.gt_dist[t][None]).abs()
+            else:
+                hold = hold + torch.relu(self.gt_dist[-1][None] - d)
+        prof = prof / T1
         m = self.mask.float()[:, None].expand(G, R, self.N).reshape(G * R, self.N)
-        per_group = lambda x: ((x * m).sum(-1) / m.sum(-1)).reshape(G, R)
+        per_group = lambda per_object: ((per_object * m).sum(-1) / m.sum(-1)).reshape(G, R)
         return per_group(prof + self.approached * hold / max(1, self.cfg.hold_steps)), per_group(prof)
 
     def rotation_losses(self, c_r: torch.Tensor, off: torch.Tensor) -> torch.Tensor:
