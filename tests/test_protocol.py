@@ -136,3 +136,27 @@ def test_task_all_runs_every_task_and_writes_one_combined_table(tmp_path, capsys
         assert set(doc["results"]["online_star"]["0.1"]["new"]) == set(METRICS)
         assert f"## {task}, gt poses" in table
         assert combined["tasks"][task]["results"] == doc["results"]
+
+
+def test_opa_plans_from_the_arms_joints_at_the_start():
+    """OPA projects its rollout onto what the arm reaches, so it must start the IK where the arm is
+    (`PlanningScene.start_qpos`). In this CupLowTable scene the IK from the rest pose settles 0.2 m
+    off the start pose; projected from there, every knot was pulled up off the low table."""
+    from opa.planner import Planner
+    from opa.runner import load_agent
+    from policies.baselines import make_method
+
+    _, sc = build_scenes("OPA-CupLowTable-v1", 1, 0, "gt", None, steps=200)[0]
+    ps = sc.planning
+    assert ps.start_qpos == sc.start_qpos and len(ps.start_qpos) == 7
+    ik = PandaIK(sc.robot_base)
+    assert not ik.solve(ps.start, ik.rest_qpos).reached  # the case this test is about
+    agent = load_agent("opa_3d")
+    planner = Planner(agent, ik, ps.carried, ps.carried_offset, plan_steps=200)
+    method = make_method("opa", seed=0, agent=agent, planner=planner)
+    carried = method.plan(ps).transformed(ps.carried_offset).positions
+    nominal = np.array([p.p for p in planner.nominal(ps.graph, ps.start * ps.carried_offset, ps.goal * ps.carried_offset)])
+    gap = np.linalg.norm(carried[:, None] - nominal[None], axis=-1).min(axis=1)  # each waypoint to the rollout
+    # the first half: near the goal, knots the arm does not reach are moved (rightly: out of reach)
+    half = gap[: len(gap) // 2]
+    assert half.max() < 0.02, f"plan leaves the policy's rollout by {half.max():.3f} m"

@@ -132,9 +132,10 @@ def _eval_scene(env, obs, kind: str, seed: Optional[int], label: str, estimator,
 
     u = env.unwrapped
     graph = estimate_graph(estimator, poses, env, obs, label, run_seed)
-    planning = PlanningScene(graph, u.start_tcp_pose, u.goal_tcp_pose, u.carried_name, u.carried_offset,
-                             steps=steps, name=label, roles={o.name: o.role for o in u.catalogue.objects})
     q0 = tuple(float(v) for v in u.agent.robot.get_qpos()[0, :7])
+    planning = PlanningScene(graph, u.start_tcp_pose, u.goal_tcp_pose, u.carried_name, u.carried_offset,
+                             steps=steps, name=label, roles={o.name: o.role for o in u.catalogue.objects},
+                             start_qpos=q0)
     return EvalScene(kind, seed, planning, u.ground_truth_poses(), u.preference, u.goal_carried_pose,
                      Pose.from_sapien(u.agent.robot.pose), tuple(getattr(graph, "warnings", ())), label, q0)
 

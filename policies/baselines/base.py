@@ -36,6 +36,8 @@ class PlanningScene:
         from the start-goal motion by `StepLimits.for_motion`).
     name: "original" or "new-<seed>", for messages.
     roles: catalogue role per object name ("preference", "distractor", "fixture", ...), if known.
+    start_qpos: the arm's 7 joint angles at `start`, if known. A method that runs the arm's IK
+        itself starts it there: the IK from the rest pose can settle on another branch.
     """
 
     graph: SceneGraph
@@ -47,6 +49,7 @@ class PlanningScene:
     limits: Optional[StepLimits] = None
     name: str = "original"
     roles: Dict[str, str] = field(default_factory=dict)
+    start_qpos: Optional[Tuple[float, ...]] = None
 
     def step_limits(self) -> StepLimits:
         return self.limits or StepLimits.for_motion(self.start, self.goal, self.steps)

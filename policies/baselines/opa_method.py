@@ -29,7 +29,8 @@ class RolloutProjector:
     def __init__(self, agent, carried_name: str, carried_offset: Pose, max_steps: int = 200) -> None:
         self.agent, self.carried_name, self.offset, self.max_steps = agent, carried_name, carried_offset, max_steps
 
-    def plan(self, graph: SceneGraph, start_tcp: Pose, goal_tcp: Pose) -> List[Pose]:
+    def plan(self, graph: SceneGraph, start_tcp: Pose, goal_tcp: Pose, q_start=None) -> List[Pose]:
+        """q_start: unused (no IK here); the argument `opa.planner.Planner.plan` takes."""
         g = SceneGraph(tuple(n for n in graph.nodes if n.name != self.carried_name), graph.source, graph.step)
         start, goal = start_tcp * self.offset, goal_tcp * self.offset
         self.agent.reset(start, goal)
@@ -52,7 +53,8 @@ class RolloutProjector:
 
 class OPAMethod(AdaptationMethod):
     """agent: an `OPAAgent` (its features are cleared at every `adapt`). planner: object with
-    ``plan(graph, start_tcp, goal_tcp) -> [TCP Pose]`` using that agent (default `RolloutProjector`).
+    ``plan(graph, start_tcp, goal_tcp, q_start) -> [TCP Pose]`` using that agent (q_start: the
+    scene's `start_qpos`, the arm's joints at the start, or None) (default `RolloutProjector`).
     adapt_config: `policies.opa.adapt.AdaptConfig` (its seed is the method's; max_iters is lifted:
     the budget alone bounds it, as every method's).
     adapt_objects: the objects the correction is about (the paper's oracle attribution, adapted
@@ -109,5 +111,5 @@ class OPAMethod(AdaptationMethod):
         return replace(report, details=details)
 
     def plan(self, scene: PlanningScene) -> Trajectory:
-        poses = self._planner(scene).plan(scene.graph, scene.start, scene.goal)
+        poses = self._planner(scene).plan(scene.graph, scene.start, scene.goal, scene.start_qpos)
         return Trajectory.from_poses(poses)
