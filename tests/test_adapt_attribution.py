@@ -263,3 +263,37 @@ def test_hold_term_charges_only_coming_nearer_than_the_correction_ended(policy):
         assert loss(away, 4, kind) == pytest.approx(loss(away, 0, kind), abs=1e-6)
     with pytest.raises(ValueError, match="hold_steps"):
         AdaptConfig(hold_steps=-1)
+
+
+def test_a_correction_that_asks_no_orientation_leaves_the_rotation_features(policy):
+    """The human moves the agent nearer an object without turning it: the rotation decrease is below
+    the floor (no evidence), so the object keeps its "ignore" rotation features, and in a new scene
+    where the object stands rotated the carried object is not turned with it."""
+    ra = policy.config.agent_radius
+    for i in range(4):
+        rng = np.random.default_rng([31, i])
+        s, g = np.zeros(DIM), np.array([8.0, 0.0, 0.0])
+        radius = rng.uniform(1.0, 3.0)
+        side = syn.random_unit(rng, DIM) * np.array([0.0, 1.0, 1.0])
+        side /= np.linalg.norm(side)
+        p = np.array([4.0, 0.0, 0.0]) + 1.0 * (radius + ra) * side
+        graph = SceneGraph(nodes=(ObjectNode(0, "obj", _pose(p, Rotation.random(random_state=i)), float(to_metres(radius))),),
+                           source="synthetic")
+        agent = OPAAgent(policy, step_m=float(to_metres(STEP)))
+        before = agent.rollout(_pose(s), _pose(g), graph, _steps(s, g))
+        k = int(np.argmin([np.linalg.norm(to_units(q.p[:DIM]) - p) for q in before]))
+        i0 = max(0, k - int(1.0 * (radius + ra) / STEP))
+        pert = Perturbation(poses=(before[i0], _pose(p - side * 0.6 * (radius + ra), before[i0].rotation)),
+                            start_step=i0, end_step=i0 + 1)
+        initial = policy.ignore_features()
+        agent.reset(_pose(s), _pose(g))
+        res = adapt(agent, graph, pert, budget=1.0)
+        assert res.attributed == ("obj",)
+        f = res.features["obj"]
+        assert np.array_equal(f.c_r, initial.c_r) and np.array_equal(f.offset, initial.offset)
+        assert not np.array_equal(f.c_p, initial.c_p)  # the position part was adapted
+        turned = SceneGraph(nodes=(ObjectNode(0, "obj", _pose(p, Rotation.random(random_state=100 + i)), float(to_metres(radius))),),
+                            source="synthetic")
+        new = agent.rollout(_pose(s), _pose(g), turned, _steps(s, g))
+        angles = [np.degrees(q.angle_to(new[0])) for q in new]
+        assert max(angles) < 15.0, (i, max(angles))

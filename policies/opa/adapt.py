@@ -506,6 +506,14 @@ def _run(agent_or_policy, graph: SceneGraph, perturbation: Perturbation, limits:
     return _finish(agent, scene, current, groups, mode, pos, rot, base_p, base_r, pb.srd_end, cfg, t0, cpu0)
 
 
+def turn_loss(dim: int, degrees: float) -> float:
+    """The rotation loss (`policies.geometry.rotation_loss`) of a turn by `degrees` about one axis:
+    2 (1 - cos) in 3-D (two frame axes turn), 1 - cos in 2-D."""
+    c, s = np.cos(np.radians(degrees)), np.sin(np.radians(degrees))
+    w, w_star = ([c, s, 0.0, -s, c, 0.0], [1.0, 0.0, 0.0, 0.0, 1.0, 0.0]) if dim == 3 else ([c, s], [1.0, 0.0])
+    return float(rotation_loss(torch.tensor(w, dtype=torch.float64), torch.tensor(w_star, dtype=torch.float64)))
+
+
 def _finish(agent, scene, current, groups, mode, pos, rot, base_p, base_r, srd_end, cfg, t0, cpu0) -> AdaptResult:
     """Score the groups, pick the attributed one, write its features (agent updated in place).
 
@@ -526,7 +534,8 @@ def _finish(agent, scene, current, groups, mode, pos, rot, base_p, base_r, srd_e
     # A part no group lowers by more than its floor says nothing about which object is meant (it
     # must not gate attribution): position 1e-3 units; rotation the loss of a `rotation_floor_deg`
     # turn (the cup's correction asks for no new orientation: its ~1-deg decreases were noise).
-    s_p, s_r = share(d_p, 1e-3), share(d_r, 2.0 * (1.0 - np.cos(np.radians(cfg.rotation_floor_deg))))
+    r_floor = turn_loss(int(scene.positions.shape[-1]), cfg.rotation_floor_deg)
+    s_p, s_r = share(d_p, 1e-3), share(d_r, r_floor)
     dec = s_p + s_r
     # Groups that explain the correction (each part lowered by >= explain_fraction of the best
     # group's decrease); of those, the one the correction ends nearest to, size-relative: a loss
@@ -548,18 +557,27 @@ def _finish(agent, scene, current, groups, mode, pos, rot, base_p, base_r, srd_e
         return res
     out = {n: f.copy() for n, f in current.items()}
     names = list(scene.names)
+    # A rotation decrease below the floor is no evidence of a rotation preference: the group keeps
+    # its rotation features. Adapted to that noise, c_R could become "care" with an arbitrary
+    # offset, which turns the carried object with the object in a new scene (the cup, whose
+    # correction asks no orientation, was flipped 170 deg in new scenes, out of the arm's reach).
+    keep_rot = float(d_r[g]) <= r_floor
     for n in groups[g]:
         j = names.index(n)
         c_p = pos.best[0][g, int(kp[g]), j].numpy().astype(np.float64) if pos is not None else current[n].c_p.copy()
-        o = rot.best[1][g, int(kr[g]), j].numpy().astype(np.float64)
-        if len(o) == 4:
-            o = o / np.linalg.norm(o)
-            o = o if o[0] >= 0 else -o
-        out[n] = ObjectFeatures(c_p.copy(), rot.best[0][g, int(kr[g]), j].numpy().astype(np.float64).copy(), o.copy())
+        if keep_rot:
+            c_r, o = current[n].c_r.copy(), current[n].offset.copy()
+        else:
+            c_r = rot.best[0][g, int(kr[g]), j].numpy().astype(np.float64).copy()
+            o = rot.best[1][g, int(kr[g]), j].numpy().astype(np.float64)
+            if len(o) == 4:
+                o = o / np.linalg.norm(o)
+                o = o if o[0] >= 0 else -o
+        out[n] = ObjectFeatures(c_p.copy(), c_r, o.copy())
     if agent:
         agent.features.update({n: out[n] for n in groups[g]})
     stop = next((r for r in reasons if r != "converged"), "converged")
     p_loss = float(pos.loss[g, int(kp[g])]) if pos is not None else 0.0
     return AdaptResult(out, history, time.perf_counter() - t0, stop == "converged", iters, cfg.restarts,
-                       (int(kp[g]), int(kr[g])), p_loss, float(lr_best[g]), stop, time.process_time() - cpu0,
+                       (int(kp[g]), int(kr[g])), p_loss, base_r if keep_rot else float(lr_best[g]), stop, time.process_time() - cpu0,
                        tuple(groups[g]), tuple(n for grp in groups for n in grp), scores, mode, parts)
