@@ -81,10 +81,12 @@ class Planner:
 
     def _reachable(self, knots: List[Pose], q_start) -> List[Pose]:
         """Every knot the arm cannot reach replaced by the nearest pose it can (the policy's rollout
-        may leave the workspace, the plan must not); start and goal stay as they are."""
-        from policies.planning.ik import reachable_poses
+        may leave the workspace, the plan must not); start and goal stay as they are. A knot not
+        reached is tried again as the protocol scores plans (`RETRY_ITERS`, from the rest pose too):
+        with one short try, knots the arm reaches were moved, up to 0.17 m."""
+        from policies.planning.ik import RETRY_ITERS, reachable_poses
 
-        tcp, _ = reachable_poses(self.ik, [k * self.offset_inv for k in knots], q_start)
+        tcp, _ = reachable_poses(self.ik, [k * self.offset_inv for k in knots], q_start, retry_iters=RETRY_ITERS)
         return [knots[0]] + [t * self.offset for t in tcp[1:-1]] + [knots[-1]]
 
 

@@ -160,3 +160,26 @@ def test_opa_plans_from_the_arms_joints_at_the_start():
     # the first half: near the goal, knots the arm does not reach are moved (rightly: out of reach)
     half = gap[: len(gap) // 2]
     assert half.max() < 0.02, f"plan leaves the policy's rollout by {half.max():.3f} m"
+
+
+def test_opa_planner_projects_knots_as_the_protocol_scores_them(train):
+    """OPA's planner moves only the knots the protocol's own projection cannot reach either: a knot
+    missed in one short IK try is tried again (RETRY_ITERS, from the rest pose too). Turning the
+    TCP a full turn about its axis, one try left 5 of the 12 knots moved, reachable ones among them."""
+    from scipy.spatial.transform import Rotation
+
+    from opa.planner import Planner
+    from opa.runner import load_agent
+    from policies.planning.ik import RETRY_ITERS, reachable_poses
+
+    ps = train.planning
+    ik = PandaIK(train.robot_base)
+    planner = Planner(load_agent("opa_3d"), ik, ps.carried, ps.carried_offset, plan_steps=200)
+    tcp = [ps.start * Pose.from_rotation(Rotation.from_rotvec([0.0, 0.0, np.radians(a)]), np.zeros(3)) for a in range(0, 360, 30)]
+    knots = [t * ps.carried_offset for t in tcp]
+    out = planner._reachable(knots, train.start_qpos)
+    scored, _ = reachable_poses(ik, tcp, train.start_qpos, retry_iters=RETRY_ITERS)
+    kept = [np.allclose(o.p, k.p) and o.angle_to(k) < 1e-9 for o, k in zip(out, knots)]
+    reachable = [np.allclose(s.p, t.p) and s.angle_to(t) < 1e-9 for s, t in zip(scored, tcp)]
+    assert kept[1:-1] == reachable[1:-1]
+    assert sum(not r for r in reachable) <= 2, reachable  # the turn is mostly reachable: the test means something

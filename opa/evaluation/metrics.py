@@ -112,10 +112,10 @@ def executable_plan(tcp: Trajectory, ik, steps: int, q_start=None) -> tuple:
     waypoint the arm cannot reach replaced by the pose it reaches (`policies.planning.ik.reachable_poses`).
     Returns (Trajectory, number of waypoints moved)."""
     from policies.baselines.base import resample
-    from policies.planning.ik import reachable_poses
+    from policies.planning.ik import RETRY_ITERS, reachable_poses
 
     poses = list(resample(tcp.poses(), steps).poses()) if len(tcp) != steps else list(tcp.poses())
-    out, moved = reachable_poses(ik, poses, q_start, project_ends=True, retry_iters=300)
+    out, moved = reachable_poses(ik, poses, q_start, project_ends=True, retry_iters=RETRY_ITERS)
     return Trajectory.from_poses(out), moved
 
 

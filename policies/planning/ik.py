@@ -145,6 +145,12 @@ class PandaIK:
         return np.concatenate([np.asarray(q, dtype=np.float32).reshape(7), np.float32([gripper])])
 
 
+# Iterations of the second try at a pose `reachable_poses` did not reach in `max_iters`: long moves
+# under the QP's joint speed limits need them. The protocol's executability projection and OPA's
+# planner use the same figure, so a plan is projected once the way it is scored.
+RETRY_ITERS = 300
+
+
 def reachable_poses(ik: PandaIK, poses: Sequence[Pose], q_start=None, *, project_ends: bool = False,
                     max_iters: int = 60, retry_iters: Optional[int] = None) -> tuple:
     """`poses` (world TCP) with every pose the arm cannot reach replaced by the nearest one it can:
