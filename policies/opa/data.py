@@ -37,6 +37,7 @@ from typing import Any, Dict, List, Optional, Union
 import numpy as np
 
 from policies.opa import synthetic as syn
+from policies.opa.node_types import POS_TYPES
 from policies.opa.paths import default_data_dir  # noqa: F401 (part of this module's API)
 from policies.units import DEFAULT_AGENT_RADIUS, DEFAULT_GOAL_RADIUS, UNITS_PER_METRE
 
@@ -55,7 +56,7 @@ def _check(dim: int, kind: str) -> None:
 
 
 POS_KINDS = ("repel", "attract", "strong_attract", "none", "far_attract")
-POS_TYPE_ID = {"repel": 0, "attract": 1, "strong_attract": 3, "none": 4, "far_attract": 5}  # policies.opa.model POS_TYPES indices (2 = goal)
+POS_TYPE_ID = {k: POS_TYPES.index(k) for k in POS_KINDS}  # rows of the policy's type table
 # Objects of the pre-training scenes: the tasks' radii (log-uniform 3 cm .. 0.5 m), start and goal
 # outside every reach, lines that cross the reach or pass up to 2.5 reaches off (outside the reach of
 # attract, repel and none - "beyond it, no effect" - inside the pull of the long-range kinds).
@@ -84,7 +85,7 @@ def position_trajectory(dim: int, seed: int, index: int, step: float = syn.DEFAU
     states = np.concatenate([states, noisy])
     label = np.concatenate([label, noisy_label])
     T = len(states)
-    types = np.array([POS_TYPE_ID[k] for k in kinds] + [2])
+    types = np.array([POS_TYPE_ID[k] for k in kinds] + [POS_TYPES.index("goal")])
     return {
         "agent": states, "goal": np.tile(goal, (T, 1)),
         "nodes_p": np.tile(np.stack([pa, pb, goal])[None], (T, 1, 1)),

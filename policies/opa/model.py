@@ -40,13 +40,9 @@ import torch
 from torch import nn
 
 from policies.geometry import angle_to_vec, gram_schmidt_6d, matrix_to_6d, quat_wxyz_to_matrix, safe_normalize
+from policies.opa.node_types import POS_TYPE_COUNTS, POS_TYPES
 from policies.units import DEFAULT_AGENT_RADIUS, DEFAULT_GOAL_RADIUS
 
-# The first 3 are the paper's; config.pos_types = 5 adds a strong attract (pulls from afar to a near
-# shell) and a learned "none" (an object the expert ignores), which is then the neutral initialisation
-# of new objects; 6 adds a far attract (pulls from afar to a shell near the reach's edge).
-POS_TYPES: Tuple[str, ...] = ("repel", "attract", "goal", "strong_attract", "none", "far_attract")
-POS_TYPE_COUNTS = (3, 5, 6)
 ROT_TYPES: Tuple[str, ...] = ("ignore", "care", "start", "goal")
 REPEL, ATTRACT, POS_GOAL, STRONG_ATTRACT, POS_NONE, FAR_ATTRACT = 0, 1, 2, 3, 4, 5
 IGNORE, CARE, ROT_START, ROT_GOAL = 0, 1, 2, 3
