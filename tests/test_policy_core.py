@@ -141,3 +141,35 @@ def test_long_range_kinds_pull_to_their_shell_from_outside_the_reach():
     assert closest["far_attract"] == pytest.approx(syn.ATTRACT_SHELL["far_attract"], abs=0.05), closest
     types = {int(t) for i in range(40) for t in pdata.position_trajectory(3, 1, i)["node_type"][0]}
     assert types == {0, 1, 2, 3, 4, 5}
+
+
+def test_blended_long_range_objects_pull_to_a_shell_between_the_two():
+    """Pre-training's continuum: a long-range object with a shell between strong and far attract's
+    passes at that shell (monotone in the blend), and the data label it as that blend of the two
+    types (node_type strong, node_mix_type far, node_mix the fraction), every other node unblended."""
+    from policies.opa import synthetic as syn
+
+    s, g = np.zeros(3), np.array([8.0, 0.0, 0.0])
+    radius = 3.0
+    reach = radius + syn.DEFAULT_AGENT_RADIUS
+    o = np.array([4.0, 2.0 * reach, 0.0])
+    near, far = (syn.ATTRACT_SHELL[k] for k in syn.LONG_RANGE_KINDS)
+    closest = []
+    for m in (0.0, 0.5, 1.0):
+        obj = syn.BandObject(o, radius, "strong_attract", near + m * (far - near))
+        path = syn.elastic_band(s, g, [obj], shells=True)
+        closest.append(float(np.min(np.linalg.norm(path - o, axis=1)) / reach))
+    assert closest[0] < closest[1] < closest[2], closest
+    assert closest[1] == pytest.approx(near + 0.5 * (far - near), abs=0.05), closest
+    blended = unblended = 0
+    for i in range(60):
+        t = pdata.position_trajectory(3, 1, i)
+        typ, mix_typ, mix = t["node_type"][0], t["node_mix_type"][0], t["node_mix"][0]
+        for a, b, w in zip(typ, mix_typ, mix):
+            if w > 0:
+                blended += 1
+                assert (a, b) == (pdata.POS_TYPE_ID["strong_attract"], pdata.POS_TYPE_ID["far_attract"]) and w <= 1
+            else:
+                unblended += 1
+                assert a == b
+    assert blended > 5 and unblended > 5, (blended, unblended)

@@ -9,6 +9,9 @@ On-disk format of a data set directory (one per dim x kind)::
 kind "pos" arrays (nodes = [object A, object B, goal]; node_type 0 repel, 1 attract, 2 goal, 3 strong attract, 4 none,
 5 far attract):
     agent (M, d), goal (M, d), nodes_p (M, 3, d), nodes_r (M, 3), node_type (M, 3) int64,
+    node_mix_type (M, 3) int64 and node_mix (M, 3) float: a node's features are
+    (1 - node_mix) * table[node_type] + node_mix * table[node_mix_type] (a long-range object whose
+    shell lies between strong and far attract's; node_mix 0 for every other node),
     label (M, d) unit direction of the expert's next step, traj (M,) trajectory index. Each
     trajectory holds its expert steps followed by as many corrective samples (states displaced off
     the path, labelled back toward it; see `synthetic.corrective_samples`).
@@ -41,7 +44,9 @@ from policies.opa.node_types import POS_TYPES
 from policies.opa.paths import default_data_dir  # noqa: F401 (part of this module's API)
 from policies.units import DEFAULT_AGENT_RADIUS, DEFAULT_GOAL_RADIUS, UNITS_PER_METRE
 
-DATA_FORMAT = 3  # 2: strong-attract and none objects (node_type 3, 4), task-scale radii; 3: + far attract (5), long range
+# 2: strong-attract and none objects (node_type 3, 4), task-scale radii; 3: + far attract (5), long
+# range; 4: + long-range objects with a shell between the two (node_mix_type, node_mix)
+DATA_FORMAT = 4
 KINDS = ("pos", "rot")
 DEFAULT_N = {"pos": 3000, "rot": 2000}  # pos: 3 kinds x task-scale radii need more scenes
 DEFAULT_SEED = {"pos": 1, "rot": 2}
@@ -64,6 +69,12 @@ OBJECT_KW = dict(radius_range=syn.TRAIN_RADIUS_RANGE, log_radius=True, ends_clea
 # The rotation scenes' one object: its care weight is 0 beyond 1.4 reaches, so farther objects only
 # dilute the care examples.
 ROT_MAX_LATERAL = 1.6
+# Share of long-range objects whose shell is drawn uniformly between strong and far attract's, their
+# features the same blend of the two types' (MIXED_SHELL_FRACTION). With the two shells alone the
+# network learned no continuum: a c_P between the two types switched from one shell to the other
+# within 0.15 of its span (CanInspection: passes 0.37 m at -0.85, 0.14 m at -1.0), so the c_P that
+# one correction fits passes a new scene anywhere in that range.
+MIXED_SHELL_FRACTION = 0.5
 
 
 def position_trajectory(dim: int, seed: int, index: int, step: float = syn.DEFAULT_STEP) -> Dict[str, np.ndarray]:
@@ -74,7 +85,11 @@ def position_trajectory(dim: int, seed: int, index: int, step: float = syn.DEFAU
     start, goal = syn.sample_start_goal(rng, dim, syn.TRAIN_START_GOAL_DISTANCE_RANGE)
     kinds = [str(k) for k in rng.choice(POS_KINDS, size=2, replace=False)]
     (pa, ra), (pb, rb) = syn.sample_two_objects(rng, start, goal, **OBJECT_KW)
-    objs = [syn.BandObject(pa, ra, kinds[0]), syn.BandObject(pb, rb, kinds[1])]
+    near, far = (syn.ATTRACT_SHELL[k] for k in syn.LONG_RANGE_KINDS)
+    mix = [float(rng.uniform()) if k in syn.LONG_RANGE_KINDS and rng.random() < MIXED_SHELL_FRACTION else None
+           for k in kinds]
+    objs = [syn.BandObject(p, r, k, None if m is None else near + m * (far - near))
+            for p, r, k, m in zip((pa, pb), (ra, rb), kinds, mix)]
     path = syn.elastic_band(start, goal, objs, step=step, shells=True)
     states, nxt = path[:-1], path[1:]
     d = nxt - states
@@ -85,12 +100,18 @@ def position_trajectory(dim: int, seed: int, index: int, step: float = syn.DEFAU
     states = np.concatenate([states, noisy])
     label = np.concatenate([label, noisy_label])
     T = len(states)
-    types = np.array([POS_TYPE_ID[k] for k in kinds] + [POS_TYPES.index("goal")])
+    # a blended object is node_mix of the way from strong to far attract; any other is its own type
+    blend = [(k, k, 0.0) if m is None else (*syn.LONG_RANGE_KINDS, m) for k, m in zip(kinds, mix)]
+    goal_id = POS_TYPES.index("goal")
+    types = np.array([POS_TYPE_ID[a] for a, _, _ in blend] + [goal_id])
+    mix_types = np.array([POS_TYPE_ID[b] for _, b, _ in blend] + [goal_id])
+    weights = np.array([w for _, _, w in blend] + [0.0])
     return {
         "agent": states, "goal": np.tile(goal, (T, 1)),
         "nodes_p": np.tile(np.stack([pa, pb, goal])[None], (T, 1, 1)),
         "nodes_r": np.tile(np.array([ra, rb, DEFAULT_GOAL_RADIUS])[None], (T, 1)),
-        "node_type": np.tile(types[None], (T, 1)), "label": label,
+        "node_type": np.tile(types[None], (T, 1)), "node_mix_type": np.tile(mix_types[None], (T, 1)),
+        "node_mix": np.tile(weights[None], (T, 1)), "label": label,
     }
 
 
@@ -149,7 +170,9 @@ def _stack(trajs: List[Dict[str, np.ndarray]], ids: np.ndarray) -> Dict[str, np.
     for k, v in out.items():
         if v.dtype == np.float64:
             out[k] = v.astype(np.float32)
-    out["node_type"] = out["node_type"].astype(np.int64)
+    for k in ("node_type", "node_mix_type"):
+        if k in out:
+            out[k] = out[k].astype(np.int64)
     return out
 
 

@@ -67,6 +67,9 @@ class PolicyConfig:
     # code), so the goal's size-relative distance stays ~1 however far it is; 0: fixed goal_radius.
     goal_radius_scale: float = 0.0
     pos_types: int = 3  # 3: repel / attract / goal (paper); 5: + strong_attract + none; 6: + far_attract (see POS_TYPES)
+    # True: pre-training also blended strong and far attract (data format 4), so every c_P on the
+    # segment between the two learned types means a long-range pull to an intermediate shell.
+    pos_blend: bool = False
 
     def __post_init__(self) -> None:
         if self.dim not in (2, 3):
@@ -85,6 +88,9 @@ class PolicyConfig:
         if self.pos_types not in POS_TYPE_COUNTS:
             raise ValueError(f"policy config 'pos_types' must be 3 (paper), 5 (+ strong_attract, none) or "
                              f"6 (+ far_attract), got {self.pos_types!r}")
+        if self.pos_blend and self.pos_types < len(POS_TYPES):
+            raise ValueError(f"policy config 'pos_blend' needs pos_types {len(POS_TYPES)} (strong and far attract), "
+                             f"got pos_types {self.pos_types!r}")
 
     @property
     def n_pos_types(self) -> int:
@@ -227,8 +233,13 @@ class OPAPolicy(nn.Module):
         return (safe_normalize(w) if self.config.dim == 2 else gram_schmidt_6d(w)), a
 
     # --- per-type features (training) -----------------------------------------------------------
-    def typed_pos_features(self, types: torch.Tensor) -> torch.Tensor:
-        return self.pos_table[types]
+    def typed_pos_features(self, types: torch.Tensor, mix_types: Optional[torch.Tensor] = None,
+                           mix: Optional[torch.Tensor] = None) -> torch.Tensor:
+        """c_P of position node types; with mix_types / mix, (1 - mix) * c(types) + mix * c(mix_types)."""
+        if mix_types is None:
+            return self.pos_table[types]
+        w = mix.to(self.pos_table.dtype).unsqueeze(-1)
+        return (1 - w) * self.pos_table[types] + w * self.pos_table[mix_types]
 
     def typed_rot_features(self, types: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
         """(c_R, offsets) for rotation node types: only 'care' nodes get the learned offset."""
@@ -266,6 +277,16 @@ class OPAPolicy(nn.Module):
     def object_pos_types(self) -> Tuple[str, ...]:
         """The position types an object can have in training (all but the goal)."""
         return tuple(t for t in POS_TYPES[: self.config.n_pos_types] if t != "goal")
+
+    def trained_pos_segments(self) -> np.ndarray:
+        """(S, 2, Fp) segments of c_P that pre-training gave a meaning to: each object type's learned
+        c_P (a segment of length 0) and, with config.pos_blend, the strong - far attract segment."""
+        with torch.no_grad():
+            t = self.pos_table.detach().numpy().astype(np.float64)
+        segs = [(t[POS_TYPES.index(k)], t[POS_TYPES.index(k)]) for k in self.object_pos_types()]
+        if self.config.pos_blend:
+            segs.append((t[POS_TYPES.index("strong_attract")], t[POS_TYPES.index("far_attract")]))
+        return np.array(segs)
 
     def feature_bounds(self) -> Dict[str, Tuple[np.ndarray, np.ndarray]]:
         """Box of the learned object types: c_P over repel / attract (/ strong attract), c_R over ignore / care."""

@@ -57,11 +57,16 @@ TRUE_CARE_OFFSET_3D_ROTVEC = (2.0 * np.pi / 3.0) * np.array([1.0, 1.0, 1.0]) / n
 @dataclass(frozen=True)
 class BandObject:
     """A sphere of influence in a synthetic scene: kind 'attract', 'strong_attract', 'far_attract',
-    'repel' or 'none' (no pull/push)."""
+    'repel' or 'none' (no pull/push). shell: an attracting object's shell (fraction of its reach) in
+    place of its kind's ATTRACT_SHELL (pre-training's continuum of long-range shells)."""
 
     p: np.ndarray
     radius: float
     kind: str
+    shell: Optional[float] = None
+
+    def shell_fraction(self) -> float:
+        return ATTRACT_SHELL[self.kind] if self.shell is None else float(self.shell)
 
 
 def random_unit(rng: np.random.Generator, dim: int) -> np.ndarray:
@@ -140,7 +145,7 @@ def elastic_band(start: np.ndarray, goal: np.ndarray, objects: Sequence[BandObje
             if o.kind == "repel":
                 force = force + inside * (reach - d) * rel / d
             else:
-                shell = ATTRACT_SHELL[o.kind] * reach if shells else 0.0
+                shell = o.shell_fraction() * reach if shells else 0.0
                 force = force - inside * attract_gain * (d - shell) * rel / d  # a spring to the shell
         x[1:-1] = inner + force
         for o in active:

@@ -32,7 +32,7 @@ def _tensors(arrays: Dict[str, np.ndarray]) -> Dict[str, torch.Tensor]:
 
 
 def position_loss(policy: OPAPolicy, b: Dict[str, torch.Tensor]) -> torch.Tensor:
-    c_p = policy.typed_pos_features(b["node_type"])
+    c_p = policy.typed_pos_features(b["node_type"], b.get("node_mix_type"), b.get("node_mix"))
     v, _ = policy.position_action(b["agent"], b["nodes_p"], b["nodes_r"], c_p, b["goal"])
     return translation_loss(v, b["label"]).mean()
 
@@ -104,8 +104,9 @@ def _load_data(cfg: TrainConfig):
         data_meta[kind] = tr.pop("meta")
         te.pop("meta")
         n_types = cfg.policy_config().n_pos_types if kind == "pos" else 4
-        if int(tr["node_type"].max()) >= n_types:
-            raise ValueError(f"{d}: data hold node type {int(tr['node_type'].max())} but the policy has {n_types} "
+        top = max(int(tr[k].max()) for k in ("node_type", "node_mix_type") if k in tr)
+        if top >= n_types:
+            raise ValueError(f"{d}: data hold node type {top} but the policy has {n_types} "
                              f"{kind} types (pos_types={cfg.pos_types}); regenerate the data or set pos_types")
         data[kind] = (_tensors(tr), _tensors(te))
     return data, data_meta

@@ -25,9 +25,14 @@ class TrainConfig:
     pos_feat_dim: int = 1
     rot_feat_dim: int = 1
     changing_fraction: float = 0.5
-    attn_warmup_epochs: int = 1  # epochs with uniform attention at the start of each phase (see RelationNetwork)
-    pos_types: int = 6  # learn the data's strong-attract, none and far-attract position types (format 3; 3: the paper's)
+    # epochs with uniform attention at the start of each phase (see RelationNetwork). With 1, the
+    # position attention collapsed onto the goal near small objects (attention 0.01-0.15: repel,
+    # attract and none passed alike) in all 8 draws on the blended data (seeds and variants) and in
+    # 1 of 2 on format-3 data; with 3 in 1 of 3 draws, with 4 in none of 3 (attention >= 0.95)
+    attn_warmup_epochs: int = 4
+    pos_types: int = 6  # learn the data's strong-attract, none and far-attract position types (format 3+; 3: the paper's)
     goal_radius_scale: float = 1.0  # goal node radius = this x the goal distance, as the reference code
+    pos_blend: bool = True  # the data blend strong and far attract (format 4): see PolicyConfig.pos_blend
 
     def __post_init__(self) -> None:
         if self.dim not in (2, 3):
@@ -49,7 +54,7 @@ class TrainConfig:
 
         return PolicyConfig(dim=self.dim, pos_feat_dim=self.pos_feat_dim, rot_feat_dim=self.rot_feat_dim,
                             hidden=self.hidden, layers=self.layers, pos_types=self.pos_types,
-                            goal_radius_scale=self.goal_radius_scale)
+                            goal_radius_scale=self.goal_radius_scale, pos_blend=self.pos_blend)
 
     def to_dict(self) -> Dict[str, Any]:
         return asdict(self)
