@@ -110,7 +110,10 @@ def test_perturbation_toward_an_object_flips_ignore_to_attract(policy):
     lam = lambda c: float((c - t[REPEL]) @ (t[ATTRACT] - t[REPEL]) / np.sum((t[ATTRACT] - t[REPEL]) ** 2))
     assert lam(res.features["thing"].c_p) > lam(ign.c_p) + 0.1  # moved from ignore toward attract
     after = agent.rollout(_pose(s, dim), _pose(g, dim), graph, _n_steps(s, g))
-    assert _min_dist(after, p, dim) < _min_dist(before, p, dim) - 0.1 * (r + policy.config.agent_radius)
+    # relative, not by a fixed share of the reach: pre-training's attracting types pull to a shell
+    # (at least 0.25 of the reach), and where the ignore rollout already passes within 0.2 reaches
+    # (a neutral "none" passes straight by) no trained pull comes 0.1 reaches nearer
+    assert _min_dist(after, p, dim) < 0.6 * _min_dist(before, p, dim)
     assert res.loss_history[-1] <= res.loss_history[0]
 
 
