@@ -297,3 +297,41 @@ def test_a_correction_that_asks_no_orientation_leaves_the_rotation_features(poli
         new = agent.rollout(_pose(s), _pose(g), turned, _steps(s, g))
         angles = [np.degrees(q.angle_to(new[0])) for q in new]
         assert max(angles) < 15.0, (i, max(angles))
+
+
+def test_adapted_c_p_lies_on_what_pre_training_gave_a_meaning_to(policy):
+    """pos_region "trained" (default): the adapted c_P is one of the learned types or on the
+    strong - far attract segment, never in the untrained gaps of the type box (a c_P there fitted a
+    training scene by accident and carried nothing to new scenes); "box" (the ablation) searches
+    the whole box and is still reachable."""
+    assert policy.config.pos_blend
+    segs = policy.trained_pos_segments()
+    t = policy.pos_table.detach().numpy()
+    assert len(segs) == len(policy.object_pos_types()) + 1
+    assert np.allclose(segs[-1], [t[3], t[5]])  # strong attract -> far attract
+
+    def off_segments(c):
+        a, d = segs[:, 0], segs[:, 1] - segs[:, 0]
+        u = np.clip(((c - a) * d).sum(-1) / np.maximum((d * d).sum(-1), 1e-12), 0, 1)
+        return float(np.min(np.linalg.norm(c - (a + u[:, None] * d), axis=-1)))
+
+    off = {"trained": [], "box": []}
+    # corrections to ~1 reach of an object 0.6-1.5 reaches off the line: the box search fits
+    # them with c_P beyond far attract, beyond none, or in the gap between strong attract and repel
+    for lateral, end_reach in ((0.6, 1.0), (1.0, 1.0), (1.5, 1.0), (1.5, 1.4)):
+        s, g = np.zeros(DIM), np.array([8.0, 0.0, 0.0])
+        radius = 2.0
+        reach = radius + policy.config.agent_radius
+        p = np.array([4.0, lateral * reach, 0.0])
+        end = np.array([3.5, p[1] - end_reach * reach, 0.0])
+        graph = SceneGraph(nodes=(ObjectNode(0, "o", _pose(p), float(to_metres(radius))),), source="synthetic")
+        pert = Perturbation(poses=(_pose([1.5, 0.0, 0.0]), _pose(end)), start_step=7, end_step=8)
+        for region in off:
+            res = adapt(policy, graph, pert, budget=0.5, start=_pose(s), goal=_pose(g), names=["o"],
+                        config=AdaptConfig(pos_region=region))
+            assert np.isfinite(res.features["o"].c_p).all()
+            off[region].append(off_segments(res.features["o"].c_p))
+    assert max(off["trained"]) < 1e-5, off
+    assert max(off["box"]) > 1e-3, off  # the box search does leave the trained set: the test can tell them apart
+    with pytest.raises(ValueError, match="pos_region"):
+        AdaptConfig(pos_region="anywhere")

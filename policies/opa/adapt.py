@@ -30,12 +30,19 @@ attribution) adapts exactly those objects, jointly. No candidate -> stop_reason 
 winner that lowers neither loss by `min_score` (relative) -> "no_improvement"; both leave every
 feature unchanged and converged False.
 
-Restarts: position: current, "ignore", then uniform over the learned position types' box widened by
-a quarter of its span on each side; rotation: current, then c_R uniform over the learned rotation
-box and offsets uniform on SO(3) (normalised 4-D Gaussians; 2-D: uniform angles). c_P is NOT
-clipped to [repel, attract] (that pinned every correction at "attract"); it and c_R are only held
-within `feature_bound` spans of their box's centre (a generous norm bound: beyond it the network
-was never trained, so a feature there means nothing). Offsets are renormalised / wrapped; a restart
+Restarts: position (`pos_region` "trained", the default): c_P is searched over what pre-training gave
+a meaning to (`OPAPolicy.trained_pos_segments`: every learned object type and, with
+config.pos_blend, the strong - far attract segment): restarts at the current features, "ignore",
+every learned type, then stratified along the segment, each descended along its own segment (in the
+box between the types the network was never trained; a c_P there could fit the training scene's
+profile by an accident of extrapolation and carry nothing to new scenes). `pos_region` "box": current,
+"ignore", then uniform over the learned position types' box widened by a quarter of its span on
+each side. Rotation: current, then c_R uniform over the learned rotation box and offsets uniform on
+SO(3) (normalised 4-D Gaussians; 2-D: uniform angles). c_P is NOT clipped to [repel, attract] (that
+pinned every correction at "attract"; the segment reaches past attract's passing distance on both
+sides); c_R, and c_P in the box search, are only held within `feature_bound` spans of their box's
+centre (a generous norm bound: beyond it the network was never trained, so a feature there means
+nothing). Offsets are renormalised / wrapped; a restart
 that produces non-finite values goes back to its best finite state with its Adam moments reset.
 Budget (seconds, or a `policies.budget.Budget`): position gets `pos_budget_fraction` of it, rotation
 the rest (wall clock: time; work: iterations at ADAPT_ITER_COST_S, never more than it pays for). Each
@@ -68,6 +75,7 @@ import torch._dynamo  # noqa: E402,F401
 
 NEAR_SRD = 2.0
 ADAPT_ITER_COST_S = 6.6e-3  # seconds per iteration (all restarts, one Adam step) on the reference machine
+POS_REGIONS = ("trained", "box")
 STOP_REASONS = ("converged", "budget", "max_iters", "no_object", "no_improvement")
 
 
@@ -83,6 +91,9 @@ class AdaptConfig:
     hold_steps: int = 4
     pos_budget_fraction: float = 0.5
     feature_bound: float = 1.5  # |c - centre| <= feature_bound * |span| of the learned types
+    # where c_P is searched: "trained" (default) the learned types and the blended segment
+    # (OPAPolicy.trained_pos_segments); "box": anywhere within feature_bound of the types' box
+    pos_region: str = "trained"
     min_translation_m: float = 0.02  # shorter corrections carry no position information (one policy step)
     min_score: float = 0.05  # relative loss decrease a candidate must reach to be attributed
     explain_fraction: float = 0.25  # a candidate "explains" the correction if each part's decrease is >= this x the best
@@ -99,6 +110,8 @@ class AdaptConfig:
             raise ValueError(f"adapt hold_steps must be >= 0, got {self.hold_steps}")
         if self.waypoints < 2:
             raise ValueError(f"adapt waypoints must be >= 2, got {self.waypoints}")
+        if self.pos_region not in POS_REGIONS:
+            raise ValueError(f"adapt pos_region must be one of {POS_REGIONS}, got {self.pos_region!r}")
         if not 0.0 < self.pos_budget_fraction < 1.0:
             raise ValueError(f"adapt pos_budget_fraction must be in (0, 1), got {self.pos_budget_fraction}")
 
@@ -368,6 +381,8 @@ def _feature_box(policy: OPAPolicy, key: str):
 
 
 def _position_phase(pb: AdaptationProblem, current: Dict[str, ObjectFeatures], ign: ObjectFeatures, limit: _PhaseLimit, gen):
+    if pb.cfg.pos_region == "trained":
+        return _trained_position_phase(pb, ign, limit, gen)
     cfg, R, G, N = pb.cfg, pb.cfg.restarts, pb.G, pb.N
     lo, span, centre, radius = _feature_box(pb.policy, "c_p")
     c_p = lo + span * (torch.rand((G, R, N, len(lo)), generator=gen) * 1.5 - 0.25)
@@ -380,6 +395,36 @@ def _position_phase(pb: AdaptationProblem, current: Dict[str, ObjectFeatures], i
         return pb.position_losses(c_p)
 
     return _descend([c_p], [cfg.lr * float(span.mean())], losses, proj, limit, cfg)
+
+
+def _trained_position_phase(pb: AdaptationProblem, ign: ObjectFeatures, limit: _PhaseLimit, gen):
+    """c_P searched over what pre-training gave a meaning to (`OPAPolicy.trained_pos_segments`):
+    restart r is a point c = a_r + t (b_r - a_r) of one segment, t in [0, 1] descended. Restarts:
+    the current features, "ignore", every learned type, then the blended segments at stratified t.
+    (In the box between the types the network was never trained: a c_P there fitted the training
+    scene's profile by an accident of extrapolation and carried nothing to new scenes.)"""
+    cfg, R, G, N = pb.cfg, pb.cfg.restarts, pb.G, pb.N
+    f32 = lambda a: torch.as_tensor(np.asarray(a, dtype=np.float32))
+    segs = f32(pb.policy.trained_pos_segments())  # (S, 2, F)
+    points = [s[0] for s in segs if float((s[1] - s[0]).norm()) < 1e-9]
+    lines = [s for s in segs if float((s[1] - s[0]).norm()) >= 1e-9]
+    a = [pb.fixed[0], f32(ign.c_p).expand(N, -1)] + [p.expand(N, -1) for p in points]
+    a, b = a[:R], list(a[:R])
+    t0 = [torch.zeros(N, 1)] * len(a)
+    n_line = R - len(a)
+    per_line = -(-n_line // len(lines)) if lines else 0  # restarts per blended segment (ceil)
+    for k in range(n_line if lines else 0):  # stratified along the blended segments, in turn
+        s = lines[k % len(lines)]
+        a.append(s[0].expand(N, -1))
+        b.append(s[1].expand(N, -1))
+        t0.append((k // len(lines) + torch.rand(N, 1, generator=gen)) / per_line)
+    for k in range(R - len(a)):  # no segment to spread over: the remaining restarts repeat the types
+        a.append(a[k]), b.append(b[k]), t0.append(t0[k])
+    A, B = torch.stack(a)[None].expand(G, -1, -1, -1), torch.stack(b)[None].expand(G, -1, -1, -1)  # (G, R, N, F)
+    t = torch.stack(t0)[None].repeat(G, 1, 1, 1).requires_grad_(True)  # (G, R, N, 1)
+    c_of = lambda tt: A + tt * (B - A)
+    res = _descend([t], [cfg.lr], lambda: pb.position_losses(c_of(t)), lambda: t.clamp_(0.0, 1.0), limit, cfg)
+    return res._replace(best=[c_of(res.best[0]).detach()])
 
 
 def _rotation_phase(pb: AdaptationProblem, limit: _PhaseLimit, gen):
