@@ -291,6 +291,7 @@ def test_a_correction_that_asks_no_orientation_leaves_the_rotation_features(poli
         assert res.attributed == ("obj",)
         f = res.features["obj"]
         assert np.array_equal(f.c_r, initial.c_r) and np.array_equal(f.offset, initial.offset)
+        assert res.best_restart[1] == 0  # the rotation restart reported is the kept (current) features
         assert not np.array_equal(f.c_p, initial.c_p)  # the position part was adapted
         turned = SceneGraph(nodes=(ObjectNode(0, "obj", _pose(p, Rotation.random(random_state=100 + i)), float(to_metres(radius))),),
                             source="synthetic")

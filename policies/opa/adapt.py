@@ -130,7 +130,7 @@ class AdaptResult:
     converged: bool
     iterations: int
     restarts: int
-    best_restart: tuple  # (position restart, rotation restart) of the attributed group
+    best_restart: tuple  # (position restart, rotation restart) of the attributed group; rotation 0 (the current features) when they were kept
     position_loss: float
     rotation_loss: float
     stop_reason: str = ""
@@ -624,5 +624,5 @@ def _finish(agent, scene, current, groups, mode, pos, rot, base_p, base_r, srd_e
     stop = next((r for r in reasons if r != "converged"), "converged")
     p_loss = float(pos.loss[g, int(kp[g])]) if pos is not None else 0.0
     return AdaptResult(out, history, time.perf_counter() - t0, stop == "converged", iters, cfg.restarts,
-                       (int(kp[g]), int(kr[g])), p_loss, base_r if keep_rot else float(lr_best[g]), stop, time.process_time() - cpu0,
+                       (int(kp[g]), 0 if keep_rot else int(kr[g])), p_loss, base_r if keep_rot else float(lr_best[g]), stop, time.process_time() - cpu0,
                        tuple(groups[g]), tuple(n for grp in groups for n in grp), scores, mode, parts)
