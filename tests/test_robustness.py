@@ -10,11 +10,12 @@ from opa.evaluation.robustness import NoiseLevel, level_path
 from opa_tasks.poses import Pose
 from perception.scene_graph import ObjectNode, SceneGraph
 
-# ScanItem, OPA at 1 s on 4 new scenes, seeds 0 / 1 / 2, with the shipped opa_3d (sha256 4e96cc21…)
-# and issue 11's third-round planner: success 0.50 / 0.75 / 0.75 without noise, 0.00 / 0.00 / 0.00
-# at 20 deg rotation noise, combined loss 0.082 -> 0.549 (seed 1), 0.097 -> 0.885 (seed 2): the
-# scanner's orientation preference breaks. (Second round: 0.25 / 0.50 / 0.75 -> 0.00; with the
-# previous checkpoint 1.00 / 0.50 / 1.00 -> 0.00, when this test used seed 0.)
+# ScanItem, OPA at 1 s on 4 new scenes, seeds 0 / 1 / 2, with the shipped opa_3d (sha256 fffa0595…,
+# issue 11's fourth round): success 0.50 / 0.75 / 0.75 without noise, 0.00 / 0.25 / 0.00 at 20 deg
+# rotation noise, combined loss 0.230 -> 0.650, 0.091 -> 0.551, 0.076 -> 0.937: the scanner's
+# orientation preference breaks. (Third round: 0.50 / 0.75 / 0.75 -> 0.00 / 0.00 / 0.00; second
+# round 0.25 / 0.50 / 0.75 -> 0.00; with an earlier checkpoint 1.00 / 0.50 / 1.00 -> 0.00, when this
+# test used seed 0.)
 COMMON = ["--task", "OPA-ScanItem-v1", "--methods", "opa", "--budgets", "1", "--scenes", "4", "--trials", "1",
           "--steps", "20", "--seed", "2", "--no-progress"]
 
