@@ -176,6 +176,10 @@ def objects_near_correction(policy: OPAPolicy, scene: SceneTensors, perturbation
     return [n for n, v in zip(scene.names, srd) if v < NEAR_SRD]
 
 
+def _f32(a) -> torch.Tensor:
+    return torch.as_tensor(np.asarray(a, dtype=np.float32))
+
+
 def _bounded(c: torch.Tensor, centre: torch.Tensor, radius: float) -> torch.Tensor:
     """c held within `radius` (norm) of `centre`: the generous bound of the trained feature region."""
     rel = c - centre
@@ -194,25 +198,24 @@ class AdaptationProblem:
     def __init__(self, policy: OPAPolicy, scene: SceneTensors, current: Dict[str, ObjectFeatures],
                  groups: List[List[str]], perturbation: Perturbation, start: Pose, goal: Pose, cfg: AdaptConfig) -> None:
         self.policy, self.scene, self.cfg, self.dim = policy, scene, cfg, policy.config.dim
-        f32 = lambda a: torch.as_tensor(np.asarray(a, dtype=np.float32))
         names = list(scene.names)
         self.G, self.N = len(groups), len(names)
         self.mask = torch.tensor([[n in g for n in names] for g in groups])  # (G, N)
-        self.fixed = [f32(np.array([getattr(current[n], k) for n in names])) for k in ("c_p", "c_r", "offset")]
+        self.fixed = [_f32(np.array([getattr(current[n], k) for n in names])) for k in ("c_p", "c_r", "offset")]
         x0, x1 = pose_position(perturbation.start, self.dim), pose_position(perturbation.end, self.dim)
         T = cfg.waypoints
-        self.xs = f32(x0[None] + np.linspace(0, 1, T)[:, None] * (x1 - x0)[None])  # (T, d)
+        self.xs = _f32(x0[None] + np.linspace(0, 1, T)[:, None] * (x1 - x0)[None])  # (T, d)
         self.length = float(np.linalg.norm(x1 - x0))
         self.step = self.length / (T - 1)
-        self.w_star = f32(encode_pose_rotation(perturbation.end, self.dim))
+        self.w_star = _f32(encode_pose_rotation(perturbation.end, self.dim))
         self.obj_p = scene.positions
         self.gt_dist = (self.xs[1:, None] - self.obj_p[None]).norm(dim=-1)  # (T-1, N)
         # objects the correction brought the robot nearer to: where it ends is how near (the hold term)
         self.approached = (self.gt_dist[-1] < (self.xs[0] - self.obj_p).norm(dim=-1)).float()  # (N,)
         srd = self.gt_dist[-1] / (scene.radii + policy.config.agent_radius)  # the correction's end, per object
         self.srd_end = torch.stack([srd[self.mask[g]].min() for g in range(self.G)])  # per group (its nearest member)
-        self.nt_args = (f32(pose_position(start, self.dim)), f32(pose_rotation(start, self.dim)),
-                        f32(pose_position(goal, self.dim)), f32(pose_rotation(goal, self.dim)))
+        self.nt_args = (_f32(pose_position(start, self.dim)), _f32(pose_rotation(start, self.dim)),
+                        _f32(pose_position(goal, self.dim)), _f32(pose_rotation(goal, self.dim)))
 
     def full(self, k: int, own: torch.Tensor) -> torch.Tensor:
         """(G, R, N, F) group parameters -> (G*R, N, F) features of every object (others fixed)."""
@@ -404,11 +407,10 @@ def _trained_position_phase(pb: AdaptationProblem, ign: ObjectFeatures, limit: _
     (In the box between the types the network was never trained: a c_P there fitted the training
     scene's profile by an accident of extrapolation and carried nothing to new scenes.)"""
     cfg, R, G, N = pb.cfg, pb.cfg.restarts, pb.G, pb.N
-    f32 = lambda a: torch.as_tensor(np.asarray(a, dtype=np.float32))
-    segs = f32(pb.policy.trained_pos_segments())  # (S, 2, F)
+    segs = _f32(pb.policy.trained_pos_segments())  # (S, 2, F)
     points = [s[0] for s in segs if float((s[1] - s[0]).norm()) < 1e-9]
     lines = [s for s in segs if float((s[1] - s[0]).norm()) >= 1e-9]
-    a = [pb.fixed[0], f32(ign.c_p).expand(N, -1)] + [p.expand(N, -1) for p in points]
+    a = [pb.fixed[0], _f32(ign.c_p).expand(N, -1)] + [p.expand(N, -1) for p in points]
     a, b = a[:R], list(a[:R])
     t0 = [torch.zeros(N, 1)] * len(a)
     n_line = R - len(a)
