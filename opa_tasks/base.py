@@ -254,10 +254,30 @@ class OPATaskEnv(BaseEnv):
         """First `draw(rng)` that returns a layout (None = rejected); records the count in `self.layout_tries`."""
         for tries in range(1, max_tries + 1):
             layout = draw(rng)
-            if layout is not None:
+            if layout is not None and self._preference_objects_in_view(layout):
                 self.layout_tries = tries
                 return layout
         raise ValueError(f"{self.CATALOGUE.task_id}: no admissible new scene in {max_tries} tries (scene_seed {self.scene_seed})")
+
+    def camera_matrices(self) -> Dict[str, Tuple[np.ndarray, np.ndarray]]:
+        """{camera name: (K, T_cam_world)} of the task's cameras (`_camera_poses`, CAMERA_FOV,
+        CAMERA_RESOLUTION), computed without rendering (what the sampler checks placements with)."""
+        from opa_tasks.visibility import look_at_camera
+
+        return {name: look_at_camera(view[0], view[1], view[2] if len(view) > 2 else self.CAMERA_FOV, self.CAMERA_RESOLUTION)
+                for name, view in self._camera_poses().items()}
+
+    def _preference_objects_in_view(self, layout: SceneLayout) -> bool:
+        """Every preference object of `layout` shows a marker to some camera, nothing in the way
+        (`opa_tasks.visibility.in_view_markers`): a scene whose preference object stands outside every
+        camera's view tests no perception (ScanItem drew its scanner past the bench's end, 0.5 m from
+        where the cameras look, and perception could not report it)."""
+        from opa_tasks.visibility import in_view_markers
+
+        names = [o.name for o in self.catalogue.by_role("preference")]
+        poses = {n: layout.object_poses[n] for n in names if n in layout.object_poses}
+        seen = {m.object_name for m in in_view_markers(self.catalogue, poses, self.camera_matrices(), self.CAMERA_RESOLUTION)}
+        return all(n in seen for n in poses)
 
     def _build_scenery(self) -> None:
         """Static decoration that is not a catalogue object (floor, tables, walls)."""

@@ -219,7 +219,8 @@ class ScanItemEnv(OPATaskEnv):
       ``layout_tries`` = draws used) if the start, the goal or the default preference's preferred
       TCP pose is out of IK reach, if the item on a straight line start -> goal, start -> preferred
       pose -> goal comes within 3.5 cm of the gantry, at the start / goal / preferred pose within
-      3.5 cm of the printer or bin, or the hand at the preferred pose within 5 cm of the gantry
+      3.5 cm of the printer or bin, or the hand at the preferred pose within 5 cm of the gantry, or
+      if no camera could find a tag of the scanner (``OPATaskEnv._preference_objects_in_view``)
     - ``randomize_preference``: distance in [0.2, 0.32] m, upright with a yaw in [-pi/2, pi/2] about the scanner's z
 
     **Success Conditions:**

@@ -12,7 +12,7 @@ probes' own depth within `depth_tol_m` (a hole, NaN, never matches).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Dict, List
+from typing import Dict, List, Tuple
 
 import numpy as np
 
@@ -49,13 +49,34 @@ CLEARLY_VISIBLE = VisibilityThresholds(min_side_px=20.0, max_angle_deg=60.0, dep
                                        probe_extent=0.56)
 
 
-def visible_markers(catalogue, poses: Dict[str, Pose], camera: str, K: np.ndarray, T_cam_world: np.ndarray,
-                    depth_m: np.ndarray, th: VisibilityThresholds) -> List[ExpectedMarker]:
-    """Markers of the catalogue objects in `poses` (world, ground truth) that this camera shows.
+# looser than "clearly visible": what a good detector can still find (perception's evaluation,
+# `perception.scoring`, and the new scenes' placement rule, `in_view_markers`)
+FINDABLE = VisibilityThresholds(min_side_px=10.0, max_angle_deg=75.0, depth_tol_m=0.006, margin_px=0.0, probe_extent=0.5)
 
-    K: (3, 3) intrinsics with pixel centres at integers; T_cam_world: world -> OpenCV camera;
-    depth_m: (H, W) rendered depth in metres (NaN or 0 at holes)."""
-    h, w = depth_m.shape
+
+def look_at_camera(eye, target, fov_rad: float, resolution: Tuple[int, int]) -> Tuple[np.ndarray, np.ndarray]:
+    """(K, T_cam_world) of a pinhole camera at `eye` looking at `target` with world z up (as ManiSkill's
+    `sapien_utils.look_at` places a task's cameras): K (3, 3) with pixel centres at integers from the
+    vertical field of view and (width, height); T_cam_world (4, 4) world -> OpenCV camera."""
+    eye, target = np.asarray(eye, dtype=float), np.asarray(target, dtype=float)
+    fwd = (target - eye) / np.linalg.norm(target - eye)
+    left = np.cross([0.0, 0.0, 1.0], fwd)
+    left /= np.linalg.norm(left)
+    up = np.cross(fwd, left)
+    R = np.stack([-left, -up, fwd], axis=1)  # OpenCV x right, y down, z forward, in world axes
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R.T, -R.T @ eye
+    w, h = resolution
+    f = 0.5 * h / np.tan(0.5 * fov_rad)
+    K = np.array([[f, 0.0, 0.5 * (w - 1)], [0.0, f, 0.5 * (h - 1)], [0.0, 0.0, 1.0]])
+    return K, T
+
+
+def _seen_markers(catalogue, poses: Dict[str, Pose], camera: str, K: np.ndarray, T_cam_world: np.ndarray,
+                  image_size: Tuple[int, int], th: VisibilityThresholds, depth_m=None) -> List[ExpectedMarker]:
+    """The markers of the objects in `poses` that lie in front of the camera, inside the image
+    (width, height), face it and are large enough; with `depth_m`, also not occluded."""
+    w, h = image_size
     cam_centre = np.linalg.inv(np.vstack([np.asarray(T_cam_world, float)[:3], [0, 0, 0, 1]]))[:3, 3]
     g = np.linspace(-th.probe_extent, th.probe_extent, 5)
     out: List[ExpectedMarker] = []
@@ -75,10 +96,31 @@ def visible_markers(catalogue, poses: Dict[str, Pose], camera: str, K: np.ndarra
             angle = float(np.degrees(np.arccos(np.clip(T.R[:, 2] @ ray / np.linalg.norm(ray), -1, 1))))
             if sides.min() < th.min_side_px or angle > th.max_angle_deg:
                 continue
-            px = np.clip(np.rint(uv[4:]).astype(int), [0, 0], [w - 1, h - 1])
-            if not np.all(np.abs(depth_m[px[:, 1], px[:, 0]] - z[4:]) <= th.depth_tol_m):
-                continue  # something is in front of (part of) the tag
+            if depth_m is not None:
+                px = np.clip(np.rint(uv[4:]).astype(int), [0, 0], [w - 1, h - 1])
+                if not np.all(np.abs(depth_m[px[:, 1], px[:, 0]] - z[4:]) <= th.depth_tol_m):
+                    continue  # something is in front of (part of) the tag
             out.append(ExpectedMarker(m.tag_id, spec.name, camera, corners, float(sides.min()), angle))
+    return out
+
+
+def visible_markers(catalogue, poses: Dict[str, Pose], camera: str, K: np.ndarray, T_cam_world: np.ndarray,
+                    depth_m: np.ndarray, th: VisibilityThresholds) -> List[ExpectedMarker]:
+    """Markers of the catalogue objects in `poses` (world, ground truth) that this camera shows.
+
+    K: (3, 3) intrinsics with pixel centres at integers; T_cam_world: world -> OpenCV camera;
+    depth_m: (H, W) rendered depth in metres (NaN or 0 at holes)."""
+    h, w = depth_m.shape
+    return _seen_markers(catalogue, poses, camera, K, T_cam_world, (w, h), th, depth_m)
+
+
+def in_view_markers(catalogue, poses: Dict[str, Pose], cameras: Dict[str, Tuple[np.ndarray, np.ndarray]],
+                    image_size: Tuple[int, int], th: VisibilityThresholds = FINDABLE) -> List[ExpectedMarker]:
+    """Markers of the objects in `poses` that some camera of `cameras` ({name: (K, T_cam_world)})
+    would show were nothing in the way: the placement half of `visible_markers`, no render needed."""
+    out: List[ExpectedMarker] = []
+    for cam, (K, T) in cameras.items():
+        out += _seen_markers(catalogue, poses, cam, K, T, image_size, th)
     return out
 
 

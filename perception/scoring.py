@@ -15,19 +15,19 @@ from typing import Dict, List, Optional, Sequence
 import numpy as np
 
 from opa_tasks.poses import Pose
-from opa_tasks.visibility import VisibilityThresholds, visible_markers
+from opa_tasks.visibility import FINDABLE, VisibilityThresholds, visible_markers
 from perception.camera import CameraView
 from perception.depth import check_depth, depth_image_m
 from perception.metrics import add_metric, rotation_error_deg, translation_error_mm
 from perception.pipeline import PerceptionResult
 
-MIN_MARKER_PX = 10.0  # projected black-square side below which a tag is not expected to be found
-MAX_GRAZING_DEG = 75.0
-VISIBLE_DEPTH_TOL_M = 0.006
+# what a good detector can still find (looser than the conformance tests' "clearly visible"): the
+# one definition is the tasks' (new scenes are only drawn where a camera could find the preference object)
+EVAL_VISIBILITY = FINDABLE
+MIN_MARKER_PX = FINDABLE.min_side_px  # projected black-square side below which a tag is not expected to be found
+MAX_GRAZING_DEG = FINDABLE.max_angle_deg
+VISIBLE_DEPTH_TOL_M = FINDABLE.depth_tol_m
 ADD_THRESHOLD = 0.1  # x diameter
-# looser than the conformance tests' "clearly visible": what a good detector can still find
-EVAL_VISIBILITY = VisibilityThresholds(min_side_px=MIN_MARKER_PX, max_angle_deg=MAX_GRAZING_DEG,
-                                       depth_tol_m=VISIBLE_DEPTH_TOL_M, margin_px=0.0, probe_extent=0.5)
 
 
 def visible_tags(view: CameraView, catalogue, gt: Dict[str, Pose],
