@@ -59,8 +59,16 @@ def look_at_camera(eye, target, fov_rad: float, resolution: Tuple[int, int]) -> 
     `sapien_utils.look_at` places a task's cameras): K (3, 3) with pixel centres at integers from the
     vertical field of view and (width, height); T_cam_world (4, 4) world -> OpenCV camera."""
     eye, target = np.asarray(eye, dtype=float), np.asarray(target, dtype=float)
-    fwd = (target - eye) / np.linalg.norm(target - eye)
+    if not (eye.shape == target.shape == (3,) and np.isfinite(eye).all() and np.isfinite(target).all()):
+        raise ValueError(f"camera eye and target must be finite 3-vectors, got {eye.tolist()} and {target.tolist()}")
+    if not (np.isfinite(fov_rad) and 0.0 < fov_rad < np.pi):
+        raise ValueError(f"camera vertical field of view must be in (0, pi) rad, got {fov_rad!r}")
+    fwd = (target - eye) / max(np.linalg.norm(target - eye), 1e-12)
     left = np.cross([0.0, 0.0, 1.0], fwd)
+    if np.linalg.norm(target - eye) < 1e-6 or np.linalg.norm(left) < 1e-6:
+        # look_at has no "left" then: ManiSkill's gives a degenerate camera pose too
+        raise ValueError(f"camera at {eye.tolist()} looking at {target.tolist()}: the view must not be straight up "
+                         "or down (or zero-length); tilt it a little")
     left /= np.linalg.norm(left)
     up = np.cross(fwd, left)
     R = np.stack([-left, -up, fwd], axis=1)  # OpenCV x right, y down, z forward, in world axes

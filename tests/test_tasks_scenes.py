@@ -93,6 +93,17 @@ def test_camera_matrices_are_the_rendered_cameras():
         env.close()
 
 
+def test_camera_matrices_refuse_a_view_they_cannot_orient():
+    from opa_tasks.visibility import look_at_camera
+
+    with pytest.raises(ValueError, match="straight up or down"):
+        look_at_camera((0.0, 0.0, 1.5), (0.0, 0.0, 0.0), 0.8, (640, 480))
+    with pytest.raises(ValueError, match="field of view"):
+        look_at_camera((1.0, 0.0, 1.5), (0.0, 0.0, 0.0), 0.0, (640, 480))
+    with pytest.raises(ValueError, match="finite 3-vectors"):
+        look_at_camera((1.0, float("nan"), 1.5), (0.0, 0.0, 0.0), 0.8, (640, 480))
+
+
 def test_a_new_scene_never_puts_the_preference_object_out_of_every_cameras_view():
     """ScanItem's scene 1001 first drew the scanner past the bench's end, where no camera finds a
     tag of it (perception reported it missing, so the perception run could not use the preference
