@@ -15,7 +15,7 @@ and it costs nothing per step. It still collides with the fingers and with the s
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, ClassVar, Dict, Mapping, Optional, Sequence, Tuple
+from typing import Any, ClassVar, Dict, List, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
 import torch
@@ -264,8 +264,12 @@ class OPATaskEnv(BaseEnv):
         CAMERA_RESOLUTION), computed without rendering (what the sampler checks placements with)."""
         from opa_tasks.visibility import look_at_camera
 
-        return {name: look_at_camera(view[0], view[1], view[2] if len(view) > 2 else self.CAMERA_FOV, self.CAMERA_RESOLUTION)
-                for name, view in self._camera_poses().items()}
+        return {name: look_at_camera(eye, target, fov, self.CAMERA_RESOLUTION) for name, eye, target, fov in self._camera_views()}
+
+    def _camera_views(self) -> List[Tuple[str, Sequence[float], Sequence[float], float]]:
+        """(name, eye, target, vertical fov) of each camera of `_camera_poses` (fov default CAMERA_FOV)."""
+        return [(name, view[0], view[1], view[2] if len(view) > 2 else self.CAMERA_FOV)
+                for name, view in self._camera_poses().items()]
 
     def _preference_objects_in_view(self, layout: SceneLayout) -> bool:
         """Every preference object of `layout` shows a marker to some camera, nothing in the way
@@ -310,12 +314,8 @@ class OPATaskEnv(BaseEnv):
     @property
     def _default_sensor_configs(self):
         w, h = self.CAMERA_RESOLUTION
-        configs = []
-        for name, view in self._camera_poses().items():
-            eye, target = view[0], view[1]
-            fov = view[2] if len(view) > 2 else self.CAMERA_FOV
-            configs.append(CameraConfig(name, pose=look_at(eye, target), width=w, height=h, fov=fov, near=0.01, far=10.0))
-        return configs
+        return [CameraConfig(name, pose=look_at(eye, target), width=w, height=h, fov=fov, near=0.01, far=10.0)
+                for name, eye, target, fov in self._camera_views()]
 
     @property
     def _default_human_render_camera_configs(self):

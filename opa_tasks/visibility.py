@@ -63,9 +63,10 @@ def look_at_camera(eye, target, fov_rad: float, resolution: Tuple[int, int]) -> 
         raise ValueError(f"camera eye and target must be finite 3-vectors, got {eye.tolist()} and {target.tolist()}")
     if not (np.isfinite(fov_rad) and 0.0 < fov_rad < np.pi):
         raise ValueError(f"camera vertical field of view must be in (0, pi) rad, got {fov_rad!r}")
-    fwd = (target - eye) / max(np.linalg.norm(target - eye), 1e-12)
+    dist = np.linalg.norm(target - eye)
+    fwd = (target - eye) / max(dist, 1e-12)
     left = np.cross([0.0, 0.0, 1.0], fwd)
-    if np.linalg.norm(target - eye) < 1e-6 or np.linalg.norm(left) < 1e-6:
+    if dist < 1e-6 or np.linalg.norm(left) < 1e-6:
         # look_at has no "left" then: ManiSkill's gives a degenerate camera pose too
         raise ValueError(f"camera at {eye.tolist()} looking at {target.tolist()}: the view must not be straight up "
                          "or down (or zero-length); tilt it a little")

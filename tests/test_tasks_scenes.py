@@ -73,24 +73,30 @@ def test_new_scene_sampling_is_deterministic_per_seed(make_task_env):
         env.close()
 
 
-def test_camera_matrices_are_the_rendered_cameras():
-    """`camera_matrices` (what the sampler's placement rule projects with, no render) equals the
-    intrinsics and extrinsics SAPIEN renders the task's default cameras with."""
+@pytest.fixture(scope="module")
+def scan_env_default_cameras():
+    """ScanItem with its default 640x480 cameras (what the placement rule and the evaluation use)."""
     from opa_tasks.api import make
-    from opa_tasks.arrays import to_numpy
 
     env = make("OPA-ScanItem-v1", obs_mode="rgbd")
-    try:
-        obs, _ = env.reset(seed=0)
-        mats = env.unwrapped.camera_matrices()
-        assert set(mats) == set(obs["sensor_param"])
-        for cam, params in obs["sensor_param"].items():
-            K = to_numpy(params["intrinsic_cv"])[0].astype(float)
-            K[:2, 2] -= 0.5  # SAPIEN's K puts pixel corners at integers, ours pixel centres
-            np.testing.assert_allclose(mats[cam][0], K, atol=1e-3)
-            np.testing.assert_allclose(mats[cam][1][:3], to_numpy(params["extrinsic_cv"])[0][:3], atol=1e-5)
-    finally:
-        env.close()
+    yield env
+    env.close()
+
+
+def test_camera_matrices_are_the_rendered_cameras(scan_env_default_cameras):
+    """`camera_matrices` (what the sampler's placement rule projects with, no render) equals the
+    intrinsics and extrinsics SAPIEN renders the task's default cameras with."""
+    from opa_tasks.arrays import to_numpy
+
+    env = scan_env_default_cameras
+    obs, _ = env.reset(seed=0)
+    mats = env.unwrapped.camera_matrices()
+    assert set(mats) == set(obs["sensor_param"])
+    for cam, params in obs["sensor_param"].items():
+        K = to_numpy(params["intrinsic_cv"])[0].astype(float)
+        K[:2, 2] -= 0.5  # SAPIEN's K puts pixel corners at integers, ours pixel centres
+        np.testing.assert_allclose(mats[cam][0], K, atol=1e-3)
+        np.testing.assert_allclose(mats[cam][1][:3], to_numpy(params["extrinsic_cv"])[0][:3], atol=1e-5)
 
 
 def test_camera_matrices_refuse_a_view_they_cannot_orient():
@@ -104,25 +110,23 @@ def test_camera_matrices_refuse_a_view_they_cannot_orient():
         look_at_camera((1.0, float("nan"), 1.5), (0.0, 0.0, 0.0), 0.8, (640, 480))
 
 
-def test_a_new_scene_never_puts_the_preference_object_out_of_every_cameras_view():
+def test_a_new_scene_never_puts_the_preference_object_out_of_every_cameras_view(scan_env_default_cameras):
     """ScanItem's scene 1001 first drew the scanner past the bench's end, where no camera finds a
     tag of it (perception reported it missing, so the perception run could not use the preference
     there); the sampler now redraws such a layout, and perception finds the scanner in the scene."""
-    from opa_tasks.api import make
     from perception.contract import MarkerIcpEstimator, observation_for
 
-    env = make("OPA-ScanItem-v1", obs_mode="rgbd")
+    env = scan_env_default_cameras
     u = env.unwrapped
-    try:
-        obs, _ = env.reset(seed=0, options={"scene": "new", "scene_seed": 1001})
-        rng = np.random.default_rng(1001)  # the sampler's stream for this seed: its first admissible draw
-        first = next(layout for layout in iter(lambda: u._draw_layout(rng), 0) if layout is not None)
-        assert not u._preference_objects_in_view(first)
-        assert u._preference_objects_in_view(u._layout) and u.layout_tries > 1
-        graph = MarkerIcpEstimator().estimate(observation_for(env, obs, "new-1001", 0, True), u.catalogue)
-        assert "scanner" not in graph.missing and "scanner" in {n.name for n in graph.nodes}
-        for s in range(1000, 1010):  # the evaluation's scenes: every one shows its preference object
-            env.reset(seed=0, options={"scene": "new", "scene_seed": s})
-            assert u._preference_objects_in_view(u._layout), s
-    finally:
-        env.close()
+    obs, _ = env.reset(seed=0, options={"scene": "new", "scene_seed": 1001})
+    rng = np.random.default_rng(1001)  # the sampler's stream for this seed: its first admissible draw
+    first = None
+    while first is None:
+        first = u._draw_layout(rng)
+    assert not u._preference_objects_in_view(first)
+    assert u._preference_objects_in_view(u._layout) and u.layout_tries > 1
+    graph = MarkerIcpEstimator().estimate(observation_for(env, obs, "new-1001", 0, True), u.catalogue)
+    assert "scanner" not in graph.missing and "scanner" in {n.name for n in graph.nodes}
+    for s in range(1000, 1010):  # the evaluation's scenes: every one shows its preference object
+        env.reset(seed=0, options={"scene": "new", "scene_seed": s})
+        assert u._preference_objects_in_view(u._layout), s
