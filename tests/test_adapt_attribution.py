@@ -336,3 +336,41 @@ def test_adapted_c_p_lies_on_what_pre_training_gave_a_meaning_to(policy):
     assert max(off["box"]) > 1e-3, off  # the box search does leave the trained set: the test can tell them apart
     with pytest.raises(ValueError, match="pos_region"):
         AdaptConfig(pos_region="anywhere")
+
+
+def test_rotation_converges_per_restart_and_recovers_the_preferred_offset(policy):
+    """A phase has converged only when every restart has: judged on the restarts' summed loss, the
+    rotation restarts stuck where the object is ignored (loss ~2, flat) hid the ones still
+    descending, the phase stopped after ~30 iterations, and 3 of the 10 shipped CanInspection
+    corrections kept a c_R ~ 0 restart whose offset was 16-18 deg off the preferred one (it
+    compensated the goal's share of the blend in the training scene, and missed in new scenes).
+    Real env, shipped dataset and checkpoint; a work budget, so the result does not depend on load."""
+    from opa.dataset.format import load_dataset
+    from opa.planner import Planner
+    from opa_tasks import make, shipped_dataset
+    from perception.pipeline import ground_truth_scene_graph
+    from policies.budget import Budget
+    from policies.opa.adapt import _all_converged
+
+    plateau_and_descending = torch.tensor([[1.96, 0.0030]]), torch.tensor([[1.96, 0.0007]])
+    assert not _all_converged(*plateau_and_descending, tol=5e-3, atol=1e-5)
+    assert _all_converged(torch.tensor([[1.96, 0.0030]]), torch.tensor([[1.9599, 0.002999]]), tol=5e-3, atol=1e-5)
+
+    task = "OPA-CanInspection-v1"
+    env = make(task, obs_mode="state")
+    try:
+        u = env.unwrapped
+        env.reset(seed=0, options={"scene": "train"})
+        graph = Planner(OPAAgent(policy), None, u.carried_name, u.carried_offset, 1).policy_graph(ground_truth_scene_graph(env))
+        start, goal = u.start_tcp_pose * u.carried_offset, u.goal_carried_pose
+    finally:
+        env.close()
+    errors = []
+    for ep in load_dataset(shipped_dataset(task), task).episodes:
+        pert = ep.perturbation
+        res = adapt(OPAAgent(policy), graph, pert.in_carried_frame(), Budget(1.0, "work"), start=start, goal=goal)
+        assert res.attributed == (pert.preference.target,)
+        off = res.features[pert.preference.target].offset
+        rel = np.asarray(pert.preference.relative_orientation_wxyz)
+        errors.append(2 * np.degrees(np.arccos(min(1.0, abs(float(off @ rel))))))
+    assert len(errors) == 10 and max(errors) < 5.0, np.round(errors, 1)

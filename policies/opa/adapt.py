@@ -46,8 +46,10 @@ nothing). Offsets are renormalised / wrapped; a restart
 that produces non-finite values goes back to its best finite state with its Adam moments reset.
 Budget (seconds, or a `policies.budget.Budget`): position gets `pos_budget_fraction` of it, rotation
 the rest (wall clock: time; work: iterations at ADAPT_ITER_COST_S, never more than it pays for). Each
-phase also stops at `max_iters` or when the restarts' summed best loss improved by less than `tol`
-over `patience`. The optimiser is `torch.optim.Adam`, one over all restarts (a batch dimension).
+phase also stops at `max_iters` or when every restart's best loss improved by at most `tol`
+(relative) plus a small absolute floor over `patience` iterations (judged per restart: a sum over
+restarts is dominated by the ones stuck on a plateau and stopped the ones still descending). The
+optimiser is `torch.optim.Adam`, one over all restarts (a batch dimension).
 """
 from __future__ import annotations
 
@@ -98,7 +100,13 @@ class AdaptConfig:
     min_score: float = 0.05  # relative loss decrease a candidate must reach to be attributed
     explain_fraction: float = 0.25  # a candidate "explains" the correction if each part's decrease is >= this x the best
     rotation_floor_deg: float = 4.0  # a rotation decrease below this turn's loss is no evidence (attribution)
+    # A phase has converged when every restart's best loss improved by at most tol (relative) plus an
+    # absolute floor over `patience` iterations: position pos_atol_m of the distance profile,
+    # rotation the loss of a rot_atol_deg turn (below either, a restart's remaining descent is noise;
+    # a 0.5 deg floor found the same offsets on the shipped corrections at twice the iterations).
     tol: float = 5e-3
+    pos_atol_m: float = 1e-4
+    rot_atol_deg: float = 2.0
     patience: int = 5
     seed: int = 0
 
@@ -106,6 +114,10 @@ class AdaptConfig:
         for name in ("restarts", "rot_restarts", "max_iters"):
             if getattr(self, name) is not None and getattr(self, name) < 1:
                 raise ValueError(f"adapt {name} must be >= 1, got {getattr(self, name)}")
+        for name in ("tol", "pos_atol_m", "rot_atol_deg"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v >= 0):
+                raise ValueError(f"adapt {name} must be a finite number >= 0, got {v!r}")
         if self.hold_steps < 0:
             raise ValueError(f"adapt hold_steps must be >= 0, got {self.hold_steps}")
         if self.waypoints < 2:
@@ -332,14 +344,24 @@ class _Descent(NamedTuple):
     stop_reason: str
 
 
-def _descend(params: List[torch.Tensor], lrs: List[float], loss_fn, project, limit: _PhaseLimit, cfg: AdaptConfig) -> _Descent:
+def _all_converged(old: torch.Tensor, new: torch.Tensor, tol: float, atol: float) -> bool:
+    """Every restart's best objective improved by at most tol * |old| + atol since `old`.
+    Judged per restart: a sum over restarts is dominated by those stuck on a plateau (the rotation
+    restarts that start where the object is ignored sit at ~2 and never move), and declared
+    convergence while the restarts that were still descending 10x had not reached their minimum."""
+    fin = torch.isfinite(old) & torch.isfinite(new)
+    return bool(((old - new)[fin] <= tol * old[fin].abs() + atol).all())
+
+
+def _descend(params: List[torch.Tensor], lrs: List[float], loss_fn, project, limit: _PhaseLimit, cfg: AdaptConfig,
+             atol: float) -> _Descent:
     """Batched Adam over restarts. loss_fn() -> (objective (G, R), side (G, R)); project() after each
-    step. Returns the `_Descent`."""
+    step; atol: the phase's absolute convergence tolerance (see `_all_converged`). Returns the `_Descent`."""
     opt = _adam(params, lrs)
     best = [p.detach().clone() for p in params]
     best_l = best_side = None
     history: List[float] = []
-    sums: List[float] = []
+    bests: List[torch.Tensor] = []  # every restart's best objective after each iteration
     it = 0
     while True:
         it += 1
@@ -354,10 +376,10 @@ def _descend(params: List[torch.Tensor], lrs: List[float], loss_fn, project, lim
             for b, p in zip(best, params):
                 b[imp] = p.detach()[imp]
         history.append(float(best_l.min()))
-        sums.append(float(best_l[torch.isfinite(best_l)].sum()))
+        bests.append(best_l.clone())
         if time.perf_counter() >= limit.deadline:
             return _Descent(best, best_l, best_side, history, it, "budget")
-        if len(sums) > cfg.patience and sums[-1 - cfg.patience] - sums[-1] <= cfg.tol * max(abs(sums[-1 - cfg.patience]), 1e-6):
+        if len(bests) > cfg.patience and _all_converged(bests[-1 - cfg.patience], best_l, cfg.tol, atol):
             return _Descent(best, best_l, best_side, history, it, "converged")
         if limit.iters is not None and it >= limit.iters:
             return _Descent(best, best_l, best_side, history, it, limit.iters_reason)
@@ -397,7 +419,7 @@ def _position_phase(pb: AdaptationProblem, current: Dict[str, ObjectFeatures], i
     def losses():
         return pb.position_losses(c_p)
 
-    return _descend([c_p], [cfg.lr * float(span.mean())], losses, proj, limit, cfg)
+    return _descend([c_p], [cfg.lr * float(span.mean())], losses, proj, limit, cfg, to_units(cfg.pos_atol_m))
 
 
 def _trained_position_phase(pb: AdaptationProblem, ign: ObjectFeatures, limit: _PhaseLimit, gen):
@@ -425,7 +447,8 @@ def _trained_position_phase(pb: AdaptationProblem, ign: ObjectFeatures, limit: _
     A, B = torch.stack(a)[None].expand(G, -1, -1, -1), torch.stack(b)[None].expand(G, -1, -1, -1)  # (G, R, N, F)
     t = torch.stack(t0)[None].repeat(G, 1, 1, 1).requires_grad_(True)  # (G, R, N, 1)
     c_of = lambda tt: A + tt * (B - A)
-    res = _descend([t], [cfg.lr], lambda: pb.position_losses(c_of(t)), lambda: t.clamp_(0.0, 1.0), limit, cfg)
+    res = _descend([t], [cfg.lr], lambda: pb.position_losses(c_of(t)), lambda: t.clamp_(0.0, 1.0), limit, cfg,
+                   to_units(cfg.pos_atol_m))
     return res._replace(best=[c_of(res.best[0]).detach()])
 
 
@@ -449,7 +472,7 @@ def _rotation_phase(pb: AdaptationProblem, limit: _PhaseLimit, gen):
         lr_ = pb.rotation_losses(c_r, off)
         return lr_, lr_
 
-    return _descend([c_r, off], [cfg.lr * float(span.mean()), cfg.lr], losses, proj, limit, cfg)
+    return _descend([c_r, off], [cfg.lr * float(span.mean()), cfg.lr], losses, proj, limit, cfg, turn_loss(dim, cfg.rot_atol_deg))
 
 
 def _as_budget(budget: Union[float, Budget]) -> Budget:
