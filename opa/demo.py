@@ -1,7 +1,9 @@
 """`opa demo`: the paper's claim on the simulated Panda, end to end.
 
 1. the pretrained policy (`checkpoints.load`) runs in the training scene and in 5 new scenes
-   (perception in the loop by default): it carries the can to the goal and ignores the inspector;
+   (perception in the loop by default): it carries the can to the goal and ignores the inspector.
+   The new scenes follow the protocol's rule (`opa eval adaptation`): of the candidate seeds 101,
+   102, ... the first 5 where a plan meeting the preference exists (`opa.evaluation.scenes.feasible`);
 2. one shipped perturbation (the simulated human's correction, `opa_tasks/data/<task>.h5`) is
    replayed; with ``--preference`` (a preference other than the shipped one) the simulated human
    makes a fresh correction in the training scene instead;
@@ -14,7 +16,8 @@ Writes ``OUT/demo.mp4`` (before / human correction / after, training scene), ``O
 goal_reached_rate, min_distance_m}}}``, plus ``adapt_attributed`` (the object(s) adaptation
 attributed the correction to; ``[]`` with ``adapt_stop_reason`` "no_object" / "no_improvement"
 when none), ``adapt_mode`` ("auto", or "oracle" with ``--adapt-objects``), ``adapt_candidates``
-and ``adapt_loss_decrease`` (per candidate).
+and ``adapt_loss_decrease`` (per candidate), ``new_scene_seeds`` (the scenes used) and
+``new_scenes_rejected`` (candidates skipped as infeasible).
 """
 from __future__ import annotations
 
@@ -32,7 +35,7 @@ from opa_tasks.poses import Pose
 from opa_tasks.preference import Preference
 
 DEFAULT_TASK = "OPA-CanInspection-v1"
-NEW_SCENE_SEEDS = (101, 102, 103, 104, 105)
+FIRST_NEW_SCENE_SEED = 101  # candidates 101, 102, ...: the first `new_scenes` feasible ones are used
 
 
 @dataclass
@@ -44,7 +47,8 @@ class DemoConfig:
     preference: Optional[Preference] = None
     perception: bool = True
     perception_every: int = 15
-    new_scene_seeds: Sequence[int] = NEW_SCENE_SEEDS
+    new_scenes: int = 5
+    first_new_scene_seed: int = FIRST_NEW_SCENE_SEED
     dataset: Optional[Path] = None
     perturbation_index: int = 0
     budget_s: float = 1.0
@@ -152,7 +156,8 @@ class _DemoRun:
             from opa.dataset.format import load_dataset
 
             load_dataset(self.dataset, cfg.task)
-        n_new = len(cfg.new_scene_seeds)
+        n_new = cfg.new_scenes
+        self.new_scene_seeds, self.rejected_scenes = self.screen_new_scenes()
         self.bar = tqdm(total=2 * (n_new + 1) + 2, desc="opa demo", disable=not cfg.progress, unit="step")
         self.frames = _Frames(self.env, cfg.video)
 
@@ -174,7 +179,24 @@ class _DemoRun:
         train = self.episode(None, f"{when.upper()} adaptation - training scene", True)
         if when == "before":
             self.train_graph = self.training_graph(train)
-        return train, [self.episode(s, "", False) for s in self.cfg.new_scene_seeds]
+        return train, [self.episode(s, "", False) for s in self.new_scene_seeds]
+
+    def screen_new_scenes(self) -> Tuple[List[int], List[int]]:
+        """The new scenes, by the protocol's rule (`opa.evaluation.scenes.screen_new_scenes`): the
+        first `new_scenes` candidate seeds from `first_new_scene_seed` on where a plan meeting the
+        preference exists; an infeasible one (the arm cannot hold the preferred pose there) says
+        nothing about adaptation and is skipped. Returns (kept seeds, rejected seeds)."""
+        from opa.evaluation.scenes import MAX_TRIES_PER_SCENE, screen_new_scenes
+
+        n, first = self.cfg.new_scenes, self.cfg.first_new_scene_seed
+        candidates = range(first, first + MAX_TRIES_PER_SCENE * n)
+        rep = screen_new_scenes(self.env, candidates, n, self.ik, options=self.pref_opts)
+        seed_of = lambda label: int(label.split("-")[-1])
+        if len(rep.kept) < n:
+            raise ValueError(f"opa demo: the preference {self.u.preference.to_dict()} is infeasible in {self.cfg.task}: only "
+                             f"{len(rep.kept)} of scenes {first}-{first + len(candidates) - 1} admit a plan meeting it "
+                             f"(needed {n})")
+        return [seed_of(k) for k in rep.kept], [seed_of(r) for r in rep.rejected]
 
     def training_graph(self, before_train: EpisodeResult):
         """The graph adaptation sees (the first episode's, carried object out); --adapt-objects is
@@ -260,14 +282,16 @@ class _DemoRun:
 
 
 def _table(cfg: DemoConfig, u, before: Tuple[EpisodeResult, List[EpisodeResult]],
-           after: Tuple[EpisodeResult, List[EpisodeResult]], source: str, adapt_res, adapt_time: float) -> dict:
+           after: Tuple[EpisodeResult, List[EpisodeResult]], source: str, adapt_res, adapt_time: float,
+           new_seeds: Sequence[int], rejected: Sequence[int]) -> dict:
     """The before/after table (the module docstring's JSON)."""
     return {
         "before": {"train_scene": summarise([before[0]]), "new_scenes": summarise(before[1])},
         "after": {"train_scene": summarise([after[0]]), "new_scenes": summarise(after[1])},
         "task": cfg.task, "checkpoint": cfg.checkpoint, "preference": u.preference.to_dict(),
         "perception": cfg.perception, "perception_every": cfg.perception_every,
-        "new_scene_seeds": [int(s) for s in cfg.new_scene_seeds], "perturbation": source,
+        "new_scene_seeds": [int(s) for s in new_seeds], "new_scenes_rejected": [int(s) for s in rejected],
+        "perturbation": source,
         "adapt_time_s": adapt_time, "adapt_stop_reason": adapt_res.stop_reason,
         "adapt_mode": adapt_res.mode, "adapt_attributed": list(adapt_res.attributed),
         "adapt_candidates": list(adapt_res.candidates),
@@ -292,7 +316,7 @@ def run_demo(cfg: DemoConfig, agent=None) -> DemoResult:
     adapt_res, adapt_time = run.adapt(pert)
     after = run.episodes("after")
     run.bar.close()
-    table = _table(cfg, run.u, before, after, source, adapt_res, adapt_time)
+    table = _table(cfg, run.u, before, after, source, adapt_res, adapt_time, run.new_scene_seeds, run.rejected_scenes)
     files = run.write_outputs(table, before[0], after[0], pert, t0)
     run.env.close()
     return DemoResult(table, before[0], after[0], before[1], after[1], pert, adapt_time, table["wall_time_s"], files)

@@ -122,6 +122,8 @@ def test_demo_cli_writes_the_table(tmp_path, capsys):
         for scene in ("train_scene", "new_scenes"):
             assert set(table[when][scene]) >= {"position_loss_m", "rotation_loss_rad", "goal_reached_rate"}
     assert table["after"]["train_scene"]["position_loss_m"] < table["before"]["train_scene"]["position_loss_m"]
+    assert table["new_scene_seeds"] == [101] and table["new_scenes_rejected"] == []  # 101 is feasible
+    assert "new scenes: seeds [101]" in printed
     assert (out / "paths.png").stat().st_size > 10_000
 
 

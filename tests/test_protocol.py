@@ -183,3 +183,25 @@ def test_opa_planner_projects_knots_as_the_protocol_scores_them(train):
     reachable = [np.allclose(s.p, t.p) and s.angle_to(t) < 1e-9 for s, t in zip(scored, tcp)]
     assert kept[1:-1] == reachable[1:-1]
     assert sum(not r for r in reachable) <= 2, reachable  # the turn is mostly reachable: the test means something
+
+
+def test_the_demo_screens_its_new_scenes_by_the_protocols_feasibility_rule(ik):
+    """`opa demo` uses the same rule as `opa eval adaptation`: a new scene where no plan meets the
+    preference is skipped. CanInspection new-105 (a demo candidate) is one: every oracle plan
+    through the preferred pose has waypoints the arm cannot reach with the can turned as preferred."""
+    from opa.evaluation.plugins import load_estimator
+    from opa.evaluation.scenes import _eval_scene, screen_new_scenes
+    from opa_tasks import make
+
+    env = make(TASK, obs_mode="state")
+    try:
+        rep = screen_new_scenes(env, [104, 105, 106], 2, ik)
+        assert rep.kept == ["new-104", "new-106"] and rep.rejected == ["new-105"], rep.to_dict()
+        obs, _ = env.reset(seed=0, options={"scene": "new", "scene_seed": 105})
+        ok, met = feasible(_eval_scene(env, obs, "new", 105, "new-105", load_estimator("gt")[0], "gt", 30, 0), ik,
+                           CLS.CATALOGUE, Tolerances.of_task(CLS))
+        assert not ok and met["unreachable_waypoints"] > 0, met
+        short = screen_new_scenes(env, [105], 1, ik)  # candidates run out: fewer kept, the caller says so
+        assert short.kept == [] and short.rejected == ["new-105"]
+    finally:
+        env.close()

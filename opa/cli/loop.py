@@ -43,7 +43,7 @@ def _demo_args(p: argparse.ArgumentParser) -> None:
                         'missing keys from the task default), e.g. \'{"distance": 0.3}\'')
     p.add_argument("--no-perception", action="store_true", help="ground-truth scene graph instead of camera perception")
     p.add_argument("--perception-every", type=int, default=15, help="control steps between perception updates (default %(default)s)")
-    p.add_argument("--new-scenes", type=int, default=5, help="number of new test scenes (default %(default)s)")
+    p.add_argument("--new-scenes", type=int, default=5, help="number of new test scenes: the first N feasible of seeds 101, 102, ... (default %(default)s)")
     p.add_argument("--dataset", default=None, help="perturbation dataset (.h5) to replay from (default: the shipped one)")
     p.add_argument("--perturbation-index", type=int, default=0, help="which perturbation of the dataset (default 0)")
     p.add_argument("--budget-s", type=float, default=1.0, help="adaptation time budget in seconds (default %(default)s)")
@@ -58,7 +58,7 @@ def _demo_run(args) -> int:
     check_output_dir(args.out, "--out")
     check_int(args.new_scenes, "--new-scenes", 1, 100)
     _single_thread()
-    from opa.demo import NEW_SCENE_SEEDS, DemoConfig, format_table, run_demo
+    from opa.demo import DemoConfig, format_table, run_demo
     from opa_tasks import parse_preference
 
     if args.new_scenes < 1:
@@ -75,10 +75,9 @@ def _demo_run(args) -> int:
         adapt_objects = tuple(n.strip() for n in args.adapt_objects.split(",") if n.strip())
         if not adapt_objects:
             raise ValueError(f"--adapt-objects must name at least one object (comma-separated), got {args.adapt_objects!r}")
-    seeds = tuple(NEW_SCENE_SEEDS[i] if i < len(NEW_SCENE_SEEDS) else 100 + i + 1 for i in range(args.new_scenes))
     cfg = DemoConfig(task=args.task, checkpoint=args.checkpoint, out=Path(args.out), json_path=Path(args.json) if args.json else None,
                      preference=pref, perception=not args.no_perception, perception_every=args.perception_every,
-                     new_scene_seeds=seeds, dataset=Path(args.dataset) if args.dataset else None,
+                     new_scenes=args.new_scenes, dataset=Path(args.dataset) if args.dataset else None,
                      perturbation_index=args.perturbation_index, budget_s=args.budget_s, video=not args.no_video,
                      progress=sys.stderr.isatty(), adapt_objects=adapt_objects)
     try:
@@ -93,6 +92,8 @@ def _demo_run(args) -> int:
     attributed = ", ".join(t["adapt_attributed"]) or f"none ({t['adapt_stop_reason']})"
     how = "given by --adapt-objects" if t["adapt_mode"] == "oracle" else "attributed by adaptation"
     print(f"correction about: {attributed} ({how}; candidates: {', '.join(t['adapt_candidates']) or 'none'})")
+    skipped = f"; skipped as infeasible (no plan meets the preference): {t['new_scenes_rejected']}" if t["new_scenes_rejected"] else ""
+    print(f"new scenes: seeds {t['new_scene_seeds']}{skipped}")
     print(format_table(t, t["preference"]["target"]))
     for k, v in res.files.items():
         print(f"wrote {v}")

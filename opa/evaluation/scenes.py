@@ -125,6 +125,27 @@ def feasible(scene: EvalScene, ik, catalogue, tolerances) -> Tuple[bool, dict]:
     return met.preference_success, met.to_dict()
 
 
+def screen_new_scenes(env, candidates, n: int, ik, steps: int = 30, options: Optional[dict] = None) -> SceneSetReport:
+    """The first `n` of the candidate scene seeds whose new scene is `feasible` for the env's
+    preference (`options`: extra reset options, e.g. {"preference": ...}), in order: the protocol's
+    rule for an env that is already open (`opa demo`). Kept and rejected as "new-<seed>" labels;
+    fewer than `n` kept when the candidates run out (the caller says what that means)."""
+    from opa.evaluation.metrics import Tolerances
+    from opa.evaluation.plugins import load_estimator
+
+    u = env.unwrapped
+    estimator, _ = load_estimator("gt")
+    tol = Tolerances.of_task(type(u))
+    report = SceneSetReport(SCENE_SET_RANDOM)
+    for s in candidates:
+        if len(report.kept) >= n:
+            break
+        obs, _ = env.reset(seed=0, options={"scene": "new", "scene_seed": int(s), **(options or {})})
+        sc = _eval_scene(env, obs, "new", int(s), f"new-{int(s)}", estimator, "gt", steps, 0)
+        (report.kept if feasible(sc, ik, u.catalogue, tol)[0] else report.rejected).append(sc.label)
+    return report
+
+
 def _eval_scene(env, obs, kind: str, seed: Optional[int], label: str, estimator, poses: str, steps: int,
                 run_seed: int) -> EvalScene:
     """estimator: the `--poses` one (`opa.evaluation.plugins.load_estimator`): what the method sees."""
