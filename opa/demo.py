@@ -193,6 +193,7 @@ class _DemoRun:
         rep = screen_new_scenes(self.env, candidates, n, self.ik, options=self.pref_opts)
         seed_of = lambda label: int(label.split("-")[-1])
         if len(rep.kept) < n:
+            self.env.close()  # nothing has run yet: the demo stops here, before any episode
             raise ValueError(f"opa demo: the preference {self.u.preference.to_dict()} is infeasible in {self.cfg.task}: only "
                              f"{len(rep.kept)} of scenes {first}-{first + len(candidates) - 1} admit a plan meeting it "
                              f"(needed {n})")
