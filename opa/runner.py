@@ -52,12 +52,21 @@ class RunnerConfig:
     stuck_steps: int = 3  # consecutive unreached IK steps before reconfiguring in joint space
     reconfigure_ahead: int = 5  # ... to the plan's waypoint this many steps further on
     max_reconfigurations: int = 3  # then straight to the goal in joint space
+    # A waypoint the IK cannot meet exactly (a joint at its limit) is followed with the position kept
+    # and the orientation given up first, while that stays within these; only beyond them does the
+    # arm reconfigure in joint space (a detour that had cost whole episodes for the last few degrees).
+    follow_pos_tol_m: float = 0.005
+    follow_rot_tol_rad: float = 0.2
 
     def __post_init__(self) -> None:
         if self.perception_every < 1:
             raise ValueError(f"perception_every must be >= 1 (control steps), got {self.perception_every}")
         if self.max_steps < 1:
             raise ValueError(f"max_steps must be >= 1, got {self.max_steps}")
+        for name in ("follow_pos_tol_m", "follow_rot_tol_rad"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v >= 0):
+                raise ValueError(f"{name} must be a finite number >= 0 (0: reconfigure whenever a waypoint is missed), got {v!r}")
 
 
 @dataclass
@@ -110,6 +119,7 @@ class EpisodeResult:
                 "joint_space_reconfigurations": self.joint_space_escapes}
 
 
+POSITION_FIRST = 0.1  # the IK's orientation weight when a waypoint is followed position first
 STEP_M = 0.02  # the OPA agent's step (set once, here); its rollout is resampled to CONTROL_STEP_M
 
 
@@ -337,11 +347,17 @@ class _Episode:
         cfg, plan = self.config, self.plan
         waypoint = plan[min(self.cursor, len(plan) - 1)]
         # Warm start from the last commanded joints: they solve the previous waypoint, one step away.
-        res = self.timed("ik", self.ik.solve, waypoint, self.q_cmd if self.q_cmd is not None else robot_qpos(self.env), cfg.ik_iters)
+        q_from = self.q_cmd if self.q_cmd is not None else robot_qpos(self.env)
+        res = self.timed("ik", self.ik.solve, waypoint, q_from, cfg.ik_iters)
+        followed = res.reached
+        if not res.reached:
+            alt = self.timed("ik", self.ik.solve, waypoint, q_from, cfg.ik_iters, POSITION_FIRST)
+            followed = alt.pos_err_m <= cfg.follow_pos_tol_m and alt.rot_err_rad <= cfg.follow_rot_tol_rad
+            res = alt if followed else res
         self.q_cmd = res.q
         self.unreached += 0 if res.reached else 1
-        self.fail_run = 0 if res.reached else self.fail_run + 1
-        if self.fail_run >= cfg.stuck_steps or (self.cursor >= len(plan) - 1 and not res.reached):
+        self.fail_run = 0 if followed else self.fail_run + 1
+        if self.fail_run >= cfg.stuck_steps or (self.cursor >= len(plan) - 1 and not followed):
             self.reconfigure()
 
     def reconfigure(self) -> None:

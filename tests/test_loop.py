@@ -153,3 +153,34 @@ def test_joint_space_reconfiguration_reaches_the_target_within_limits():
     steps = np.abs(np.diff(np.vstack([q_from] + path), axis=0))
     assert np.all(steps <= 0.6 * VELOCITY_LIMITS * 0.05 + 1e-9)
     assert all(np.all(q >= ik.lower - 1e-9) and np.all(q <= ik.upper + 1e-9) for q in path)
+
+
+def test_a_waypoint_past_the_wrists_limit_is_followed_position_first_not_reconfigured(loop):
+    """After adapting to the shipped correction (work budget: deterministic), the plan in new scene 106
+    turns the can ~3 degrees past what joint 7 reaches (-2.90 rad). Reconfiguring in joint space
+    whenever the IK misses a waypoint (follow tolerances 0, the old runner) spent the episode on two
+    detours and never reached the goal; following the position-first best effort (orientation short
+    by at most 0.2 rad) reaches it without any reconfiguration."""
+    from opa.dataset.format import load_dataset
+    from opa.planner import Planner
+    from opa.runner import RunnerConfig
+    from opa_tasks import shipped_dataset
+    from perception.pipeline import ground_truth_scene_graph
+    from policies.budget import Budget
+    from policies.opa.adapt import adapt
+
+    env, ik = loop
+    u = env.unwrapped
+    agent = _agent()
+    env.reset(seed=0, options={"scene": "train"})
+    graph = Planner(agent, ik, u.carried_name, u.carried_offset, 1).policy_graph(ground_truth_scene_graph(env))
+    pert = load_dataset(shipped_dataset(TASK), TASK).episodes[0].perturbation
+    adapt(agent, graph, pert.in_carried_frame(), Budget(1.0, "work"), start=u.start_tcp_pose * u.carried_offset,
+          goal=u.goal_carried_pose)
+    old = _run(env, agent, ik, 106, follow_pos_tol_m=0.0, follow_rot_tol_rad=0.0)
+    assert old.timed_out and old.joint_space_escapes >= 1 and not old.goal_reached
+    new = _run(env, agent, ik, 106)
+    assert new.goal_reached and not new.timed_out and new.joint_space_escapes == 0
+    assert new.ik_unreached_steps > 0  # the limit was met: some waypoints were followed short of them
+    with pytest.raises(ValueError, match="follow_rot_tol_rad"):
+        RunnerConfig(follow_rot_tol_rad=float("nan"))

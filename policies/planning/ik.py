@@ -97,9 +97,13 @@ class PandaIK:
         return q
 
     # --- IK -----------------------------------------------------------------------------------
-    def solve(self, target: Pose, q_init: Sequence[float], max_iters: Optional[int] = None) -> IKResult:
-        """Joint angles that put the TCP at `target` (world frame), starting from `q_init`."""
+    def solve(self, target: Pose, q_init: Sequence[float], max_iters: Optional[int] = None,
+              orientation_cost: float = 1.0) -> IKResult:
+        """Joint angles that put the TCP at `target` (world frame), starting from `q_init`.
+        orientation_cost: the frame task's orientation weight relative to position (1: equal; lower
+        keeps the position and gives up orientation first, e.g. where a joint is at its limit)."""
         mink = self._mink
+        self.frame_task.set_orientation_cost(orientation_cost)
         # Start inside the limits: a configuration a hair outside them makes the QP infeasible.
         q0 = np.clip(self._check_q(q_init), self.lower + 1e-6, self.upper - 1e-6)
         self.configuration.update(q0)
