@@ -591,3 +591,34 @@ def test_11_bad_deadline_values_are_refused(monkeypatch):
     monkeypatch.setenv(DEADLINE_VAR, "soon")
     with pytest.raises(ValueError, match=DEADLINE_VAR):
         effective_deadline_s(RetryPolicy())
+
+
+def test_a_signal_that_surfaces_as_another_error_is_still_the_interruption():
+    """A SIGINT handled while compiled code calls back into Python can come out as another
+    exception (the closed loop's QP solver once turned it into "Buffer dtype mismatch" and
+    `opa dataset record` exited 2 with that message). Inside `interruptible` it is the interruption;
+    outside an interrupt nothing is converted, and the next command starts with no pending signal."""
+    from opa.cli.framework import Interrupted, interrupt_handlers, interruptible, pending_interruption
+
+    def compiled_call():  # what the solver's wrapper did with the handler's exception
+        try:
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(1.0)  # the handler runs here and raises
+        except KeyboardInterrupt:
+            raise ValueError("Buffer dtype mismatch, expected 'int' but got Python object") from None
+
+    before = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        with interrupt_handlers():
+            with pytest.raises(Interrupted) as info:
+                with interruptible():
+                    compiled_call()
+            assert info.value.signum == signal.SIGINT and info.value.exit_code == 130
+        with interrupt_handlers():
+            assert pending_interruption() is None
+            with pytest.raises(ValueError, match="plain"):
+                with interruptible():
+                    raise ValueError("plain")
+    finally:  # an interrupted `interrupt_handlers` leaves its handlers (the process is exiting): not pytest's
+        for sig, h in before.items():
+            signal.signal(sig, h)

@@ -7,7 +7,7 @@ import sys
 from collections import defaultdict
 from typing import Iterable, List, Optional
 
-from opa.cli.framework import Command, interrupt_handlers, interrupt_message
+from opa.cli.framework import Command, interrupt_handlers, interrupt_message, pending_interruption
 
 # Packages whose `commands` module contributes sub-commands; missing ones are skipped.
 COMMAND_MODULES = (
@@ -74,6 +74,10 @@ def main(argv: Optional[List[str]] = None) -> int:
         try:
             return int(args._run(args) or 0)
         except (ValueError, FileNotFoundError) as exc:
+            intr = pending_interruption()  # a signal that surfaced inside compiled code as another error
+            if intr is not None:
+                print(interrupt_message(intr), file=sys.stderr)
+                return intr.exit_code
             print(f"opa: error: {exc}", file=sys.stderr)
             return 2
         except KeyboardInterrupt as exc:  # the first SIGINT / SIGTERM: one line, no traceback

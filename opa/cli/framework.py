@@ -10,6 +10,7 @@ import json
 import os
 import shutil
 import tempfile
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Optional, Union
@@ -120,6 +121,26 @@ class Interrupted(KeyboardInterrupt):
 
 
 _SECOND_SIGNAL_HOOKS: list = []  # called (best effort) before a second signal ends the process at once
+_FIRST_SIGNAL: list = []  # [signum] once the first SIGINT / SIGTERM arrived under `interrupt_handlers`
+
+
+def pending_interruption() -> Optional["Interrupted"]:
+    """The first SIGINT / SIGTERM that arrived under the active `interrupt_handlers`, or None."""
+    return Interrupted(_FIRST_SIGNAL[0]) if _FIRST_SIGNAL else None
+
+
+@contextmanager
+def interruptible():
+    """Inside, any other exception raised after the first SIGINT / SIGTERM arrived is re-raised as that
+    `Interrupted`: a signal handled while compiled code calls back into Python (a QP solver converting
+    its arguments) can surface there as another error instead (seen: "Buffer dtype mismatch")."""
+    try:
+        yield
+    except Exception as exc:
+        intr = pending_interruption()
+        if intr is None:
+            raise
+        raise intr from exc
 
 
 def on_second_signal(hook: Callable[[], None]) -> Callable[[], None]:
@@ -174,6 +195,7 @@ class interrupt_handlers:
 
         self._old = {}
         self.count = 0
+        _FIRST_SIGNAL.clear()
         if threading.current_thread() is not threading.main_thread():
             return self
 
@@ -191,6 +213,7 @@ class interrupt_handlers:
                              "written are kept (eval adaptation: every finished cell)\n".encode())
                 finally:
                     os._exit(128 + signum)
+            _FIRST_SIGNAL[:] = [signum]
             raise Interrupted(signum)
 
         self._handler = handler

@@ -11,7 +11,8 @@ import sys
 import time
 from pathlib import Path
 
-from opa.cli.framework import MAX_SEED, Command, add_checkpoint_argument, Interrupted, check_int, check_output_dir, check_output_file, write_json
+from opa.cli.framework import (MAX_SEED, Command, add_checkpoint_argument, Interrupted, check_int, check_output_dir,
+                               check_output_file, interruptible, write_json)
 
 DEFAULT_TASK = "OPA-CanInspection-v1"
 DEFAULT_CHECKPOINT = "opa_3d"
@@ -81,7 +82,8 @@ def _demo_run(args) -> int:
                      perturbation_index=args.perturbation_index, budget_s=args.budget_s, video=not args.no_video,
                      progress=sys.stderr.isatty(), adapt_objects=adapt_objects)
     try:
-        res = run_demo(cfg)
+        with interruptible():  # the closed loop's QP solver can turn a signal into another error
+            res = run_demo(cfg)
     except Interrupted as exc:
         raise exc.with_kept(f"the demo's files are written only at its end, nothing new in {cfg.out}; "
                             "run `opa demo` again (it starts over)") from None
@@ -128,8 +130,9 @@ def _record_run(args) -> int:
     t0 = time.perf_counter()
     bar = tqdm(total=args.n, desc="recording", disable=not sys.stderr.isatty())
     try:
-        ds = record_dataset(args.task, args.n, args.seed, args.out, agent=load_agent(args.checkpoint),
-                            overwrite=args.overwrite, progress=lambda i: bar.update(1), preference=pref)
+        with interruptible():  # the closed loop's QP solver can turn a signal into another error
+            ds = record_dataset(args.task, args.n, args.seed, args.out, agent=load_agent(args.checkpoint),
+                                overwrite=args.overwrite, progress=lambda i: bar.update(1), preference=pref)
     except Interrupted as exc:
         raise exc.with_kept(f"nothing written to {args.out} (episodes are moved into place only once all {args.n} "
                             "are recorded; the temporary folder was removed); run the same command again") from None
