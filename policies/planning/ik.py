@@ -70,6 +70,7 @@ class PandaIK:
         self.reach_pos_tol_m, self.reach_rot_tol_rad = float(reach_pos_tol_m), float(reach_rot_tol_rad)
         self.stop_pos_tol_m, self.stop_rot_tol_rad = float(stop_pos_tol_m), float(stop_rot_tol_rad)
         self.frame_task = mink.FrameTask(TCP_BODY, "body", position_cost=1.0, orientation_cost=1.0, lm_damping=1e-6)
+        self._orientation_cost = 1.0  # what frame_task holds: set again only when a solve asks another
         self.posture_task = mink.PostureTask(self.model, cost=posture_cost)
         self.rest_qpos = np.asarray(rest_qpos, dtype=float)
         self.posture_task.set_target(self.rest_qpos)
@@ -103,7 +104,9 @@ class PandaIK:
         orientation_cost: the frame task's orientation weight relative to position (1: equal; lower
         keeps the position and gives up orientation first, e.g. where a joint is at its limit)."""
         mink = self._mink
-        self.frame_task.set_orientation_cost(orientation_cost)
+        if orientation_cost != self._orientation_cost:  # this runs every control step: reset the task only on a change
+            self.frame_task.set_orientation_cost(orientation_cost)
+            self._orientation_cost = orientation_cost
         # Start inside the limits: a configuration a hair outside them makes the QP infeasible.
         q0 = np.clip(self._check_q(q_init), self.lower + 1e-6, self.upper - 1e-6)
         self.configuration.update(q0)
