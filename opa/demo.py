@@ -190,7 +190,7 @@ class _DemoRun:
 
         n, first = self.cfg.new_scenes, self.cfg.first_new_scene_seed
         candidates = range(first, first + MAX_TRIES_PER_SCENE * n)
-        rep = screen_new_scenes(self.env, candidates, n, self.ik, options=self.pref_opts)
+        _, rep = screen_new_scenes(self.env, candidates, n, self.ik, options=self.pref_opts)
         seed_of = lambda label: int(label.split("-")[-1])
         if len(rep.kept) < n:
             self.env.close()  # nothing has run yet: the demo stops here, before any episode

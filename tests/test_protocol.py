@@ -195,13 +195,14 @@ def test_the_demo_screens_its_new_scenes_by_the_protocols_feasibility_rule(ik):
 
     env = make(TASK, obs_mode="state")
     try:
-        rep = screen_new_scenes(env, [104, 105, 106], 2, ik)
+        scenes, rep = screen_new_scenes(env, [104, 105, 106], 2, ik)
         assert rep.kept == ["new-104", "new-106"] and rep.rejected == ["new-105"], rep.to_dict()
+        assert [sc.scene_seed for sc in scenes] == [104, 106]
         obs, _ = env.reset(seed=0, options={"scene": "new", "scene_seed": 105})
         ok, met = feasible(_eval_scene(env, obs, "new", 105, "new-105", load_estimator("gt")[0], "gt", 30, 0), ik,
                            CLS.CATALOGUE, Tolerances.of_task(CLS))
         assert not ok and met["unreachable_waypoints"] > 0, met
-        short = screen_new_scenes(env, [105], 1, ik)  # candidates run out: fewer kept, the caller says so
+        _, short = screen_new_scenes(env, [105], 1, ik)  # candidates run out: fewer kept, the caller says so
         assert short.kept == [] and short.rejected == ["new-105"]
     finally:
         env.close()

@@ -125,25 +125,35 @@ def feasible(scene: EvalScene, ik, catalogue, tolerances) -> Tuple[bool, dict]:
     return met.preference_success, met.to_dict()
 
 
-def screen_new_scenes(env, candidates, n: int, ik, steps: int = 30, options: Optional[dict] = None) -> SceneSetReport:
-    """The first `n` of the candidate scene seeds whose new scene is `feasible` for the env's
-    preference (`options`: extra reset options, e.g. {"preference": ...}), in order: the protocol's
-    rule for an env that is already open (`opa demo`). Kept and rejected as "new-<seed>" labels;
-    fewer than `n` kept when the candidates run out (the caller says what that means)."""
+def screen_new_scenes(env, candidates, n: int, ik, steps: int = 30, options: Optional[dict] = None, *,
+                      estimator=None, poses: str = "gt", run_seed: int = 0, check: bool = True,
+                      progress=None) -> Tuple[List[EvalScene], SceneSetReport]:
+    """The protocol's rule for new scenes, on an open env: of the candidate scene seeds, in order, the
+    first `n` whose scene is `feasible` for the env's preference (`options`: extra reset options,
+    e.g. {"preference": ...}); `check=False` keeps every one. Returns the kept scenes (what `poses` /
+    `estimator` sees of each) and the report (kept and rejected as "new-<seed>" labels); fewer than
+    `n` kept when the candidates run out (the caller says what that means). Used by `build_scenes`
+    and `opa demo`."""
     from opa.evaluation.metrics import Tolerances
     from opa.evaluation.plugins import load_estimator
 
     u = env.unwrapped
-    estimator, _ = load_estimator("gt")
+    if estimator is None:
+        estimator, _ = load_estimator(poses)
     tol = Tolerances.of_task(type(u))
-    report = SceneSetReport(SCENE_SET_RANDOM)
+    report, kept = SceneSetReport(SCENE_SET_RANDOM), []
     for s in candidates:
-        if len(report.kept) >= n:
+        if len(kept) >= n:
             break
-        obs, _ = env.reset(seed=0, options={"scene": "new", "scene_seed": int(s), **(options or {})})
-        sc = _eval_scene(env, obs, "new", int(s), f"new-{int(s)}", estimator, "gt", steps, 0)
-        (report.kept if feasible(sc, ik, u.catalogue, tol)[0] else report.rejected).append(sc.label)
-    return report
+        obs, _ = env.reset(seed=int(run_seed), options={"scene": "new", "scene_seed": int(s), **(options or {})})
+        sc = _eval_scene(env, obs, "new", s, f"new-{s}", estimator, poses, steps, run_seed)
+        if progress is not None:
+            progress("new", sc.label)
+        ok = not check or feasible(sc, ik, u.catalogue, tol)[0]
+        (report.kept if ok else report.rejected).append(sc.label)
+        if ok:
+            kept.append(sc)
+    return kept, report
 
 
 def _eval_scene(env, obs, kind: str, seed: Optional[int], label: str, estimator, poses: str, steps: int,
@@ -198,14 +208,9 @@ def build_scenes(task: str, n_new: int, seed: int, poses: str, preference: Optio
         out = [train]
         if scene_set == SCENE_SET_RANDOM:
             candidates = new_scene_seeds(seed, (MAX_TRIES_PER_SCENE if replace_infeasible else 1) * max(n_new, 1))
-            for s in candidates:
-                if len(out) - 1 >= n_new:
-                    break
-                sc = scene("new", {"scene": "new", "scene_seed": int(s)}, s, f"new-{s}")
-                ok = not check or feasible(sc, ik, u.catalogue, tol)[0]
-                (report.kept if ok else report.rejected).append(sc.label)
-                if ok:
-                    out.append(sc)
+            new, report = screen_new_scenes(env, candidates, n_new, ik, steps, base, estimator=estimator, poses=poses,
+                                            run_seed=seed, check=check, progress=progress)
+            out += new
             if replace_infeasible and len(out) - 1 < n_new:
                 raise ValueError(f"--preference {pref_txt} is infeasible for {task}: only {len(out) - 1} of "
                                  f"{len(report.kept) + len(report.rejected)} new scenes tried admit a plan meeting it "
