@@ -249,8 +249,10 @@ class AdaptationProblem:
         prof = hold = 0.0
         # open-loop, differentiable rollout (every object acts on every step): T-1 steps along the
         # correction, then hold_steps past its end, where it may come no nearer than the human left it
+        least = None
         for t in range(T1 + self.cfg.hold_steps):
-            v, _ = self.policy.position_action(x, nt.pos_p, nt.pos_r, fp, nt.goal)
+            passed, least = self.policy.pass_memory(x, nt.pos_p, nt.pos_r, nt.goal, least)
+            v, _ = self.policy.position_action(x, nt.pos_p, nt.pos_r, fp, nt.goal, passed=passed)
             x = x + self.step * v
             d = (x[:, None] - self.obj_p[None]).norm(dim=-1)  # (B, N)
             if t < T1:

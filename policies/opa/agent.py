@@ -3,7 +3,8 @@
 The agent pose is whatever the caller passes (the closed-loop runner passes the carried object's
 pose). Features are keyed by object name; an object seen for the first time gets the "ignore"
 initialisation (`OPAPolicy.ignore_features`). The start pose (an imaginary rotation node) is the
-one given to `reset`/`rollout`, or else the first pose passed to `step`.
+one given to `reset`/`rollout`, or else the first pose passed to `step`. A policy with the pass
+memory (`PolicyConfig.pos_memory`) remembers, from `reset` on, how near `step` has come to each node.
 """
 from __future__ import annotations
 
@@ -31,6 +32,7 @@ class Action:
     w: np.ndarray
     pos_attention: Dict[str, float]
     rot_attention: Dict[str, float]
+    least_srd: Optional[Dict[str, float]] = None  # pass memory after this pose (position nodes by name)
 
 
 class OPAAgent:
@@ -47,6 +49,7 @@ class OPAAgent:
         self.features: Dict[str, ObjectFeatures] = {}
         self.start: Optional[Pose] = None
         self.goal: Optional[Pose] = None
+        self.least_srd: Dict[str, float] = {}  # the pass memory of `step` since `reset`
 
     @property
     def dim(self) -> int:
@@ -65,6 +68,7 @@ class OPAAgent:
     def reset(self, start: Pose, goal: Optional[Pose] = None, forget_features: bool = False) -> None:
         """Begin a new motion from `start` (and to `goal`); keep learned features unless told otherwise."""
         self.start = start
+        self.least_srd = {}
         if goal is not None:
             self.goal = goal
         if forget_features:
@@ -79,8 +83,10 @@ class OPAAgent:
         off = torch.tensor(np.array([f.offset for f in feats], dtype=np.float32).reshape(1, len(feats), d.offset_dim))
         return c_p, c_r, off
 
-    def act(self, agent_pose: Pose, graph: SceneGraph, goal: Pose) -> Action:
-        """Evaluate both networks at `agent_pose` (records `goal`; the start defaults to this pose)."""
+    def act(self, agent_pose: Pose, graph: SceneGraph, goal: Pose,
+            least_srd: Optional[Dict[str, float]] = None) -> Action:
+        """Evaluate both networks at `agent_pose` (records `goal`; the start defaults to this pose).
+        least_srd: the pass memory before this pose (by node name; missing: not approached yet)."""
         if self.start is None:
             self.start = agent_pose
         self.goal = goal
@@ -90,17 +96,21 @@ class OPAAgent:
         nt = node_tensors(self.policy, scene, f32(pose_position(self.start, dim)), f32(pose_rotation(self.start, dim)),
                           f32(pose_position(goal, dim)), f32(pose_rotation(goal, dim)), batch=1)
         agent = f32(pose_position(agent_pose, dim))[None]
+        names = list(scene.names)
+        before = torch.tensor([[(least_srd or {}).get(n, float("inf")) for n in names + ["goal"]]])
         with torch.inference_mode():
             c_p, c_r, off = node_features(self.policy, *self.feature_tensors(scene.names))
-            v, a_p = self.policy.position_action(agent, nt.pos_p, nt.pos_r, c_p, nt.goal)
+            passed, least = self.policy.pass_memory(agent, nt.pos_p, nt.pos_r, nt.goal, before)
+            v, a_p = self.policy.position_action(agent, nt.pos_p, nt.pos_r, c_p, nt.goal, passed=passed)
             w, a_r = self.policy.rotation_action(agent, nt.rot_p, nt.rot_r, nt.rot_R, off, c_r)
-        names = list(scene.names)
         return Action(v[0].numpy().astype(float), w[0].numpy().astype(float),
-                      dict(zip(names + ["goal"], a_p[0].tolist())), dict(zip(names + ["start", "goal"], a_r[0].tolist())))
+                      dict(zip(names + ["goal"], a_p[0].tolist())), dict(zip(names + ["start", "goal"], a_r[0].tolist())),
+                      dict(zip(names + ["goal"], least[0].tolist())))
 
     def step(self, agent_pose: Pose, graph: SceneGraph, goal: Pose) -> Pose:
         """Next desired pose: one `step_m` along the policy's direction, oriented as the policy says."""
-        a = self.act(agent_pose, graph, goal)
+        a = self.act(agent_pose, graph, goal, self.least_srd)
+        self.least_srd = a.least_srd or {}
         x = pose_position(agent_pose, self.dim)
         g = pose_position(goal, self.dim)
         step = to_units(self.step_m)

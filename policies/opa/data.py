@@ -12,6 +12,8 @@ kind "pos" arrays (nodes = [object A, object B, goal]; node_type 0 repel, 1 attr
     node_mix_type (M, 3) int64 and node_mix (M, 3) float: a node's features are
     (1 - node_mix) * table[node_type] + node_mix * table[node_mix_type] (a long-range object whose
     shell lies between strong and far attract's; node_mix 0 for every other node),
+    node_passed (M, 3) float: the pass memory of every node (size-relative distance now minus the
+    least one along the path so far, 0 for the goal; `OPAPolicy.pass_memory`),
     label (M, d) unit direction of the expert's next step, traj (M,) trajectory index. Each
     trajectory holds its expert steps followed by as many corrective samples (states displaced off
     the path, labelled back toward it; see `synthetic.corrective_samples`).
@@ -45,8 +47,9 @@ from policies.opa.paths import default_data_dir  # noqa: F401 (part of this modu
 from policies.units import DEFAULT_AGENT_RADIUS, DEFAULT_GOAL_RADIUS, UNITS_PER_METRE
 
 # 2: strong-attract and none objects (node_type 3, 4), task-scale radii; 3: + far attract (5), long
-# range; 4: + long-range objects with a shell between the two (node_mix_type, node_mix)
-DATA_FORMAT = 4
+# range; 4: + long-range objects with a shell between the two (node_mix_type, node_mix); 5: + long-range
+# objects beside the start or beyond the goal, and every node's pass memory (node_passed)
+DATA_FORMAT = 5
 KINDS = ("pos", "rot")
 DEFAULT_N = {"pos": 3000, "rot": 2000}  # pos: 3 kinds x task-scale radii need more scenes
 DEFAULT_SEED = {"pos": 1, "rot": 2}
@@ -75,6 +78,13 @@ ROT_MAX_LATERAL = 1.6
 # within 0.15 of its span (CanInspection: passes 0.37 m at -0.85, 0.14 m at -1.0), so the c_P that
 # one correction fits passes a new scene anywhere in that range.
 MIXED_SHELL_FRACTION = 0.5
+# Share of the scenes with a long-range object whose first kind is moved beside the start or beyond
+# the goal (BEYOND_END_ALONG, as a fraction of start->goal; up to BEYOND_END_LATERAL reaches off the
+# line): the tasks' new scenes put the preference object there (CanInspection's inspector at
+# -0.12..1.09 of the carry, further with the reach), and the expert then swings out and comes back.
+BEYOND_END_FRACTION = 0.4
+BEYOND_END_ALONG = ((1.15, 1.8), (-0.8, -0.15))
+BEYOND_END_LATERAL = 2.0
 
 
 def position_trajectory(dim: int, seed: int, index: int, step: float = syn.DEFAULT_STEP) -> Dict[str, np.ndarray]:
@@ -85,6 +95,16 @@ def position_trajectory(dim: int, seed: int, index: int, step: float = syn.DEFAU
     start, goal = syn.sample_start_goal(rng, dim, syn.TRAIN_START_GOAL_DISTANCE_RANGE)
     kinds = [str(k) for k in rng.choice(POS_KINDS, size=2, replace=False)]
     (pa, ra), (pb, rb) = syn.sample_two_objects(rng, start, goal, **OBJECT_KW)
+    placed = [(pa, ra), (pb, rb)]
+    long_range = [j for j, k in enumerate(kinds) if k in syn.LONG_RANGE_KINDS]
+    if long_range and rng.random() < BEYOND_END_FRACTION:
+        j = long_range[0]
+        along = BEYOND_END_ALONG[int(rng.random() < 0.5)]
+        p, r = syn.sample_object_near_path(rng, start, goal, along=along, **{**OBJECT_KW, "max_lateral": BEYOND_END_LATERAL})
+        other_p, other_r = placed[1 - j]
+        if np.linalg.norm(p - other_p) > r + other_r + 2 * DEFAULT_AGENT_RADIUS:  # reaches must not overlap
+            placed[j] = (p, r)
+    (pa, ra), (pb, rb) = placed
     near, far = (syn.ATTRACT_SHELL[k] for k in syn.LONG_RANGE_KINDS)
     mix = [float(rng.uniform()) if k in syn.LONG_RANGE_KINDS and rng.random() < MIXED_SHELL_FRACTION else None
            for k in kinds]
@@ -97,6 +117,14 @@ def position_trajectory(dim: int, seed: int, index: int, step: float = syn.DEFAU
     # Corrective copies (DART-style): states knocked off the path, labelled back toward it, so
     # rollouts that drift off the expert's path (e.g. into a repel object's reach) know the way out.
     noisy, noisy_label = syn.corrective_samples(rng, path, objs)
+    obj_p, reach = np.stack([pa, pb]), np.array([ra, rb]) + DEFAULT_AGENT_RADIUS
+    srd_path = np.linalg.norm(states[:, None] - obj_p[None], axis=-1) / reach
+    least = np.minimum.accumulate(srd_path, axis=0)
+    # a displaced copy of state k has the path's memory before k plus its own distance
+    before = np.vstack([srd_path[:1], least[:-1]])
+    srd_noisy = np.linalg.norm(noisy[:, None] - obj_p[None], axis=-1) / reach
+    passed = np.concatenate([srd_path - least, srd_noisy - np.minimum(before, srd_noisy)])
+    passed = np.concatenate([passed, np.zeros((len(passed), 1))], axis=1)  # the goal: never "passed"
     states = np.concatenate([states, noisy])
     label = np.concatenate([label, noisy_label])
     T = len(states)
@@ -111,7 +139,7 @@ def position_trajectory(dim: int, seed: int, index: int, step: float = syn.DEFAU
         "nodes_p": np.tile(np.stack([pa, pb, goal])[None], (T, 1, 1)),
         "nodes_r": np.tile(np.array([ra, rb, DEFAULT_GOAL_RADIUS])[None], (T, 1)),
         "node_type": np.tile(types[None], (T, 1)), "node_mix_type": np.tile(mix_types[None], (T, 1)),
-        "node_mix": np.tile(weights[None], (T, 1)), "label": label,
+        "node_mix": np.tile(weights[None], (T, 1)), "node_passed": passed, "label": label,
     }
 
 

@@ -31,8 +31,10 @@ def _rollout_min_dist(policy: OPAPolicy, start, goal, obj_p, obj_r, c_obj, use_o
     else:
         nodes_p, nodes_r, c = goal[:, None], torch.full((B, 1), policy.config.goal_radius), goal_c
     dmin = (x - obj_p).norm(dim=-1)
+    least = None
     for _ in range(n_steps):
-        v, _ = policy.position_action(x, nodes_p, nodes_r, c, goal)
+        passed, least = policy.pass_memory(x, nodes_p, nodes_r, goal, least)
+        v, _ = policy.position_action(x, nodes_p, nodes_r, c, goal, passed=passed)
         far = (goal - x).norm(dim=-1, keepdim=True) > step
         x = torch.where(far, x + step * v, goal)
         dmin = torch.minimum(dmin, (x - obj_p).norm(dim=-1))

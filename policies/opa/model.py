@@ -5,7 +5,9 @@ restarts during adaptation), N nodes, d = 2 or 3.
 
 Position network (nodes: objects + goal). Edge input per node i:
     unit direction agent->node (d), size-relative distance |x_i - x_r| / (s_i + s_r) (1),
-    goal-relative direction <dir_i, unit(goal - x_r)> (1), position preference c_P,i (Fp).
+    goal-relative direction <dir_i, unit(goal - x_r)> (1), with config.pos_memory the pass memory
+    srd_i - min(srd_i so far) (1: 0 while the agent nears node i, > 0 once it has passed it; the
+    goal's is 0), position preference c_P,i (Fp).
 Rotation network (nodes: objects + start + goal). Edge input per node i:
     node orientation after its rotational offset (2-D: [cos, sin] of theta_i + dtheta_i;
     3-D: first two columns of R_i R(q_i), the offset right-multiplied), size-relative distance,
@@ -70,6 +72,11 @@ class PolicyConfig:
     # True: pre-training also blended strong and far attract (data format 4), so every c_P on the
     # segment between the two learned types means a long-range pull to an intermediate shell.
     pos_blend: bool = False
+    # True: every position edge also gets its pass memory (srd now - the least srd so far). Not in the
+    # paper: without it the position network cannot tell the way out to an object standing beyond the
+    # goal from the way back (the same agent-object-goal geometry, opposite expert directions), and
+    # passes such objects by (see docs/policy.md, Model).
+    pos_memory: bool = False
 
     def __post_init__(self) -> None:
         if self.dim not in (2, 3):
@@ -176,7 +183,7 @@ class OPAPolicy(nn.Module):
         gen = torch.Generator().manual_seed(seed)
         with torch.random.fork_rng(devices=[]):  # seeded MLP initialisation without touching the caller's RNG
             torch.manual_seed(seed)
-            self.pos_net = RelationNetwork(c.dim + 2 + c.pos_feat_dim, c.dim, c.hidden, c.layers)
+            self.pos_net = RelationNetwork(c.dim + 2 + int(c.pos_memory) + c.pos_feat_dim, c.dim, c.hidden, c.layers)
             self.rot_net = RelationNetwork(c.rot_dim + 1 + c.rot_feat_dim, 1, c.hidden, c.layers)
         self.pos_table = nn.Parameter(0.1 * torch.randn(c.n_pos_types, c.pos_feat_dim, generator=gen))
         self.rot_table = nn.Parameter(0.1 * torch.randn(len(ROT_TYPES), c.rot_feat_dim, generator=gen))
@@ -202,19 +209,40 @@ class OPAPolicy(nn.Module):
         return matrix_to_6d(nodes_rot @ quat_wxyz_to_matrix(offsets))
 
     # --- the two networks -----------------------------------------------------------------------
-    def position_action(self, agent, nodes_p, nodes_r, c_p, goal, mask=None):
-        """Unit translation direction (B, d) and attention (B, N).
-
-        agent (B, d); nodes_p (B, N, d); nodes_r (B, N) radii; c_p (B, N, Fp); goal (B, d); mask (B, N) bool.
-        The goal is the LAST node; with `goal_radius_scale` > 0 its radius is scaled with the goal distance."""
+    def _pos_srd(self, agent, nodes_p, nodes_r, goal):
+        """Offsets, distances and size-relative distances to the position nodes (the goal LAST, its
+        radius scaled with the goal distance when `goal_radius_scale` > 0)."""
         if self.config.goal_radius_scale > 0:
             gd = self.config.goal_radius_scale * torch.sqrt(((goal - agent) ** 2).sum(-1) + 1e-12)
             nodes_r = torch.cat([nodes_r[..., :-1], gd.unsqueeze(-1)], dim=-1)
-        rel, dist, srd = self._size_relative_distance(agent, nodes_p, nodes_r)
+        return self._size_relative_distance(agent, nodes_p, nodes_r)
+
+    def pass_memory(self, agent, nodes_p, nodes_r, goal, least_srd=None):
+        """One step of the pass memory: (passed (B, N), least srd so far including this state (B, N)).
+
+        least_srd: the least size-relative distance to each position node before this state (None: a
+        rollout's first state). passed = srd - least srd is 0 while the agent nears a node, > 0 once it
+        has passed it; the goal's is 0 (the goal is where the motion ends, not an object to pass)."""
+        _, _, srd = self._pos_srd(agent, nodes_p, nodes_r, goal)
+        least = srd if least_srd is None else torch.minimum(least_srd, srd)
+        passed = srd - least
+        return torch.cat([passed[..., :-1], torch.zeros_like(passed[..., -1:])], dim=-1), least
+
+    def position_action(self, agent, nodes_p, nodes_r, c_p, goal, mask=None, passed=None):
+        """Unit translation direction (B, d) and attention (B, N).
+
+        agent (B, d); nodes_p (B, N, d); nodes_r (B, N) radii; c_p (B, N, Fp); goal (B, d); mask (B, N) bool;
+        passed (B, N): the pass memory (`pass_memory`), used with config.pos_memory (None: nothing passed yet).
+        The goal is the LAST node; with `goal_radius_scale` > 0 its radius is scaled with the goal distance."""
+        rel, dist, srd = self._pos_srd(agent, nodes_p, nodes_r, goal)
         direction = rel / (dist.unsqueeze(-1) + 1e-9)
         to_goal = safe_normalize(goal - agent).unsqueeze(-2)
         goal_rel = (direction * to_goal).sum(-1)
-        x = torch.cat([direction, srd.unsqueeze(-1), goal_rel.unsqueeze(-1), c_p], dim=-1)
+        parts = [direction, srd.unsqueeze(-1), goal_rel.unsqueeze(-1)]
+        if self.config.pos_memory:
+            mem = torch.zeros_like(srd) if passed is None else passed.to(srd.dtype).clamp(0.0, self.config.srd_clip)
+            parts.append(mem.unsqueeze(-1))
+        x = torch.cat(parts + [c_p], dim=-1)
         e, a = self.pos_net(x, mask)
         v = (a.unsqueeze(-1) * e).sum(-2)
         return safe_normalize(v), a

@@ -33,7 +33,7 @@ def _tensors(arrays: Dict[str, np.ndarray]) -> Dict[str, torch.Tensor]:
 
 def position_loss(policy: OPAPolicy, b: Dict[str, torch.Tensor]) -> torch.Tensor:
     c_p = policy.typed_pos_features(b["node_type"], b.get("node_mix_type"), b.get("node_mix"))
-    v, _ = policy.position_action(b["agent"], b["nodes_p"], b["nodes_r"], c_p, b["goal"])
+    v, _ = policy.position_action(b["agent"], b["nodes_p"], b["nodes_r"], c_p, b["goal"], passed=b.get("node_passed"))
     return translation_loss(v, b["label"]).mean()
 
 

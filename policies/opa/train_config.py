@@ -33,6 +33,7 @@ class TrainConfig:
     pos_types: int = 6  # learn the data's strong-attract, none and far-attract position types (format 3+; 3: the paper's)
     goal_radius_scale: float = 1.0  # goal node radius = this x the goal distance, as the reference code
     pos_blend: bool = True  # the data blend strong and far attract (format 4): see PolicyConfig.pos_blend
+    pos_memory: bool = True  # position edges get the pass memory (format 5 data): see PolicyConfig.pos_memory
 
     def __post_init__(self) -> None:
         if self.dim not in (2, 3):
@@ -54,7 +55,8 @@ class TrainConfig:
 
         return PolicyConfig(dim=self.dim, pos_feat_dim=self.pos_feat_dim, rot_feat_dim=self.rot_feat_dim,
                             hidden=self.hidden, layers=self.layers, pos_types=self.pos_types,
-                            goal_radius_scale=self.goal_radius_scale, pos_blend=self.pos_blend)
+                            goal_radius_scale=self.goal_radius_scale, pos_blend=self.pos_blend,
+                            pos_memory=self.pos_memory)
 
     def to_dict(self) -> Dict[str, Any]:
         return asdict(self)
