@@ -51,7 +51,9 @@ from policies.units import DEFAULT_AGENT_RADIUS, DEFAULT_GOAL_RADIUS, UNITS_PER_
 # objects beside the start or beyond the goal, and every node's pass memory (node_passed)
 DATA_FORMAT = 5
 KINDS = ("pos", "rot")
-DEFAULT_N = {"pos": 3000, "rot": 2000}  # pos: 3 kinds x task-scale radii need more scenes
+# pos: 5 kinds x task-scale radii x objects beyond the ends; with the pass memory 12 000 scenes
+# (and 24 epochs) imitate the long-range shells better than 3000 (12 epochs): issue 11, seventh round
+DEFAULT_N = {"pos": 12000, "rot": 2000}
 DEFAULT_SEED = {"pos": 1, "rot": 2}
 TEST_FRACTION = 0.1
 

@@ -15,7 +15,7 @@ class TrainConfig:
     dim: int = 3
     pos_data: str = ""  # "" -> runs/synthetic/{dim}d_pos
     rot_data: str = ""
-    pos_epochs: int = 12
+    pos_epochs: int = 24  # on the 12 000 default scenes (docs/policy.md, Training)
     rot_epochs: int = 12
     batch_size: int = 128
     lr: float = 2e-3
