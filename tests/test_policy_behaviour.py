@@ -15,7 +15,7 @@ from perception.scene_graph import ObjectNode, SceneGraph
 from policies.opa import synthetic as syn
 from policies.opa.adapt import adapt
 from policies.opa.agent import OPAAgent
-from policies.opa.model import ATTRACT, REPEL
+from policies.opa.node_types import POS_TYPES
 import checkpoints
 from policies.units import to_metres, to_units
 
@@ -106,14 +106,21 @@ def test_perturbation_toward_an_object_flips_ignore_to_attract(policy):
     pert = Perturbation(poses=(before[max(0, i - 8)], _pose(p, dim)), start_step=0, end_step=8)
     agent.reset(_pose(s, dim), _pose(g, dim))
     res = adapt(agent, graph, pert, budget=2.0)
-    t = policy.pos_table.detach().numpy()
-    lam = lambda c: float((c - t[REPEL]) @ (t[ATTRACT] - t[REPEL]) / np.sum((t[ATTRACT] - t[REPEL]) ** 2))
-    assert lam(res.features["thing"].c_p) > lam(ign.c_p) + 0.1  # moved from ignore toward attract
+    # the nearest trained object type of the adapted c_P is an attracting one (with six types on a
+    # 1-D feature line their order is the training draw's, so "toward attract along repel -> attract"
+    # says nothing: this draw's strong attract lies beyond repel on that line)
+    types = policy.object_pos_types()
+    t = policy.pos_table.detach().numpy()[[POS_TYPES.index(k) for k in types]]
+    nearest = types[int(np.argmin(np.linalg.norm(t - res.features["thing"].c_p, axis=1)))]
+    assert nearest in ("attract", "strong_attract", "far_attract"), nearest
     after = agent.rollout(_pose(s, dim), _pose(g, dim), graph, _n_steps(s, g))
     # relative, not by a fixed share of the reach: pre-training's attracting types pull to a shell
-    # (at least 0.25 of the reach), and where the ignore rollout already passes within 0.2 reaches
-    # (a neutral "none" passes straight by) no trained pull comes 0.1 reaches nearer
-    assert _min_dist(after, p, dim) < 0.6 * _min_dist(before, p, dim)
+    # (at least 0.25 of the reach), so a drag to the centre is met by 40 % nearer or by reaching
+    # the strong-attract shell, and in either case by more than eval synthetic's 5 % margin
+    reach = r + policy.config.agent_radius
+    d_before, d_after = _min_dist(before, p, dim), _min_dist(after, p, dim)
+    assert d_after < d_before - 0.05 * reach
+    assert d_after < 0.6 * d_before or d_after <= syn.ATTRACT_SHELL["strong_attract"] * reach
     assert res.loss_history[-1] <= res.loss_history[0]
 
 
