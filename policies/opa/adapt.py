@@ -251,8 +251,7 @@ class AdaptationProblem:
         # correction, then hold_steps past its end, where it may come no nearer than the human left it
         least = None
         for t in range(T1 + self.cfg.hold_steps):
-            passed, least = self.policy.pass_memory(x, nt.pos_p, nt.pos_r, nt.goal, least)
-            v, _ = self.policy.position_action(x, nt.pos_p, nt.pos_r, fp, nt.goal, passed=passed)
+            v, _, least = self.policy.position_step(x, nt.pos_p, nt.pos_r, fp, nt.goal, least)
             x = x + self.step * v
             d = (x[:, None] - self.obj_p[None]).norm(dim=-1)  # (B, N)
             if t < T1:

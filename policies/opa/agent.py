@@ -100,8 +100,7 @@ class OPAAgent:
         before = torch.tensor([[(least_srd or {}).get(n, float("inf")) for n in names + ["goal"]]])
         with torch.inference_mode():
             c_p, c_r, off = node_features(self.policy, *self.feature_tensors(scene.names))
-            passed, least = self.policy.pass_memory(agent, nt.pos_p, nt.pos_r, nt.goal, before)
-            v, a_p = self.policy.position_action(agent, nt.pos_p, nt.pos_r, c_p, nt.goal, passed=passed)
+            v, a_p, least = self.policy.position_step(agent, nt.pos_p, nt.pos_r, c_p, nt.goal, before)
             w, a_r = self.policy.rotation_action(agent, nt.rot_p, nt.rot_r, nt.rot_R, off, c_r)
         return Action(v[0].numpy().astype(float), w[0].numpy().astype(float),
                       dict(zip(names + ["goal"], a_p[0].tolist())), dict(zip(names + ["start", "goal"], a_r[0].tolist())),

@@ -33,8 +33,7 @@ def _rollout_min_dist(policy: OPAPolicy, start, goal, obj_p, obj_r, c_obj, use_o
     dmin = (x - obj_p).norm(dim=-1)
     least = None
     for _ in range(n_steps):
-        passed, least = policy.pass_memory(x, nodes_p, nodes_r, goal, least)
-        v, _ = policy.position_action(x, nodes_p, nodes_r, c, goal, passed=passed)
+        v, _, least = policy.position_step(x, nodes_p, nodes_r, c, goal, least)
         far = (goal - x).norm(dim=-1, keepdim=True) > step
         x = torch.where(far, x + step * v, goal)
         dmin = torch.minimum(dmin, (x - obj_p).norm(dim=-1))

@@ -217,16 +217,20 @@ class OPAPolicy(nn.Module):
             nodes_r = torch.cat([nodes_r[..., :-1], gd.unsqueeze(-1)], dim=-1)
         return self._size_relative_distance(agent, nodes_p, nodes_r)
 
+    @staticmethod
+    def _passed(srd, least_srd):
+        """(pass memory, least srd so far including this state) from the state's srd (goal LAST: its 0)."""
+        least = srd if least_srd is None else torch.minimum(least_srd, srd)
+        passed = srd - least
+        return torch.cat([passed[..., :-1], torch.zeros_like(passed[..., -1:])], dim=-1), least
+
     def pass_memory(self, agent, nodes_p, nodes_r, goal, least_srd=None):
         """One step of the pass memory: (passed (B, N), least srd so far including this state (B, N)).
 
         least_srd: the least size-relative distance to each position node before this state (None: a
         rollout's first state). passed = srd - least srd is 0 while the agent nears a node, > 0 once it
         has passed it; the goal's is 0 (the goal is where the motion ends, not an object to pass)."""
-        _, _, srd = self._pos_srd(agent, nodes_p, nodes_r, goal)
-        least = srd if least_srd is None else torch.minimum(least_srd, srd)
-        passed = srd - least
-        return torch.cat([passed[..., :-1], torch.zeros_like(passed[..., -1:])], dim=-1), least
+        return self._passed(self._pos_srd(agent, nodes_p, nodes_r, goal)[2], least_srd)
 
     def position_action(self, agent, nodes_p, nodes_r, c_p, goal, mask=None, passed=None):
         """Unit translation direction (B, d) and attention (B, N).
@@ -234,7 +238,18 @@ class OPAPolicy(nn.Module):
         agent (B, d); nodes_p (B, N, d); nodes_r (B, N) radii; c_p (B, N, Fp); goal (B, d); mask (B, N) bool;
         passed (B, N): the pass memory (`pass_memory`), used with config.pos_memory (None: nothing passed yet).
         The goal is the LAST node; with `goal_radius_scale` > 0 its radius is scaled with the goal distance."""
+        return self._position(agent, *self._pos_srd(agent, nodes_p, nodes_r, goal), c_p, goal, mask, passed)
+
+    def position_step(self, agent, nodes_p, nodes_r, c_p, goal, least_srd=None, mask=None):
+        """A rollout's step: `position_action` with the pass memory carried along, from one distance
+        computation. least_srd: as in `pass_memory` (None: the first state). Returns (direction (B, d),
+        attention (B, N), least srd so far including this state (B, N))."""
         rel, dist, srd = self._pos_srd(agent, nodes_p, nodes_r, goal)
+        passed, least = self._passed(srd, least_srd)
+        v, a = self._position(agent, rel, dist, srd, c_p, goal, mask, passed)
+        return v, a, least
+
+    def _position(self, agent, rel, dist, srd, c_p, goal, mask, passed):
         direction = rel / (dist.unsqueeze(-1) + 1e-9)
         to_goal = safe_normalize(goal - agent).unsqueeze(-2)
         goal_rel = (direction * to_goal).sum(-1)
