@@ -102,10 +102,9 @@ def position_trajectory(dim: int, seed: int, index: int, step: float = syn.DEFAU
     if long_range and rng.random() < BEYOND_END_FRACTION:
         j = long_range[0]
         along = BEYOND_END_ALONG[int(rng.random() < 0.5)]
-        p, r = syn.sample_object_near_path(rng, start, goal, along=along, **{**OBJECT_KW, "max_lateral": BEYOND_END_LATERAL})
-        other_p, other_r = placed[1 - j]
-        if np.linalg.norm(p - other_p) > r + other_r + 2 * DEFAULT_AGENT_RADIUS:  # reaches must not overlap
-            placed[j] = (p, r)
+        moved = syn.sample_object_near_path(rng, start, goal, along=along, **{**OBJECT_KW, "max_lateral": BEYOND_END_LATERAL})
+        if syn.reaches_apart(moved, placed[1 - j]):
+            placed[j] = moved
     (pa, ra), (pb, rb) = placed
     near, far = (syn.ATTRACT_SHELL[k] for k in syn.LONG_RANGE_KINDS)
     mix = [float(rng.uniform()) if k in syn.LONG_RANGE_KINDS and rng.random() < MIXED_SHELL_FRACTION else None

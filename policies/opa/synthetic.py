@@ -109,6 +109,11 @@ def sample_object_near_path(rng: np.random.Generator, start: np.ndarray, goal: n
     return p, radius
 
 
+def reaches_apart(a: Tuple[np.ndarray, float], b: Tuple[np.ndarray, float], agent_radius: float = DEFAULT_AGENT_RADIUS) -> bool:
+    """Whether two objects' reaches, (position, radius) each, do not overlap."""
+    return bool(np.linalg.norm(a[0] - b[0]) > a[1] + b[1] + 2 * agent_radius)
+
+
 def sample_two_objects(rng: np.random.Generator, start: np.ndarray, goal: np.ndarray,
                        agent_radius: float = DEFAULT_AGENT_RADIUS, tries: int = 20, **object_kw) -> List[Tuple[np.ndarray, float]]:
     """Two objects in the first and second half of the path (random order) whose reaches do not
@@ -118,7 +123,7 @@ def sample_two_objects(rng: np.random.Generator, start: np.ndarray, goal: np.nda
     for _ in range(tries):
         a = sample_object_near_path(rng, start, goal, agent_radius, along=(0.2, 0.45), **kw)
         b = sample_object_near_path(rng, start, goal, agent_radius, along=(0.55, 0.8), **kw)
-        if np.linalg.norm(a[0] - b[0]) > a[1] + b[1] + 2 * agent_radius:
+        if reaches_apart(a, b, agent_radius):
             break
         lo, hi = kw.get("radius_range", RADIUS_RANGE)
         kw["radius_range"] = (lo, max(lo, 0.85 * hi))
