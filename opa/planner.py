@@ -20,6 +20,11 @@ class Planner:
 
     MAX_KNOTS = 20
     ROT_STEP_RAD = 0.08  # largest orientation change per control step (1.6 rad/s at 20 Hz)
+    # A knot the arm cannot reach is replaced by the nearest pose it can, "nearest" as the IK ranks
+    # its iterates (`policies.planning.ik.SCORE_M_PER_RAD`): solved with orientation weighed the
+    # same, the carried object keeps its orientation and gives up position. With the can turned as
+    # preferred, the wrist at its limit moved CanInspection knots up to 0.18 m off the policy's pass.
+    FALLBACK_ORIENTATION_COST = 0.1
 
     def __init__(self, agent, ik, carried_name: str, carried_offset: Pose, plan_steps: int,
                  control_step_m: float = CONTROL_STEP_M) -> None:
@@ -83,10 +88,12 @@ class Planner:
         """Every knot the arm cannot reach replaced by the nearest pose it can (the policy's rollout
         may leave the workspace, the plan must not); start and goal stay as they are. A knot not
         reached is tried again as the protocol scores plans (`RETRY_ITERS`, from the rest pose too):
-        with one short try, knots the arm reaches were moved, up to 0.17 m."""
+        with one short try, knots the arm reaches were moved, up to 0.17 m. One still missed is
+        solved once more keeping its position first (FALLBACK_ORIENTATION_COST)."""
         from policies.planning.ik import RETRY_ITERS, reachable_poses
 
-        tcp, _ = reachable_poses(self.ik, [k * self.offset_inv for k in knots], q_start, retry_iters=RETRY_ITERS)
+        tcp, _ = reachable_poses(self.ik, [k * self.offset_inv for k in knots], q_start, retry_iters=RETRY_ITERS,
+                                 orientation_cost=self.FALLBACK_ORIENTATION_COST)
         return [knots[0]] + [t * self.offset for t in tcp[1:-1]] + [knots[-1]]
 
 

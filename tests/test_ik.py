@@ -77,6 +77,31 @@ def test_unreachable_target_is_flagged_with_best_effort():
     assert np.all(res.q >= ik.lower - 1e-9) and np.all(res.q <= ik.upper + 1e-9)
 
 
+def test_a_pose_missed_with_the_wrist_at_its_limit_keeps_its_position_with_the_fallback_weight():
+    """`reachable_poses(orientation_cost=)`: from joints with the wrist near its limit, a turn about
+    the tool axis is not reached; solved as usual (one radian weighed like one metre) the pose gives
+    up 6 cm of position to keep the orientation; solved again with orientation weighed 0.1 it keeps
+    the position within a few mm, and is the better pose by the solver's own score."""
+    from scipy.spatial.transform import Rotation
+
+    from policies.planning.ik import RETRY_ITERS, reachable_poses
+
+    ik = PandaIK(Pose(np.array([-0.615, 0.0, 0.0]), np.array([1.0, 0.0, 0.0, 0.0])))
+    q = np.array(REST_QPOS, dtype=float)
+    q[6] = 2.6  # joint 7's upper limit is 2.9
+    start = ik.fk(q)
+    target = start * Pose.from_rotation(Rotation.from_rotvec([0.0, 0.0, 1.2]), np.zeros(3))
+    plain, moved = reachable_poses(ik, [start, target], q, project_ends=True, retry_iters=RETRY_ITERS)
+    assert moved == 1 and plain[1].distance_to(target) > 0.03  # the case this test is about
+    kept, moved = reachable_poses(ik, [start, target], q, project_ends=True, retry_iters=RETRY_ITERS, orientation_cost=0.1)
+    assert moved == 1 and kept[1].distance_to(target) < 0.005
+    score = lambda p: p.distance_to(target) + 0.1 * p.angle_to(target)
+    assert score(kept[1]) < score(plain[1])
+    # a pose that is reached is kept exactly, whatever the fallback weight
+    same, moved = reachable_poses(ik, [start, start], q, project_ends=True, orientation_cost=0.1)
+    assert moved == 0 and same[1].distance_to(start) < 1e-12
+
+
 def test_bad_joint_vector_is_refused():
     ik = PandaIK()
     with pytest.raises(ValueError, match="7 finite arm angles"):

@@ -20,6 +20,9 @@ from opa_tasks.poses import Pose
 from policies.planning.panda_model import ARM_JOINTS, REST_QPOS, TCP_BODY, VELOCITY_LIMITS, load_panda_model
 
 
+SCORE_M_PER_RAD = 0.1  # how the solver ranks its iterates: 1 deg counts like 1.7 mm
+
+
 @dataclass(frozen=True)
 class IKResult:
     """q: joint angles (7,). reached: the target was met within the solver's reach tolerances."""
@@ -29,6 +32,11 @@ class IKResult:
     pos_err_m: float
     rot_err_rad: float
     iterations: int
+
+    @property
+    def score(self) -> float:
+        """Position error plus SCORE_M_PER_RAD x rotation error: the solver keeps its best iterate by this."""
+        return self.pos_err_m + SCORE_M_PER_RAD * self.rot_err_rad
 
 
 class PandaIK:
@@ -120,7 +128,7 @@ class PandaIK:
         it = 0
         for it in range(1, iters + 1):
             pos_err, rot_err = self._errors(target_base)
-            score = pos_err + 0.1 * rot_err  # 0.1 m per rad: 1 deg counts like 1.7 mm
+            score = pos_err + SCORE_M_PER_RAD * rot_err
             if score < best_score:
                 best_q, best_score, best_errs = self.configuration.q.copy(), score, (pos_err, rot_err)
             if pos_err < self.stop_pos_tol_m and rot_err < self.stop_rot_tol_rad:
@@ -130,7 +138,7 @@ class PandaIK:
             self.configuration.integrate_inplace(vel, self.dt)
         else:
             pos_err, rot_err = self._errors(target_base)
-            if pos_err + 0.1 * rot_err < best_score:
+            if pos_err + SCORE_M_PER_RAD * rot_err < best_score:
                 best_q, best_errs = self.configuration.q.copy(), (pos_err, rot_err)
         pos_err, rot_err = best_errs
         reached = pos_err <= self.reach_pos_tol_m and rot_err <= self.reach_rot_tol_rad
@@ -159,13 +167,17 @@ RETRY_ITERS = 300
 
 
 def reachable_poses(ik: PandaIK, poses: Sequence[Pose], q_start=None, *, project_ends: bool = False,
-                    max_iters: int = 60, retry_iters: Optional[int] = None) -> tuple:
+                    max_iters: int = 60, retry_iters: Optional[int] = None,
+                    orientation_cost: Optional[float] = None) -> tuple:
     """`poses` (world TCP) with every pose the arm cannot reach replaced by the nearest one it can:
     IK best effort from the previous pose's joints, then forward kinematics. The start is solved
     from `q_start` (default: the rest pose). A pose not reached within `max_iters` is tried once
     more with `retry_iters` (the QP's joint speed limits make long moves take many iterations).
     With `project_ends=False` the first and last pose are
-    kept as they are (a planner that must end exactly at its goal). Returns (poses, number moved)."""
+    kept as they are (a planner that must end exactly at its goal). orientation_cost: a pose still
+    not reached is solved once more with this orientation weight (the solver's default is 1, one
+    radian like one metre; lower keeps the position and gives up orientation first), and the better
+    of the two by `IKResult.score` is kept. Returns (poses, number moved)."""
     poses = list(poses)
     first = ik.solve(poses[0], q_start if q_start is not None else ik.rest_qpos)
     q, moved = first.q, 0
@@ -178,6 +190,8 @@ def reachable_poses(ik: PandaIK, poses: Sequence[Pose], q_start=None, *, project
         res = ik.solve(pose, q, max_iters)
         if not res.reached and retry_iters:  # from the same joints, then from the rest pose (another branch)
             res = min((ik.solve(pose, q0, retry_iters) for q0 in (q, ik.rest_qpos)), key=lambda r: (not r.reached, r.pos_err_m))
+        if not res.reached and orientation_cost is not None:
+            res = min(res, ik.solve(pose, q, retry_iters or max_iters, orientation_cost=orientation_cost), key=lambda r: r.score)
         q = res.q
         out.append(pose if res.reached else ik.fk(q))
         moved += int(not res.reached)
