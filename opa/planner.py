@@ -69,9 +69,7 @@ class Planner:
         # Optimise on at most MAX_KNOTS knots (SLSQP is cubic in their number), then resample to
         # one waypoint per control step.
         stride = max(1, int(np.ceil((len(nominal) - 1) / (self.MAX_KNOTS - 1))))
-        idx = list(range(0, len(nominal), stride))
-        if idx[-1] != len(nominal) - 1:
-            idx.append(len(nominal) - 1)
+        idx = sorted(set(range(0, len(nominal), stride)) | {len(nominal) - 1} | self._closest_approaches(graph, nominal))
         knots = self._reachable([nominal[i] for i in idx], q_start)
         n = len(knots) - 1
         if n <= 1:
@@ -83,6 +81,17 @@ class Planner:
             opt = list(project_to_goal(Trajectory.from_poses(knots), start, goal, limits).trajectory.poses())
         carried = interpolate_knots(opt, [(b - a) * self.sub for a, b in zip(idx[:-1], idx[1:])])
         return [c * self.offset_inv for c in carried]
+
+    def _closest_approaches(self, graph: SceneGraph, nominal: List[Pose]) -> set:
+        """Indices of the rollout's closest approach to every object: knots there keep what the
+        policy did near an object (a uniform stride cuts the tip of a swing toward one; CanInspection:
+        0.391 m from the inspector became 0.409 m)."""
+        objects = self.policy_graph(graph).nodes
+        if not objects or len(nominal) < 3:
+            return set()
+        p = np.array([q.p for q in nominal])
+        d = np.linalg.norm(p[:, None] - np.array([n.pose.p for n in objects])[None], axis=-1)
+        return {int(i) for i in d.argmin(axis=0) if 0 < i < len(nominal) - 1}
 
     def _reachable(self, knots: List[Pose], q_start) -> List[Pose]:
         """Every knot the arm cannot reach replaced by the nearest pose it can (the policy's rollout

@@ -185,6 +185,34 @@ def test_opa_planner_projects_knots_as_the_protocol_scores_them(train):
     assert sum(not r for r in reachable) <= 2, reachable  # the turn is mostly reachable: the test means something
 
 
+def test_opa_plan_keeps_the_rollouts_closest_approach_to_every_object():
+    """OPA's planner puts a knot at the rollout's closest approach to every object: with a uniform
+    stride alone, the tip of the swing toward the inspector in CanInspection new-1002 fell between
+    two knots and the plan passed 0.396 m from it where the policy passes 0.370 m."""
+    from opa.evaluation.perturbations import dataset_trials, resolve_source
+    from opa.planner import Planner
+    from opa.runner import load_agent
+    from policies.baselines import Budget, make_method
+
+    scenes, _ = build_scenes(TASK, 3, 0, "gt", None, steps=30)
+    train, new = scenes[0], next(sc for sc in scenes if sc.label == "new-1002")
+    agent = load_agent("opa_3d")
+    planner = Planner(agent, PandaIK(train.robot_base), train.planning.carried, train.planning.carried_offset, plan_steps=200)
+    method = make_method("opa", seed=0, agent=agent, planner=planner)
+    perts = dataset_trials(resolve_source("auto", TASK, train.preference), TASK, 1, train.preference)[0]
+    method.adapt(train.planning, perts, Budget(1.0, "work"))
+    ps = new.planning
+    plan = method.plan(ps).transformed(ps.carried_offset).positions
+    nominal = np.array([p.p for p in planner.nominal(ps.graph, ps.start * ps.carried_offset, ps.goal * ps.carried_offset)])
+    swung = False
+    for node in planner.policy_graph(ps.graph).nodes:
+        d_plan = np.linalg.norm(plan - node.pose.p, axis=1).min()
+        d_nominal = np.linalg.norm(nominal - node.pose.p, axis=1).min()
+        assert abs(d_plan - d_nominal) < 0.005, (node.name, d_plan, d_nominal)
+        swung |= node.name == "inspector" and d_nominal < 0.42
+    assert swung  # the rollout does swing in toward the inspector: the test means something
+
+
 def test_the_demo_screens_its_new_scenes_by_the_protocols_feasibility_rule(ik):
     """`opa demo` uses the same rule as `opa eval adaptation`: a new scene where no plan meets the
     preference is skipped. CanInspection new-105 (a demo candidate) is one: every oracle plan
