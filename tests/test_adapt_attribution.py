@@ -226,11 +226,12 @@ def test_demo_prints_and_records_the_attributed_object(tmp_path, capsys):
     assert main(["demo", "--no-perception", "--new-scenes", "1", "--no-video", "--out", str(tmp_path), "--adapt-objects", " , "]) == 2
 
 
-def test_hold_term_charges_only_coming_nearer_than_the_correction_ended(policy):
-    """AdaptConfig.hold_steps: past the correction's end the rollout pays for coming nearer to the
-    object than the human left it. Off (0, the authors' loss) it adds nothing; on, a feature that
-    passes deeper (strong attract, shell 0.25 reach) pays for it, one that passes outside the end
-    distance (repel) pays nothing, and a correction that pushes away from the object has no hold."""
+def test_hold_term_charges_a_closest_approach_other_than_where_the_correction_ended(policy):
+    """AdaptConfig.hold_steps: from the correction's end on, the rollout's closest approach to the
+    object should be where the human left it. Off (0, the authors' loss) it adds nothing; on, a
+    feature that passes deeper (strong attract, shell 0.25 reach) pays for it, and so does one that
+    stays outside the end distance (repel, >= 1 reach; the end is at 0.7); a correction that pushes
+    away from the object has no hold."""
     from policies.opa.adapt import AdaptationProblem
     from policies.opa.encoding import SceneTensors
 
@@ -258,11 +259,40 @@ def test_hold_term_charges_only_coming_nearer_than_the_correction_ended(policy):
         return float(objective)
 
     assert loss(toward, 4, "strong_attract") > loss(toward, 0, "strong_attract") + 1e-3
-    assert loss(toward, 4, "repel") == pytest.approx(loss(toward, 0, "repel"), abs=1e-6)
+    assert loss(toward, 4, "repel") > loss(toward, 0, "repel") + 1e-3
     for kind in c_p:
         assert loss(away, 4, kind) == pytest.approx(loss(away, 0, kind), abs=1e-6)
     with pytest.raises(ValueError, match="hold_steps"):
         AdaptConfig(hold_steps=-1)
+
+
+def test_the_adapted_pass_comes_as_near_as_the_human_left_it():
+    """ScanItem's training scene with every shipped correction (the human lets go 0.25 m from the
+    scanner): the adapted policy's own rollout passes where the correction ended, not farther. With
+    the hold charging only "nearer", the profile's approach rate picked the far end of the long-range
+    segment and every pass was 2.7-4.3 cm farther."""
+    from opa.evaluation.perturbations import dataset_trials, resolve_source
+    from opa.evaluation.scenes import build_scenes
+    from opa.runner import load_agent
+    from policies.budget import Budget
+
+    task = "OPA-ScanItem-v1"
+    (train,), _ = build_scenes(task, 0, 0, "gt", None, steps=16)
+    ps = train.planning
+    trials = dataset_trials(resolve_source("auto", task, train.preference), task, 3, train.preference)
+    graph = SceneGraph(tuple(n for n in ps.graph.nodes if n.name != ps.carried), ps.graph.source, ps.graph.step)
+    scanner = next(n for n in graph.nodes if n.name == "scanner").pose.p
+    start, goal = ps.start * ps.carried_offset, ps.goal * ps.carried_offset
+    agent = load_agent("opa_3d")
+    gaps = []
+    for t in range(3):
+        pert = trials[t][0].in_carried_frame()
+        agent.reset(start, goal, forget_features=True)
+        res = adapt(agent, graph, pert, Budget(1.0, "work"))
+        assert res.attributed == ("scanner",), res.attributed
+        passed = min(np.linalg.norm(q.p - scanner) for q in agent.rollout(start, goal, graph, 150))
+        gaps.append(passed - np.linalg.norm(pert.end.p - scanner))
+    assert max(gaps) < 0.015 and min(gaps) > -0.04, gaps
 
 
 def test_a_correction_that_asks_no_orientation_leaves_the_rotation_features(policy):

@@ -13,10 +13,12 @@ Losses, per candidate and random restart (the two parts are separate problems wi
       (the authors' distance-to-object profile: it asks for the preferred *distance*, not for the
       world-frame path, which is what carries over to a new scene). Our addition: the rollout goes on
       `hold_steps` steps past the correction's end and, for an object the correction brought the
-      robot nearer to, pays mean_t relu(|x*_{T-1} - o| - |x_t - o|), coming nearer than the human
-      left it (the profile alone does not say "stop there": an adapted pass matched it and went on
-      into the object). A correction that pushes away from an object says nothing of this kind.
-      Attribution compares the profile part alone.
+      robot nearer to, pays | min_t |x_t - o| - |x*_{T-1} - o| | over the correction's last state
+      and those steps: its closest approach should be where the human left it. (The profile alone
+      does not say "stop there": an adapted pass matched it and went on into the object. Charging
+      only "nearer" let the profile's approach rate pick a pass farther than the human left it:
+      ScanItem 3-4 cm farther with every shipped correction.) A correction that pushes away from an
+      object says nothing of this kind. Attribution compares the profile part alone.
   rotation: at the correction's states x*_0..x*_{T-2} the desired orientation should be the final
       one: L_R = mean_t rot_loss(w(x*_t), R*) (3-D: 2 - <x,x*> - <y,y*>; 2-D: 1 - <w,w*>).
 
@@ -246,22 +248,24 @@ class AdaptationProblem:
                                  self.fixed[2][None].expand(G * R, -1, -1))
         x = self.xs[0][None].expand(G * R, -1)
         T1 = len(self.xs) - 1
-        prof = hold = 0.0
+        prof = 0.0
         # open-loop, differentiable rollout (every object acts on every step): T-1 steps along the
-        # correction, then hold_steps past its end, where it may come no nearer than the human left it
-        least = None
+        # correction, then hold_steps past its end; from its end on, the rollout's closest approach
+        # should be where the human left it
+        least = closest = None
         for t in range(T1 + self.cfg.hold_steps):
             v, _, least = self.policy.position_step(x, nt.pos_p, nt.pos_r, fp, nt.goal, least)
             x = x + self.step * v
             d = (x[:, None] - self.obj_p[None]).norm(dim=-1)  # (B, N)
             if t < T1:
                 prof = prof + (d - self.gt_dist[t][None]).abs()
-            else:
-                hold = hold + torch.relu(self.gt_dist[-1][None] - d)
+            if t >= T1 - 1:
+                closest = d if closest is None else torch.minimum(closest, d)
         prof = prof / T1
+        hold = (closest - self.gt_dist[-1][None]).abs() if self.cfg.hold_steps > 0 else 0.0
         m = self.mask.float()[:, None].expand(G, R, self.N).reshape(G * R, self.N)
         per_group = lambda per_object: ((per_object * m).sum(-1) / m.sum(-1)).reshape(G, R)
-        return per_group(prof + self.approached * hold / max(1, self.cfg.hold_steps)), per_group(prof)
+        return per_group(prof + self.approached * hold), per_group(prof)
 
     def rotation_losses(self, c_r: torch.Tensor, off: torch.Tensor) -> torch.Tensor:
         """Desired orientation at x*_0..x*_{T-2} vs the final orientation; (G, R)."""
