@@ -7,6 +7,7 @@ import numpy as np
 
 from opa_tasks.poses import Pose
 from perception.scene_graph import SceneGraph
+from policies.planning.ik import SCORE_M_PER_RAD
 
 CONTROL_STEP_M = 0.01  # distance per control step: 0.2 m/s at ManiSkill's 20 Hz control
 
@@ -21,10 +22,10 @@ class Planner:
     MAX_KNOTS = 20
     ROT_STEP_RAD = 0.08  # largest orientation change per control step (1.6 rad/s at 20 Hz)
     # A knot the arm cannot reach is replaced by the nearest pose it can, "nearest" as the IK ranks
-    # its iterates (`policies.planning.ik.SCORE_M_PER_RAD`): solved with orientation weighed the
-    # same, the carried object keeps its orientation and gives up position. With the can turned as
-    # preferred, the wrist at its limit moved CanInspection knots up to 0.18 m off the policy's pass.
-    FALLBACK_ORIENTATION_COST = 0.1
+    # its iterates: solved with orientation weighed the same as position, the carried object keeps
+    # its orientation and gives up position. With the can turned as preferred, the wrist at its
+    # limit moved CanInspection knots up to 0.18 m off the policy's pass.
+    FALLBACK_ORIENTATION_COST = SCORE_M_PER_RAD
 
     def __init__(self, agent, ik, carried_name: str, carried_offset: Pose, plan_steps: int,
                  control_step_m: float = CONTROL_STEP_M) -> None:

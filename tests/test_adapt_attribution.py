@@ -273,6 +273,7 @@ def test_the_adapted_pass_comes_as_near_as_the_human_left_it():
     segment and every pass was 2.7-4.3 cm farther."""
     from opa.evaluation.perturbations import dataset_trials, resolve_source
     from opa.evaluation.scenes import build_scenes
+    from opa.planner import Planner
     from opa.runner import load_agent
     from policies.budget import Budget
 
@@ -280,10 +281,10 @@ def test_the_adapted_pass_comes_as_near_as_the_human_left_it():
     (train,), _ = build_scenes(task, 0, 0, "gt", None, steps=16)
     ps = train.planning
     trials = dataset_trials(resolve_source("auto", task, train.preference), task, 3, train.preference)
-    graph = SceneGraph(tuple(n for n in ps.graph.nodes if n.name != ps.carried), ps.graph.source, ps.graph.step)
+    agent = load_agent("opa_3d")
+    graph = Planner(agent, None, ps.carried, ps.carried_offset, 1).policy_graph(ps.graph)
     scanner = next(n for n in graph.nodes if n.name == "scanner").pose.p
     start, goal = ps.start * ps.carried_offset, ps.goal * ps.carried_offset
-    agent = load_agent("opa_3d")
     gaps = []
     for t in range(3):
         pert = trials[t][0].in_carried_frame()
