@@ -79,9 +79,25 @@ class Planner:
             dp = np.linalg.norm(np.diff([p.p for p in knots], axis=0), axis=1)
             limits = StepLimits(max(1.25 * stride * step_m, 1.1 * float(dp.max()), 1.5 * start.distance_to(goal) / n),
                                 float(min(max(stride * self.sub * self.ROT_STEP_RAD, 1.5 * start.angle_to(goal) / n), 3.0)))
-            opt = list(project_to_goal(Trajectory.from_poses(knots), start, goal, limits).trajectory.poses())
-        carried = interpolate_knots(opt, [(b - a) * self.sub for a, b in zip(idx[:-1], idx[1:])])
+            # Where the policy itself turns faster than that, the plan may too (and slows down to):
+            # a carry that starts 2.6 rad from the preferred orientation next to the object turns
+            # before it passes it, not 0.33 m later (CanInspection).
+            turns = np.array([a.angle_to(b) for a, b in zip(knots[:-1], knots[1:])])
+            rot = np.minimum(np.maximum(limits.rotation_rad, 1.1 * turns), 3.0)
+            opt = list(project_to_goal(Trajectory.from_poses(knots), start, goal, limits, rotation_limits=rot).trajectory.poses())
+        carried = interpolate_knots(opt, self._retimed([(b - a) * self.sub for a, b in zip(idx[:-1], idx[1:])], opt))
         return [c * self.offset_inv for c in carried]
+
+    def _retimed(self, counts: List[int], knots: List[Pose]) -> List[int]:
+        """Control steps per knot gap: at least enough that none turns more than ROT_STEP_RAD (the arm
+        slows down where the plan turns fast), the extra steps cut in proportion where they would
+        take the plan past `plan_steps` (the episode must still reach the goal; the arm turns faster)."""
+        want = [max(c, int(np.ceil(a.angle_to(b) / self.ROT_STEP_RAD))) for c, a, b in zip(counts, knots[:-1], knots[1:])]
+        extra = [w - c for w, c in zip(want, counts)]
+        room = max(0, self.plan_steps - sum(counts))
+        if sum(extra) > room:
+            extra = [int(e * room / sum(extra)) for e in extra]
+        return [c + e for c, e in zip(counts, extra)]
 
     def _closest_approaches(self, graph: SceneGraph, nominal: List[Pose]) -> set:
         """Indices of the rollout's closest approach to every object: knots there keep what the

@@ -213,6 +213,35 @@ def test_opa_plan_keeps_the_rollouts_closest_approach_to_every_object():
     assert swung  # the rollout does swing in toward the inspector: the test means something
 
 
+def test_opa_plan_turns_where_the_policy_turns_and_slows_down_to():
+    """Where the policy turns faster than the planner's default turn rate, the plan follows it and
+    takes more control steps instead (none turns more than ROT_STEP_RAD). CanInspection new-2002
+    (run seed 1) starts next to the inspector with the can 2.6 rad from the preferred orientation:
+    the policy turns at once, the plan turned 0.08 rad per cm and passed the inspector 1.5 rad off."""
+    from opa.evaluation.perturbations import dataset_trials, resolve_source
+    from opa.planner import Planner
+    from opa.runner import load_agent
+    from policies.baselines import Budget, make_method
+
+    scenes, _ = build_scenes(TASK, 3, 1, "gt", None, steps=30)
+    train, new = scenes[0], next(sc for sc in scenes if sc.label == "new-2002")
+    agent = load_agent("opa_3d")
+    planner = Planner(agent, PandaIK(train.robot_base), train.planning.carried, train.planning.carried_offset, plan_steps=200)
+    method = make_method("opa", seed=0, agent=agent, planner=planner)
+    perts = dataset_trials(resolve_source("auto", TASK, train.preference), TASK, 1, train.preference)[0]
+    method.adapt(train.planning, perts, Budget(1.0, "work"))
+    ps = new.planning
+    tcp = planner.plan(ps.graph, ps.start, ps.goal, new.start_qpos)
+    plan = [t * ps.carried_offset for t in tcp]
+    nominal = planner.nominal(ps.graph, ps.start * ps.carried_offset, ps.goal * ps.carried_offset)
+    insp = next(n for n in ps.graph.nodes if n.name == "inspector").pose.p
+    k = int(np.argmin([np.linalg.norm(q.p - insp) for q in nominal]))
+    assert nominal[0].angle_to(nominal[k]) > 2.0  # the policy does turn a lot before it passes: the test means something
+    near = min(plan, key=lambda q: np.linalg.norm(q.p - nominal[k].p))
+    assert np.linalg.norm(near.p - nominal[k].p) < 0.02 and near.angle_to(nominal[k]) < 0.2, near.angle_to(nominal[k])
+    assert max(a.angle_to(b) for a, b in zip(plan[:-1], plan[1:])) <= Planner.ROT_STEP_RAD + 1e-6
+
+
 def test_the_demo_screens_its_new_scenes_by_the_protocols_feasibility_rule(ik):
     """`opa demo` uses the same rule as `opa eval adaptation`: a new scene where no plan meets the
     preference is skipped. CanInspection new-105 (a demo candidate) is one: every oracle plan

@@ -62,6 +62,30 @@ def test_projection_enforces_tight_step_limits():
     _check_limits(res.trajectory, limits)
 
 
+def test_per_step_rotation_limits_let_the_plan_turn_where_the_nominal_turns():
+    """A step given a larger rotation limit may turn as fast as the nominal does there; every other
+    step keeps its own limit (the OPA planner slows down to turn where the policy turns)."""
+    T = 25
+    line = straight_line(START, Pose(GOAL.p, START.q), T)
+    twist = Rotation.from_euler("z", np.where(np.arange(T) >= 1, 1.5, 0.0)[:, None])  # all in the first step
+    nominal = Trajectory(line.positions, (twist * Rotation.from_matrix(line.rotations)).as_matrix())
+    goal = nominal.poses()[-1]
+    limits = StepLimits(0.05, 0.12)
+    per_step = np.full(T - 1, 0.12)
+    per_step[0] = 1.6
+    fast = project_to_goal(nominal, START, goal, limits, rotation_limits=per_step)
+    slow = project_to_goal(nominal, START, goal, limits)
+    _, dr_fast = fast.trajectory.step_sizes()
+    _, dr_slow = slow.trajectory.step_sizes()
+    assert fast.feasible and slow.feasible
+    assert dr_fast[0] > 1.4 and np.all(dr_fast <= per_step * 1.02 + 1e-6), dr_fast
+    assert dr_slow.max() <= 0.12 * 1.02 + 1e-6 and dr_slow[0] < 0.2  # without: the twist is spread out
+    with pytest.raises(ValueError, match="rotation_limits must be 24 values"):
+        project_to_goal(nominal, START, goal, limits, rotation_limits=per_step[:-1])
+    with pytest.raises(ValueError, match=r"rotation_limits must be .* in \(0, pi\)"):
+        project_to_goal(nominal, START, goal, limits, rotation_limits=np.full(T - 1, 4.0))
+
+
 def test_unreachable_goal_is_a_clear_error():
     with pytest.raises(ValueError, match="cannot reach"):
         project_to_goal(straight_line(START, GOAL, 5), START, GOAL, StepLimits(0.01, 0.5))

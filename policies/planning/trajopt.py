@@ -180,9 +180,17 @@ class _Problem:
     """Packs interior waypoints into one vector and evaluates cost / constraints (cached per x)."""
 
     def __init__(self, start: Pose, goal: Pose, steps: int, limits: StepLimits,
-                 cost: Callable[[torch.Tensor, torch.Tensor], torch.Tensor], q_ref: np.ndarray):
+                 cost: Callable[[torch.Tensor, torch.Tensor], torch.Tensor], q_ref: np.ndarray,
+                 rotation_limits: Optional[np.ndarray] = None):
         self.T = steps
         self.limits = limits
+        # per step (T - 1,): the rotation limit of each step (default: limits.rotation_rad for all)
+        if rotation_limits is None:
+            self.rot_lim = np.full(steps - 1, limits.rotation_rad)
+            self._k2 = np.full(steps - 1, np.cos(limits.rotation_rad / 2.0) ** 2)
+        else:
+            self.rot_lim = np.asarray(rotation_limits, dtype=float)
+            self._k2 = np.cos(self.rot_lim / 2.0) ** 2
         self.cost = cost
         qs, qg = start.q.copy(), goal.q.copy()
         # put the fixed end quaternions in the hemisphere of their neighbours' reference
@@ -239,7 +247,7 @@ class _Problem:
         c_pos = self.limits.translation_m ** 2 - (d * d).sum(1)
         dots = (q[:-1] * q[1:]).sum(1)
         n0, n1 = (q[:-1] ** 2).sum(1), (q[1:] ** 2).sum(1)
-        c_rot = dots ** 2 - np.cos(self.limits.rotation_rad / 2.0) ** 2 * n0 * n1
+        c_rot = dots ** 2 - self._k2 * n0 * n1
         return np.concatenate([c_pos, c_rot])
 
     def unit(self, x: np.ndarray) -> np.ndarray:
@@ -262,7 +270,6 @@ class _Problem:
         T, n = self.T, self.n_interior()
         J = np.zeros((2 * (T - 1), 7 * n))
         d = np.diff(p, axis=0)
-        k2 = np.cos(self.limits.rotation_rad / 2.0) ** 2
         for t in range(T - 1):  # constraint between waypoint t and t+1
             for i, sign in ((t, 2.0), (t + 1, -2.0)):  # d c_pos / d p_i
                 if 1 <= i <= T - 2:
@@ -271,9 +278,9 @@ class _Problem:
             dot, na, nb = a @ b, a @ a, b @ b
             r = T - 1 + t
             if 1 <= t <= T - 2:
-                J[r, 3 * n + 4 * (t - 1): 3 * n + 4 * t] = 2 * dot * b - 2 * k2 * nb * a
+                J[r, 3 * n + 4 * (t - 1): 3 * n + 4 * t] = 2 * dot * b - 2 * self._k2[t] * nb * a
             if 1 <= t + 1 <= T - 2:
-                J[r, 3 * n + 4 * t: 3 * n + 4 * (t + 1)] = 2 * dot * a - 2 * k2 * na * b
+                J[r, 3 * n + 4 * t: 3 * n + 4 * (t + 1)] = 2 * dot * a - 2 * self._k2[t] * na * b
         return J
 
 
@@ -293,23 +300,26 @@ def _solve(problem: _Problem, p_init: np.ndarray, q_init: np.ndarray, max_iter: 
     traj = Trajectory(p, _quat_to_matrix_torch(torch.as_tensor(q)).numpy())
     dp, dr = traj.step_sizes()
     ex_p = float(max(0.0, (dp - problem.limits.translation_m).max(initial=0.0)))
-    ex_r = float(max(0.0, (dr - problem.limits.rotation_rad).max(initial=0.0)))
+    over_r = dr - problem.rot_lim
+    ex_r = float(max(0.0, over_r.max(initial=0.0)))
     # 2 % slack: SLSQP meets inequalities only up to its tolerance
-    feasible = ex_p <= 0.02 * problem.limits.translation_m + 1e-6 and ex_r <= 0.02 * problem.limits.rotation_rad + 1e-6
+    feasible = ex_p <= 0.02 * problem.limits.translation_m + 1e-6 and bool((over_r <= 0.02 * problem.rot_lim + 1e-6).all())
     obj = problem.fun(x) if problem.T > 2 else float("nan")
     return TrajOptResult(traj, res_success, feasible, msg, nit, obj, ex_p, ex_r, problem.evaluations)
 
 
-def _check_reachable(start: Pose, goal: Pose, steps: int, limits: StepLimits) -> None:
+def _check_reachable(start: Pose, goal: Pose, steps: int, limits: StepLimits,
+                     rotation_limits: Optional[np.ndarray] = None) -> None:
     if steps < 2:
         raise ValueError(f"a trajectory needs at least 2 steps, got steps={steps}")
     n = steps - 1
     if start.distance_to(goal) > n * limits.translation_m + 1e-9:
         raise ValueError(f"goal is {start.distance_to(goal):.3f} m away but {n} steps of at most "
                          f"{limits.translation_m:.3f} m cannot reach it; raise steps or StepLimits.translation_m")
-    if start.angle_to(goal) > n * limits.rotation_rad + 1e-9:
-        raise ValueError(f"goal is {start.angle_to(goal):.3f} rad away but {n} steps of at most "
-                         f"{limits.rotation_rad:.3f} rad cannot reach it; raise steps or StepLimits.rotation_rad")
+    turn = n * limits.rotation_rad if rotation_limits is None else float(np.sum(rotation_limits))
+    if start.angle_to(goal) > turn + 1e-9:
+        raise ValueError(f"goal is {start.angle_to(goal):.3f} rad away but {n} steps turning at most "
+                         f"{turn:.3f} rad in all cannot reach it; raise steps or the rotation limits")
 
 
 def smoothness_cost(positions: torch.Tensor, rotations: torch.Tensor, length_scale_m: float,
@@ -322,15 +332,24 @@ def smoothness_cost(positions: torch.Tensor, rotations: torch.Tensor, length_sca
 
 
 def project_to_goal(nominal: Trajectory | Sequence[Pose], start: Pose, goal: Pose, limits: StepLimits, *,
-                    rotation_weight_m_per_rad: float = 0.1, max_iter: int = 200, tol: float = 1e-9) -> TrajOptResult:
+                    rotation_weight_m_per_rad: float = 0.1, max_iter: int = 200, tol: float = 1e-9,
+                    rotation_limits: Optional[Sequence[float]] = None) -> TrajOptResult:
     """Closest trajectory to `nominal` (same length) that starts at `start`, ends at `goal` and obeys `limits`.
 
     Cost: mean over waypoints of ||p_t - p_nom_t||^2 + w^2 * (chordal rotation distance)^2, where w
     (`rotation_weight_m_per_rad`) says how many metres of deviation one radian is worth.
+    rotation_limits: the largest rotation (rad) of each of the T - 1 steps, in place of
+    `limits.rotation_rad` for all of them (a plan that turns faster in some steps than in others).
     """
     nom = nominal if isinstance(nominal, Trajectory) else Trajectory.from_poses(nominal)
     T = len(nom)
-    _check_reachable(start, goal, T, limits)
+    rot_lim = None
+    if rotation_limits is not None:
+        rot_lim = np.asarray(rotation_limits, dtype=float)
+        if rot_lim.shape != (T - 1,) or not np.all((rot_lim > 0) & (rot_lim < np.pi)):
+            raise ValueError(f"project_to_goal rotation_limits must be {T - 1} values in (0, pi) radians "
+                             f"(one per step of the {T}-waypoint nominal), got {np.round(rot_lim, 4).tolist()}")
+    _check_reachable(start, goal, T, limits, rot_lim)
     p_nom = torch.as_tensor(nom.positions)
     R_nom = torch.as_tensor(nom.rotations)
     w2 = rotation_weight_m_per_rad ** 2
@@ -343,7 +362,7 @@ def project_to_goal(nominal: Trajectory | Sequence[Pose], start: Pose, goal: Pos
     # initial guess: the nominal with its end errors spread along the path
     init = bend_to_ends(nom, start, goal)
     q_init = _aligned_quats(init.rotations)
-    problem = _Problem(start, goal, T, limits, cost, q_init)
+    problem = _Problem(start, goal, T, limits, cost, q_init, rot_lim)
     return _solve(problem, init.positions, q_init, max_iter, tol)
 
 
