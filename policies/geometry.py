@@ -17,16 +17,34 @@ def safe_normalize(v: torch.Tensor, dim: int = -1) -> torch.Tensor:
     return v / torch.sqrt((v * v).sum(dim=dim, keepdim=True) + EPS)
 
 
-def quat_wxyz_to_matrix(q: torch.Tensor) -> torch.Tensor:
-    """(..., 4) quaternions, wxyz, any non-zero norm -> (..., 3, 3) rotation matrices."""
-    q = safe_normalize(q)
-    w, x, y, z = q.unbind(-1)
-    rows = [
-        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
+def _quadratic_form() -> torch.Tensor:
+    """(16, 9): R - I (row-major) of a unit quaternion as a linear map of its products q_a q_b."""
+    w, x, y, z = range(4)
+    terms = [  # entry of R - I: (coefficient, a, b) of its products
+        [(-2, y, y), (-2, z, z)], [(2, x, y), (-2, w, z)], [(2, x, z), (2, w, y)],
+        [(2, x, y), (2, w, z)], [(-2, x, x), (-2, z, z)], [(2, y, z), (-2, w, x)],
+        [(2, x, z), (-2, w, y)], [(2, y, z), (2, w, x)], [(-2, x, x), (-2, y, y)],
     ]
-    return torch.stack(rows, dim=-1).reshape(q.shape[:-1] + (3, 3))
+    M = torch.zeros(16, 9)
+    for k, entry in enumerate(terms):
+        for c, a, b in entry:
+            M[4 * a + b, k] = c
+    return M
+
+
+_QUAT_FORM = _quadratic_form()
+_EYE_FLAT = torch.eye(3).reshape(9)
+
+
+def quat_wxyz_to_matrix(q: torch.Tensor) -> torch.Tensor:
+    """(..., 4) quaternions, wxyz, any non-zero norm -> (..., 3, 3) rotation matrices.
+
+    One product matrix and one matmul (not nine expressions of the components): the policy turns
+    every node's offset into a matrix at every step, and each small torch op costs microseconds."""
+    q = safe_normalize(q)
+    outer = (q.unsqueeze(-1) * q.unsqueeze(-2)).reshape(q.shape[:-1] + (16,))
+    form = _QUAT_FORM.to(q.dtype)
+    return (outer @ form + _EYE_FLAT.to(q.dtype)).reshape(q.shape[:-1] + (3, 3))
 
 
 def matrix_to_6d(R: torch.Tensor) -> torch.Tensor:

@@ -34,6 +34,42 @@ def test_save_load_roundtrip_gives_identical_outputs(tmp_path):
     assert torch.equal(v1, v2) and torch.equal(a1, a2)
 
 
+def test_frozen_relation_network_is_the_trained_one_and_follows_every_weight_update():
+    """Acting and adapting run f1 and f2 as one fused MLP; it must be the same function as the
+    two MLPs training differentiates, before and after an optimiser step changes the weights."""
+    pol = OPAPolicy(PolicyConfig(dim=3, layers=2), seed=5)
+    net = pol.rot_net
+    with torch.no_grad():  # the last attention layer starts at 0: give it weights to compare
+        net.attn[-1].weight.normal_()
+    x = torch.randn(4, 6, net.edge[0].in_features)
+    mask = torch.rand(4, 6) > 0.2
+    opt = torch.optim.Adam(net.parameters(), lr=0.1)
+    for _ in range(2):
+        e_t, a_t = net(x, mask)  # trainable: the two MLPs
+        with torch.no_grad():
+            e_f, a_f = net(x, mask)  # frozen: fused
+        assert torch.allclose(e_f, e_t, rtol=1e-5, atol=1e-5) and torch.allclose(a_f, a_t, rtol=1e-5, atol=1e-6)
+        (e_t.square().mean() + a_t[..., 0].mean()).backward()
+        opt.step()
+        opt.zero_grad()
+    for p in net.parameters():  # adaptation: weights frozen, gradients through the input only
+        p.requires_grad_(False)
+    xg = x.clone().requires_grad_(True)
+    e, a = net(xg, mask)
+    (e.sum() + a[..., 0].sum()).backward()
+    assert xg.grad is not None and torch.isfinite(xg.grad).all() and xg.grad.abs().sum() > 0
+
+
+def test_quaternion_matrices_match_scipy():
+    from scipy.spatial.transform import Rotation
+
+    from policies.geometry import quat_wxyz_to_matrix
+
+    q = torch.randn(50, 4, dtype=torch.float64)
+    ref = Rotation.from_quat(q.numpy()[:, [1, 2, 3, 0]]).as_matrix()  # scipy is xyzw
+    assert np.abs(quat_wxyz_to_matrix(q).numpy() - ref).max() < 1e-6
+
+
 def test_config_that_does_not_match_weights_is_rejected_naming_the_field(tmp_path):
     pol = OPAPolicy(PolicyConfig(dim=3))
     f = save_policy(pol, tmp_path / "p.pt", {}, {})

@@ -35,7 +35,7 @@ own adaptable (c_P, c_R, offset), initialised by `ignore_features()`:
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, fields
-from typing import Any, Dict, Mapping, Optional, Tuple
+from typing import Any, Dict, List, Mapping, Optional, Tuple
 
 import numpy as np
 import torch
@@ -164,10 +164,45 @@ class RelationNetwork(nn.Module):
         nn.init.zeros_(self.attn[-1].weight)
         nn.init.zeros_(self.attn[-1].bias)
         self.attn_scale = 1.0
+        self._fused: Optional[Tuple[tuple, list]] = None  # (weight versions, fused layers): see _fused_layers
+
+    def _linear_pairs(self) -> List[Tuple[nn.Linear, nn.Linear]]:
+        return [(a, b) for a, b in zip(self.edge, self.attn) if isinstance(a, nn.Linear)]
+
+    def _weights(self) -> List[torch.Tensor]:
+        # not self.parameters(): that walks the module tree, a cost paid at every step of every rollout
+        return [t for a, b in self._linear_pairs() for t in (a.weight, a.bias, b.weight, b.bias)]
+
+    def _frozen(self, weights: List[torch.Tensor]) -> bool:
+        """No gradient can reach the weights: acting, evaluating, adapting (features only)."""
+        return not torch.is_grad_enabled() or not any(w.requires_grad for w in weights)
+
+    def _fused_layers(self, weights: List[torch.Tensor]) -> list:
+        """f1 and f2 as one MLP, each layer's weights stacked (block-diagonal past the first): half the
+        small matmuls per call, the same function. Rebuilt whenever a weight changes (its version)."""
+        key = tuple((w.data_ptr(), w._version) for w in weights)
+        if self._fused is None or self._fused[0] != key:
+            # plain tensors even when first called under inference_mode: adaptation differentiates through them
+            with torch.inference_mode(False), torch.no_grad():
+                lins = self._linear_pairs()
+                layers = [(torch.cat([lins[0][0].weight, lins[0][1].weight]), torch.cat([lins[0][0].bias, lins[0][1].bias]))]
+                layers += [(torch.block_diag(a.weight, b.weight), torch.cat([a.bias, b.bias])) for a, b in lins[1:]]
+            self._fused = (key, layers)
+        return self._fused[1]
 
     def forward(self, x: torch.Tensor, mask: Optional[torch.Tensor]) -> Tuple[torch.Tensor, torch.Tensor]:
-        e = self.edge(x)
-        logit = self.attn(x).squeeze(-1) * self.attn_scale if self.attn_scale != 1.0 else self.attn(x).squeeze(-1)
+        weights = self._weights()
+        if self._frozen(weights):
+            layers = self._fused_layers(weights)
+            h = x
+            for w, b in layers[:-1]:
+                h = nn.functional.silu(nn.functional.linear(h, w, b))
+            out = nn.functional.linear(h, *layers[-1])
+            e, logit = out[..., :-1], out[..., -1]
+        else:
+            e, logit = self.edge(x), self.attn(x).squeeze(-1)
+        if self.attn_scale != 1.0:
+            logit = logit * self.attn_scale
         if mask is not None:
             logit = logit.masked_fill(~mask, _MASKED_LOGIT)
         return e, torch.softmax(logit, dim=-1)
