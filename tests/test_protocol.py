@@ -185,22 +185,29 @@ def test_opa_planner_projects_knots_as_the_protocol_scores_them(train):
     assert sum(not r for r in reachable) <= 2, reachable  # the turn is mostly reachable: the test means something
 
 
-def test_opa_plan_keeps_the_rollouts_closest_approach_to_every_object():
-    """OPA's planner puts a knot at the rollout's closest approach to every object: with a uniform
-    stride alone, the tip of the swing toward the inspector in CanInspection new-1002 fell between
-    two knots and the plan passed 0.396 m from it where the policy passes 0.370 m."""
+def _opa_adapted_to_the_shipped_correction(seed: int, label: str):
+    """(new scene `label` of run seed `seed`, OPA's planner, the OPA method) after adapting to the
+    shipped correction of trial 0 (work budget: deterministic), as `opa eval adaptation` does."""
     from opa.evaluation.perturbations import dataset_trials, resolve_source
     from opa.planner import Planner
     from opa.runner import load_agent
     from policies.baselines import Budget, make_method
 
-    scenes, _ = build_scenes(TASK, 3, 0, "gt", None, steps=30)
-    train, new = scenes[0], next(sc for sc in scenes if sc.label == "new-1002")
+    scenes, _ = build_scenes(TASK, 3, seed, "gt", None, steps=30)
+    train, new = scenes[0], next(sc for sc in scenes if sc.label == label)
     agent = load_agent("opa_3d")
     planner = Planner(agent, PandaIK(train.robot_base), train.planning.carried, train.planning.carried_offset, plan_steps=200)
     method = make_method("opa", seed=0, agent=agent, planner=planner)
     perts = dataset_trials(resolve_source("auto", TASK, train.preference), TASK, 1, train.preference)[0]
     method.adapt(train.planning, perts, Budget(1.0, "work"))
+    return new, planner, method
+
+
+def test_opa_plan_keeps_the_rollouts_closest_approach_to_every_object():
+    """OPA's planner puts a knot at the rollout's closest approach to every object: with a uniform
+    stride alone, the tip of the swing toward the inspector in CanInspection new-1002 fell between
+    two knots and the plan passed 0.396 m from it where the policy passes 0.370 m."""
+    new, planner, method = _opa_adapted_to_the_shipped_correction(0, "new-1002")
     ps = new.planning
     plan = method.plan(ps).transformed(ps.carried_offset).positions
     nominal = np.array([p.p for p in planner.nominal(ps.graph, ps.start * ps.carried_offset, ps.goal * ps.carried_offset)])
@@ -218,18 +225,9 @@ def test_opa_plan_turns_where_the_policy_turns_and_slows_down_to():
     takes more control steps instead (none turns more than ROT_STEP_RAD). CanInspection new-2002
     (run seed 1) starts next to the inspector with the can 2.6 rad from the preferred orientation:
     the policy turns at once, the plan turned 0.08 rad per cm and passed the inspector 1.5 rad off."""
-    from opa.evaluation.perturbations import dataset_trials, resolve_source
     from opa.planner import Planner
-    from opa.runner import load_agent
-    from policies.baselines import Budget, make_method
 
-    scenes, _ = build_scenes(TASK, 3, 1, "gt", None, steps=30)
-    train, new = scenes[0], next(sc for sc in scenes if sc.label == "new-2002")
-    agent = load_agent("opa_3d")
-    planner = Planner(agent, PandaIK(train.robot_base), train.planning.carried, train.planning.carried_offset, plan_steps=200)
-    method = make_method("opa", seed=0, agent=agent, planner=planner)
-    perts = dataset_trials(resolve_source("auto", TASK, train.preference), TASK, 1, train.preference)[0]
-    method.adapt(train.planning, perts, Budget(1.0, "work"))
+    new, planner, _ = _opa_adapted_to_the_shipped_correction(1, "new-2002")
     ps = new.planning
     tcp = planner.plan(ps.graph, ps.start, ps.goal, new.start_qpos)
     plan = [t * ps.carried_offset for t in tcp]
