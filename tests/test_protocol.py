@@ -257,7 +257,9 @@ def test_the_demo_screens_its_new_scenes_by_the_protocols_feasibility_rule(ik):
         ok, met = feasible(_eval_scene(env, obs, "new", 105, "new-105", load_estimator("gt")[0], "gt", 30, 0), ik,
                            CLS.CATALOGUE, Tolerances.of_task(CLS))
         assert not ok and met["unreachable_waypoints"] > 0, met
-        _, short = screen_new_scenes(env, [105], 1, ik)  # candidates run out: fewer kept, the caller says so
-        assert short.kept == [] and short.rejected == ["new-105"]
+        # candidates run out: fewer kept, the caller says so (feasible ones only: an infeasible scene's
+        # screen tries every oracle plan, and 105's has been seen twice above)
+        _, short = screen_new_scenes(env, [104, 106], 3, ik)
+        assert short.kept == ["new-104", "new-106"] and short.rejected == []
     finally:
         env.close()
