@@ -94,9 +94,9 @@ class Planner:
         take the plan past `plan_steps` (the episode must still reach the goal; the arm turns faster)."""
         want = [max(c, int(np.ceil(a.angle_to(b) / self.ROT_STEP_RAD))) for c, a, b in zip(counts, knots[:-1], knots[1:])]
         extra = [w - c for w, c in zip(want, counts)]
-        room = max(0, self.plan_steps - sum(counts))
-        if sum(extra) > room:
-            extra = [int(e * room / sum(extra)) for e in extra]
+        room, total = max(0, self.plan_steps - sum(counts)), sum(extra)
+        if total > room:
+            extra = [int(e * room / total) for e in extra]
         return [c + e for c, e in zip(counts, extra)]
 
     def _closest_approaches(self, graph: SceneGraph, nominal: List[Pose]) -> set:
