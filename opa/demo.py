@@ -202,12 +202,11 @@ class _DemoRun:
     def training_graph(self, before_train: EpisodeResult):
         """The graph adaptation sees (the first episode's, carried object out); --adapt-objects is
         checked against it here, before the remaining episodes run, not after."""
-        from opa.planner import Planner
         from perception.pipeline import ground_truth_scene_graph
 
         u, cfg = self.u, self.cfg
-        graph = Planner(self.agent, self.ik, u.carried_name, u.carried_offset, 1).policy_graph(
-            before_train.initial_graph if before_train.initial_graph is not None else ground_truth_scene_graph(self.env))
+        graph = (before_train.initial_graph if before_train.initial_graph is not None
+                 else ground_truth_scene_graph(self.env)).without(u.carried_name)
         self.train_scene = {"target": u.ground_truth_poses()[u.preference.target], "goal": u.goal_carried_pose,
                             "start": u.start_tcp_pose * u.carried_offset, "preference": u.preference}
         if cfg.adapt_objects is not None:

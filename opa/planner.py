@@ -40,7 +40,7 @@ class Planner:
 
     def policy_graph(self, graph: SceneGraph) -> SceneGraph:
         """The graph the policy sees: every object but the carried one (that is the agent itself)."""
-        return SceneGraph(tuple(n for n in graph.nodes if n.name != self.carried_name), graph.source, graph.step, graph.missing)
+        return graph.without(self.carried_name)
 
     def nominal(self, graph: SceneGraph, start: Pose, goal: Pose) -> List[Pose]:
         """The policy's open-loop rollout of carried-object poses from `start`, until it reaches `goal`."""

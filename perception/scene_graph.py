@@ -1,7 +1,7 @@
 """The scene graph: what perception hands to the policy (the exact structure the OPA policy consumes)."""
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Dict, Iterator, Optional, Tuple
 
 from opa_tasks.poses import Pose
@@ -57,6 +57,11 @@ class SceneGraph:
 
     def poses(self) -> Dict[str, Pose]:
         return {n.name: n.pose for n in self.nodes}
+
+    def without(self, *names: str) -> "SceneGraph":
+        """The graph minus the nodes `names` (what the policy sees: never the carried object, which is
+        the agent itself); every other field is kept."""
+        return replace(self, nodes=tuple(n for n in self.nodes if n.name not in names))
 
 
 def graph_from_poses(catalogue, poses: Dict[str, Pose], source: str, step: int = 0) -> SceneGraph:

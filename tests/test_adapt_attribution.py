@@ -273,7 +273,6 @@ def test_the_adapted_pass_comes_as_near_as_the_human_left_it():
     segment and every pass was 2.7-4.3 cm farther."""
     from opa.evaluation.perturbations import dataset_trials, resolve_source
     from opa.evaluation.scenes import build_scenes
-    from opa.planner import Planner
     from opa.runner import load_agent
     from policies.budget import Budget
 
@@ -282,7 +281,7 @@ def test_the_adapted_pass_comes_as_near_as_the_human_left_it():
     ps = train.planning
     trials = dataset_trials(resolve_source("auto", task, train.preference), task, 3, train.preference)
     agent = load_agent("opa_3d")
-    graph = Planner(agent, None, ps.carried, ps.carried_offset, 1).policy_graph(ps.graph)
+    graph = ps.graph.without(ps.carried)
     scanner = next(n for n in graph.nodes if n.name == "scanner").pose.p
     start, goal = ps.start * ps.carried_offset, ps.goal * ps.carried_offset
     gaps = []
@@ -377,7 +376,6 @@ def test_rotation_converges_per_restart_and_recovers_the_preferred_offset(policy
     compensated the goal's share of the blend in the training scene, and missed in new scenes).
     Real env, shipped dataset and checkpoint; a work budget, so the result does not depend on load."""
     from opa.dataset.format import load_dataset
-    from opa.planner import Planner
     from opa_tasks import make, shipped_dataset
     from perception.pipeline import ground_truth_scene_graph
     from policies.budget import Budget
@@ -392,7 +390,7 @@ def test_rotation_converges_per_restart_and_recovers_the_preferred_offset(policy
     try:
         u = env.unwrapped
         env.reset(seed=0, options={"scene": "train"})
-        graph = Planner(OPAAgent(policy), None, u.carried_name, u.carried_offset, 1).policy_graph(ground_truth_scene_graph(env))
+        graph = ground_truth_scene_graph(env).without(u.carried_name)
         start, goal = u.start_tcp_pose * u.carried_offset, u.goal_carried_pose
     finally:
         env.close()

@@ -65,7 +65,6 @@ def test_unadapted_policy_reaches_the_goal_in_every_new_scene(loop):
 def test_adapting_from_a_shipped_perturbation_helps_in_training_and_new_scenes(loop):
     from opa.dataset.format import load_dataset
     from opa_tasks import shipped_dataset
-    from opa.planner import Planner
     from perception.pipeline import ground_truth_scene_graph
     from policies.opa.adapt import adapt
 
@@ -76,7 +75,7 @@ def test_adapting_from_a_shipped_perturbation_helps_in_training_and_new_scenes(l
     before = [_run(env, agent, ik, s) for s in scenes]
     pert = load_dataset(shipped_dataset(TASK), TASK).episodes[0].perturbation
     env.reset(seed=0, options={"scene": "train"})
-    graph = Planner(agent, ik, u.carried_name, u.carried_offset, 1).policy_graph(ground_truth_scene_graph(env))
+    graph = ground_truth_scene_graph(env).without(u.carried_name)
     res = adapt(agent, graph, pert.in_carried_frame(), budget=1.0, start=u.carried_pose(), goal=u.goal_carried_pose)
     assert res.wall_time_s < 1.5
     after = [_run(env, agent, ik, s) for s in scenes]
@@ -162,7 +161,6 @@ def test_a_waypoint_past_the_wrists_limit_is_followed_position_first_not_reconfi
     detours (it runs out of steps); following the position-first best effort (orientation short by
     at most 0.2 rad) reaches the goal in time without any reconfiguration."""
     from opa.dataset.format import load_dataset
-    from opa.planner import Planner
     from opa.runner import RunnerConfig
     from opa_tasks import shipped_dataset
     from perception.pipeline import ground_truth_scene_graph
@@ -173,7 +171,7 @@ def test_a_waypoint_past_the_wrists_limit_is_followed_position_first_not_reconfi
     u = env.unwrapped
     agent = _agent()
     env.reset(seed=0, options={"scene": "train"})
-    graph = Planner(agent, ik, u.carried_name, u.carried_offset, 1).policy_graph(ground_truth_scene_graph(env))
+    graph = ground_truth_scene_graph(env).without(u.carried_name)
     pert = load_dataset(shipped_dataset(TASK), TASK).episodes[0].perturbation
     adapt(agent, graph, pert.in_carried_frame(), Budget(1.0, "work"), start=u.start_tcp_pose * u.carried_offset,
           goal=u.goal_carried_pose)

@@ -111,3 +111,18 @@ def test_bad_task_and_camera_size_are_clear_errors():
     with pytest.raises(ValueError, match=r"--height.*got -10"):
         sensor_overrides(None, -10, ())
     assert sensor_overrides(320, 240, ()) == {"width": 320, "height": 240}
+
+
+def test_scene_graph_without_drops_only_the_named_nodes_and_keeps_the_rest():
+    from opa_tasks import task_class
+    from perception.scene_graph import graph_from_poses
+
+    cat = task_class("OPA-CupLowTable-v1").CATALOGUE
+    poses = {n: Pose([0.1 * i, 0.0, 0.0], [1, 0, 0, 0]) for i, n in enumerate(("cup", "start_table", "middle_table"))}
+    g = graph_from_poses(cat, poses, "ground_truth", step=3)
+    assert g.missing == ("end_table",)
+    h = g.without("cup")
+    assert h.names() == ("start_table", "middle_table")
+    assert (h.source, h.step, h.missing, h.stale, h.warnings) == (g.source, g.step, g.missing, g.stale, g.warnings)
+    assert g.names() == ("cup", "start_table", "middle_table")  # a new graph: the original is untouched
+    assert g.without("cup", "middle_table", "not_there").names() == ("start_table",)

@@ -31,7 +31,7 @@ class RolloutProjector:
 
     def plan(self, graph: SceneGraph, start_tcp: Pose, goal_tcp: Pose, q_start=None) -> List[Pose]:
         """q_start: unused (no IK here); the argument `opa.planner.Planner.plan` takes."""
-        g = SceneGraph(tuple(n for n in graph.nodes if n.name != self.carried_name), graph.source, graph.step)
+        g = graph.without(self.carried_name)
         start, goal = start_tcp * self.offset, goal_tcp * self.offset
         self.agent.reset(start, goal)
         poses = [start]
@@ -85,17 +85,13 @@ class OPAMethod(AdaptationMethod):
     def _planner(self, scene: PlanningScene):
         return self.planner or RolloutProjector(self.agent, scene.carried, scene.carried_offset)
 
-    def _policy_graph(self, scene: PlanningScene) -> SceneGraph:
-        g = scene.graph
-        return SceneGraph(tuple(n for n in g.nodes if n.name != scene.carried), g.source, g.step)
-
     def adapt(self, scene: PlanningScene, perturbations: Sequence[Perturbation], budget: Budget) -> AdaptReport:
         (pert,) = self._check_perturbations(perturbations)[:1]
         budget.restart()
         start, goal = scene.start * scene.carried_offset, scene.goal * scene.carried_offset
         self.agent.reset(start, goal, forget_features=True)
         cfg = replace(self.adapt_config or AdaptConfig(), max_iters=None, seed=self.seed)  # the budget alone stops it
-        graph = self._policy_graph(scene)
+        graph = scene.graph.without(scene.carried)
         if self.adapt_objects is not None:
             missing = [n for n in self.adapt_objects if n not in {m.name for m in graph.nodes}]
             if missing:
