@@ -110,6 +110,7 @@ def test_infeasible_preference_is_a_clear_error():
     (["--scene-set", "bogus"], "not a scene set of OPA-CanInspection-v1"),
     (["--task", "OPA-ScanItem-v1", "--scene-set", "paper"], "not a scene set of OPA-ScanItem-v1"),
     (["--adapt-objects", "inspector,moon"], "--adapt-objects"),
+    (["--task", "all", "--adapt-objects", "inspector"], "not objects of OPA-ScanItem-v1"),
     (["--task", "all", "--preference", '{"target": "inspector"}'], "not an object of OPA-ScanItem-v1"),
 ])
 def test_bad_protocol_options_are_clear_errors_and_write_nothing(argv, message, tmp_path, capsys):
@@ -119,13 +120,33 @@ def test_bad_protocol_options_are_clear_errors_and_write_nothing(argv, message, 
     assert not any(tmp_path.iterdir())
 
 
+def test_adapt_objects_target_is_the_preferences_target_object_of_each_task():
+    from opa.evaluation.config import parse_adapt_objects
+    from opa_tasks import parse_preference
+
+    assert parse_adapt_objects(None, TASK) is None
+    assert parse_adapt_objects("target", TASK) == ("inspector",)
+    assert parse_adapt_objects("target,bin", "OPA-ScanItem-v1") == ("scanner", "bin")
+    assert parse_adapt_objects("scanner, target", "OPA-ScanItem-v1") == ("scanner",)  # named twice: once
+    assert parse_adapt_objects("target", "OPA-CupLowTable-v1") == ("middle_table",)
+    pref = parse_preference("OPA-CupLowTable-v1", '{"target": "start_table", "distance": 0.15}')
+    assert parse_adapt_objects("target", "OPA-CupLowTable-v1", pref) == ("start_table",)
+    with pytest.raises(ValueError, match=r"\['cup'\] not objects of OPA-CupLowTable-v1.*or 'target'"):
+        parse_adapt_objects("cup", "OPA-CupLowTable-v1")  # the carried object is the agent itself
+    with pytest.raises(ValueError, match="not objects of"):
+        parse_adapt_objects(" , ", TASK)
+
+
 def test_task_all_runs_every_task_and_writes_one_combined_table(tmp_path, capsys):
     from opa.cli.evaluation import task_results_path
     from opa_tasks.registration import TASKS
 
+    from opa_tasks import task_class
+
     out = tmp_path / "all.json"
+    # --adapt-objects target: each task's own preference target (only OPA reads it; every file records it)
     argv = ["eval", "adaptation", "--task", "all", "--methods", "online_star", "--budgets", "0.1", "--scenes", "1",
-            "--trials", "1", "--steps", "20", "--no-progress", "--json", str(out)]
+            "--trials", "1", "--steps", "20", "--no-progress", "--adapt-objects", "target", "--json", str(out)]
     assert main(argv) == 0
     combined = json.loads(out.read_text())
     assert set(combined["tasks"]) == set(TASKS)
@@ -133,6 +154,7 @@ def test_task_all_runs_every_task_and_writes_one_combined_table(tmp_path, capsys
     for task in TASKS:
         doc = json.loads(task_results_path(out, task).read_text())
         assert doc["config"]["task"] == task and doc["config"]["protocol"] == 2
+        assert doc["config"]["adapt_objects"] == [task_class(task).DEFAULT_PREFERENCE.target]
         assert set(doc["results"]["online_star"]["0.1"]["new"]) == set(METRICS)
         assert f"## {task}, gt poses" in table
         assert combined["tasks"][task]["results"] == doc["results"]

@@ -28,7 +28,8 @@ def _args(p: argparse.ArgumentParser) -> None:
                         "task, e.g. 'paper' (the authors' five CanInspection test scenes)")
     p.add_argument("--adapt-objects", default=None,
                    help="OPA only: comma-separated objects the correction is attributed to (the paper's oracle "
-                        "attribution); default: OPA attributes it itself")
+                        "attribution), or 'target': the preference's target object of each task (so --task all "
+                        "takes it); default: OPA attributes it itself")
     p.add_argument("--methods", default="opa,online_star,online,unified,ferl",
                    help="comma-separated methods: opa, online_star, online, unified, ferl, an outside method as a "
                         "'module:attr' import path, or an installed entry point of group opa.methods (docs/benchmark.md)")
@@ -97,7 +98,7 @@ def _config(args: argparse.Namespace, task: str):
                       preference=pref.to_dict() if pref is not None else None, clock=args.clock,
                       perturbations=args.perturbations, steps=args.steps, checkpoint=args.checkpoint,
                       workers=args.workers, scene_set=check_scene_set(task, args.scene_set),
-                      adapt_objects=parse_adapt_objects(args.adapt_objects, task))
+                      adapt_objects=parse_adapt_objects(args.adapt_objects, task, pref))
 
 
 def task_results_path(json_path: Path, task: str) -> Path:

@@ -51,7 +51,8 @@ def _demo_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-video", action="store_true", help="skip the mp4")
     p.add_argument("--adapt-objects", default=None, metavar="NAMES",
                    help="comma-separated objects the correction is about (the paper's oracle attribution, adapted "
-                        "jointly); default: adaptation attributes the correction itself")
+                        "jointly), or 'target': the preference's target object; default: adaptation attributes "
+                        "the correction itself")
 
 
 def _demo_run(args) -> int:
@@ -60,6 +61,7 @@ def _demo_run(args) -> int:
     check_int(args.new_scenes, "--new-scenes", 1, 100)
     _single_thread()
     from opa.demo import DemoConfig, format_table, run_demo
+    from opa.evaluation.config import parse_adapt_objects
     from opa_tasks import parse_preference
 
     if args.new_scenes < 1:
@@ -71,11 +73,7 @@ def _demo_run(args) -> int:
     if args.perturbation_index < 0:
         raise ValueError(f"--perturbation-index must be >= 0, got {args.perturbation_index}")
     pref = None if args.preference is None else parse_preference(args.task, args.preference)
-    adapt_objects = None
-    if args.adapt_objects is not None:
-        adapt_objects = tuple(n.strip() for n in args.adapt_objects.split(",") if n.strip())
-        if not adapt_objects:
-            raise ValueError(f"--adapt-objects must name at least one object (comma-separated), got {args.adapt_objects!r}")
+    adapt_objects = parse_adapt_objects(args.adapt_objects, args.task, pref)
     cfg = DemoConfig(task=args.task, checkpoint=args.checkpoint, out=Path(args.out), json_path=Path(args.json) if args.json else None,
                      preference=pref, perception=not args.no_perception, perception_every=args.perception_every,
                      new_scenes=args.new_scenes, dataset=Path(args.dataset) if args.dataset else None,

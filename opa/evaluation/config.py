@@ -160,8 +160,15 @@ def parse_preference_json(text: Optional[str], task: str):
     return None if text is None else parse_preference(task, text)
 
 
-def parse_adapt_objects(text: Optional[str], task: str) -> Optional[Tuple[str, ...]]:
-    """--adapt-objects NAMES (comma-separated catalogue objects) -> tuple, None when not given."""
+ADAPT_TARGET = "target"  # --adapt-objects keyword: the hidden preference's target object, per task
+
+
+def parse_adapt_objects(text: Optional[str], task: str, preference=None) -> Optional[Tuple[str, ...]]:
+    """--adapt-objects NAMES (comma-separated catalogue objects) -> tuple, None when not given.
+
+    The keyword `target` stands for the preference's target object (`preference`, default the
+    task's): the paper's oracle attribution, one spelling for every task (so `--task all` takes it);
+    an object of the task that is itself called "target" wins over the keyword."""
     if text is None:
         return None
     from opa_tasks import task_class
@@ -169,9 +176,13 @@ def parse_adapt_objects(text: Optional[str], task: str) -> Optional[Tuple[str, .
     cat = task_class(task).CATALOGUE
     allowed = [o.name for o in cat.objects if o.role != "carried"]
     names = tuple(dict.fromkeys(t.strip() for t in str(text).split(",") if t.strip()))
+    if ADAPT_TARGET in names and ADAPT_TARGET not in allowed:
+        goal = (preference or task_class(task).DEFAULT_PREFERENCE).target
+        names = tuple(dict.fromkeys(goal if n == ADAPT_TARGET else n for n in names))
     bad = [n for n in names if n not in allowed]
     if bad or not names:
-        raise ValueError(f"--adapt-objects: {list(bad) or [text]} not objects of {task}; allowed: {allowed}")
+        raise ValueError(f"--adapt-objects: {list(bad) or [text]} not objects of {task}; allowed: {allowed} "
+                         f"or '{ADAPT_TARGET}' (the preference's target)")
     return names
 
 
