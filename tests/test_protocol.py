@@ -139,9 +139,8 @@ def test_adapt_objects_target_is_the_preferences_target_object_of_each_task():
 
 def test_task_all_runs_every_task_and_writes_one_combined_table(tmp_path, capsys):
     from opa.cli.evaluation import task_results_path
-    from opa_tasks.registration import TASKS
-
     from opa_tasks import task_class
+    from opa_tasks.registration import TASKS
 
     out = tmp_path / "all.json"
     # --adapt-objects target: each task's own preference target (only OPA reads it; every file records it)

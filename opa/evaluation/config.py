@@ -173,11 +173,11 @@ def parse_adapt_objects(text: Optional[str], task: str, preference=None) -> Opti
         return None
     from opa_tasks import task_class
 
-    cat = task_class(task).CATALOGUE
-    allowed = [o.name for o in cat.objects if o.role != "carried"]
+    cls = task_class(task)
+    allowed = [o.name for o in cls.CATALOGUE.objects if o.role != "carried"]
     names = tuple(dict.fromkeys(t.strip() for t in str(text).split(",") if t.strip()))
     if ADAPT_TARGET in names and ADAPT_TARGET not in allowed:
-        goal = (preference or task_class(task).DEFAULT_PREFERENCE).target
+        goal = (preference or cls.DEFAULT_PREFERENCE).target
         names = tuple(dict.fromkeys(goal if n == ADAPT_TARGET else n for n in names))
     bad = [n for n in names if n not in allowed]
     if bad or not names:
