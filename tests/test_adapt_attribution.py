@@ -368,6 +368,34 @@ def test_adapted_c_p_lies_on_what_pre_training_gave_a_meaning_to(policy):
         AdaptConfig(pos_region="anywhere")
 
 
+def test_the_adapted_c_p_does_not_depend_on_the_method_seed(policy):
+    """The blended-segment restart starts at the best of `line_scan` points of the segment, not at
+    a random one: the same correction gives the same c_P under every seed (a random start made the
+    ScanItem pass in new scenes depend on the run seed, docs/policy.md "Eleventh round"), and the
+    scan is charged to a work budget. line_scan=0 (the random start) shows the test can tell."""
+    from policies.budget import Budget
+
+    s, g = np.zeros(DIM), np.array([8.0, 0.0, 0.0])
+    radius = 2.0
+    reach = radius + policy.config.agent_radius
+    p = np.array([4.0, 1.2 * reach, 0.0])
+    graph = SceneGraph(nodes=(ObjectNode(0, "o", _pose(p), float(to_metres(radius))),), source="synthetic")
+    pert = Perturbation(poses=(_pose([1.5, 0.0, 0.0]), _pose([3.5, p[1] - 0.8 * reach, 0.0])), start_step=7, end_step=8)
+    c_p = {}
+    for scan in (16, 0):
+        for seed in range(4):
+            budget = Budget(0.5, "work")
+            res = adapt(policy, graph, pert, budget, start=_pose(s), goal=_pose(g), names=["o"],
+                        config=AdaptConfig(line_scan=scan, max_iters=None, seed=seed))
+            assert budget.used() <= budget.seconds and budget.units == {"adapt_iter": res.iterations}
+            c_p[scan, seed] = res.features["o"].c_p
+    assert all(np.array_equal(c_p[16, 0], c_p[16, k]) for k in range(1, 4)), c_p
+    assert not all(np.array_equal(c_p[0, 0], c_p[0, k]) for k in range(1, 4)), c_p
+    for bad in (-1, 1.5, True):
+        with pytest.raises(ValueError, match="line_scan"):
+            AdaptConfig(line_scan=bad)
+
+
 def test_rotation_converges_per_restart_and_recovers_the_preferred_offset(policy):
     """A phase has converged only when every restart has: judged on the restarts' summed loss, the
     rotation restarts stuck where the object is ignored (loss ~2, flat) hid the ones still

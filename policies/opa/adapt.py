@@ -35,7 +35,9 @@ feature unchanged and converged False.
 Restarts: position (`pos_region` "trained", the default): c_P is searched over what pre-training gave
 a meaning to (`OPAPolicy.trained_pos_segments`: every learned object type and, with
 config.pos_blend, the strong - far attract segment): restarts at the current features, "ignore",
-every learned type, then stratified along the segment, each descended along its own segment (in the
+every learned type, then stratified along the segment, each started at the best of `line_scan`
+points of its stratum (forward only, so the result does not depend on the seed; charged to a work
+budget as iterations) and descended along its own segment (in the
 box between the types the network was never trained; a c_P there could fit the training scene's
 profile by an accident of extrapolation and carry nothing to new scenes). `pos_region` "box": current,
 "ignore", then uniform over the learned position types' box widened by a quarter of its span on
@@ -98,6 +100,10 @@ class AdaptConfig:
     # where c_P is searched: "trained" (default) the learned types and the blended segment
     # (OPAPolicy.trained_pos_segments); "box": anywhere within feature_bound of the types' box
     pos_region: str = "trained"
+    # points, forward only, that each blended-segment restart is started at the best of (within its
+    # stratum of the segment): a random start made the adapted c_P, and the pass in new scenes,
+    # depend on the seed; 0: a random point of the stratum (before the eleventh round)
+    line_scan: int = 16
     min_translation_m: float = 0.02  # shorter corrections carry no position information (one policy step)
     min_score: float = 0.05  # relative loss decrease a candidate must reach to be attributed
     explain_fraction: float = 0.25  # a candidate "explains" the correction if each part's decrease is >= this x the best
@@ -116,6 +122,8 @@ class AdaptConfig:
         for name in ("restarts", "rot_restarts", "max_iters"):
             if getattr(self, name) is not None and getattr(self, name) < 1:
                 raise ValueError(f"adapt {name} must be >= 1, got {getattr(self, name)}")
+        if isinstance(self.line_scan, bool) or not isinstance(self.line_scan, int) or self.line_scan < 0:
+            raise ValueError(f"adapt line_scan must be an integer >= 0, got {self.line_scan!r}")
         for name in ("tol", "pos_atol_m", "rot_atol_deg"):
             v = getattr(self, name)
             if not (np.isfinite(v) and v >= 0):
@@ -299,6 +307,13 @@ class _PhaseLimit:
             return self
         return _capped(self.deadline, max(1, self.paid - used), self.iters, self.paid)
 
+    def spent(self, used: int) -> "_PhaseLimit":
+        """This limit after `used` iterations of work done before the phase's descent (its iteration
+        cap lowered; the deadline is a time and already counts it)."""
+        if self.iters is None:
+            return self
+        return _PhaseLimit(self.deadline, max(1, self.iters - used), self.iters_reason, self.paid)
+
 
 def _capped(deadline: float, paid_iters: int, max_iters: Optional[int], paid: int) -> _PhaseLimit:
     if max_iters is not None and max_iters <= paid_iters:
@@ -430,7 +445,8 @@ def _position_phase(pb: AdaptationProblem, current: Dict[str, ObjectFeatures], i
 def _trained_position_phase(pb: AdaptationProblem, ign: ObjectFeatures, limit: _PhaseLimit, gen):
     """c_P searched over what pre-training gave a meaning to (`OPAPolicy.trained_pos_segments`):
     restart r is a point c = a_r + t (b_r - a_r) of one segment, t in [0, 1] descended. Restarts:
-    the current features, "ignore", every learned type, then the blended segments at stratified t.
+    the current features, "ignore", every learned type, then the blended segments, each restart at
+    the best t of its stratum (`_scan_lines`; `line_scan` 0: a random t of it).
     (In the box between the types the network was never trained: a c_P there fitted the training
     scene's profile by an accident of extrapolation and carried nothing to new scenes.)"""
     cfg, R, G, N = pb.cfg, pb.cfg.restarts, pb.G, pb.N
@@ -450,11 +466,36 @@ def _trained_position_phase(pb: AdaptationProblem, ign: ObjectFeatures, limit: _
     for k in range(R - len(a)):  # no segment to spread over: the remaining restarts repeat the types
         a.append(a[k]), b.append(b[k]), t0.append(t0[k])
     A, B = torch.stack(a)[None].expand(G, -1, -1, -1), torch.stack(b)[None].expand(G, -1, -1, -1)  # (G, R, N, F)
-    t = torch.stack(t0)[None].repeat(G, 1, 1, 1).requires_grad_(True)  # (G, R, N, 1)
+    t = torch.stack(t0)[None].repeat(G, 1, 1, 1)  # (G, R, N, 1)
     c_of = lambda tt: A + tt * (B - A)
+    scanned = R - n_line if lines and cfg.line_scan > 0 else R  # first blended-segment restart
+    charge = 0
+    if scanned < R:
+        t, charge = _scan_lines(pb, A[:, scanned:], B[:, scanned:], len(lines), per_line, cfg.line_scan, t, scanned)
+        limit = limit.spent(charge)
+    t.requires_grad_(True)
     res = _descend([t], [cfg.lr], lambda: pb.position_losses(c_of(t)), lambda: t.clamp_(0.0, 1.0), limit, cfg,
                    to_units(cfg.pos_atol_m))
-    return res._replace(best=[c_of(res.best[0]).detach()])
+    return res._replace(best=[c_of(res.best[0]).detach()], iterations=res.iterations + charge)
+
+
+def _scan_lines(pb: AdaptationProblem, A: torch.Tensor, B: torch.Tensor, n_seg: int, per_line: int, K: int,
+                t: torch.Tensor, first: int) -> Tuple[torch.Tensor, int]:
+    """Start blended-segment restart k (A[:, k] + t (B[:, k] - A[:, k]), restart `first` + k of t) at
+    the best of K points of its stratum [j, j + 1] / per_line, j = k // n_seg, by the position
+    objective, in one forward-only batch. Returns t and the iterations that batch is charged: it
+    evaluates K restarts per blended restart, booked as if each were a full (forward + backward)
+    restart of an iteration, so the charge is an upper bound of its work."""
+    G, L = A.shape[:2]
+    j = torch.arange(L) // n_seg  # stratum of each blended restart
+    tk = (j[:, None] + (torch.arange(K)[None] + 0.5) / K) / per_line  # (L, K)
+    with torch.no_grad():
+        c = A[:, :, None] + tk[None, :, :, None, None] * (B - A)[:, :, None]  # (G, L, K, N, F)
+        obj, _ = pb.position_losses(c.reshape((G, L * K) + c.shape[3:]))
+        best = torch.argmin(torch.nan_to_num(obj.reshape(G, L, K), nan=float("inf")), dim=-1)  # (G, L)
+    t = t.clone()
+    t[:, first:] = tk[torch.arange(L)[None], best][..., None, None].expand(-1, -1, t.shape[2], 1)
+    return t, -(-L * K // pb.cfg.restarts)
 
 
 def _rotation_phase(pb: AdaptationProblem, limit: _PhaseLimit, gen):
