@@ -2,6 +2,9 @@
 VENV ?= .venv
 PY := $(VENV)/bin/python
 PYTEST_ARGS ?=
+# pytest-xdist workers: the suite is CPU-bound and one process used one of this machine's two cores
+# (0: in one process). loadfile keeps each file's module fixtures (a loaded policy, a built env) in one worker.
+TEST_WORKERS ?= 2
 
 .PHONY: setup demo test bench clean-venv
 
@@ -12,7 +15,7 @@ demo: setup
 	$(VENV)/bin/opa demo
 
 test: setup
-	$(PY) -m pytest $(PYTEST_ARGS)
+	$(PY) -m pytest -n $(TEST_WORKERS) --dist loadfile $(PYTEST_ARGS)
 
 bench: setup
 	$(VENV)/bin/opa bench policy --json runs/bench/policy.json
