@@ -394,6 +394,8 @@ def test_the_adapted_c_p_does_not_depend_on_the_method_seed(policy):
     for bad in (-1, 1.5, True):
         with pytest.raises(ValueError, match="line_scan"):
             AdaptConfig(line_scan=bad)
+    with pytest.raises(ValueError, match="line_scan_levels must be an integer >= 1"):
+        AdaptConfig(line_scan_levels=0)
 
 
 def test_rotation_converges_per_restart_and_recovers_the_preferred_offset(policy):

@@ -104,6 +104,7 @@ class AdaptConfig:
     # stratum of the segment): a random start made the adapted c_P, and the pass in new scenes,
     # depend on the seed; 0: a random point of the stratum (before the eleventh round)
     line_scan: int = 16
+    line_scan_levels: int = 3  # scans of line_scan points, each across the previous best's neighbours
     min_translation_m: float = 0.02  # shorter corrections carry no position information (one policy step)
     min_score: float = 0.05  # relative loss decrease a candidate must reach to be attributed
     explain_fraction: float = 0.25  # a candidate "explains" the correction if each part's decrease is >= this x the best
@@ -122,8 +123,10 @@ class AdaptConfig:
         for name in ("restarts", "rot_restarts", "max_iters"):
             if getattr(self, name) is not None and getattr(self, name) < 1:
                 raise ValueError(f"adapt {name} must be >= 1, got {getattr(self, name)}")
-        if isinstance(self.line_scan, bool) or not isinstance(self.line_scan, int) or self.line_scan < 0:
-            raise ValueError(f"adapt line_scan must be an integer >= 0, got {self.line_scan!r}")
+        for name, least in (("line_scan", 0), ("line_scan_levels", 1)):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < least:
+                raise ValueError(f"adapt {name} must be an integer >= {least}, got {v!r}")
         for name in ("tol", "pos_atol_m", "rot_atol_deg"):
             v = getattr(self, name)
             if not (np.isfinite(v) and v >= 0):
@@ -471,8 +474,16 @@ def _trained_position_phase(pb: AdaptationProblem, ign: ObjectFeatures, limit: _
     scanned = R - n_line if lines and cfg.line_scan > 0 else R  # first blended-segment restart
     charge = 0
     if scanned < R:
-        t, charge = _scan_lines(pb, A[:, scanned:], B[:, scanned:], len(lines), per_line, cfg.line_scan, t, scanned)
-        limit = limit.spent(charge)
+        # the scan levels the phase's iteration cap pays for, one iteration left for the descent
+        per_level = -(-n_line * cfg.line_scan // R)
+        levels = cfg.line_scan_levels if limit.iters is None else min(cfg.line_scan_levels, (limit.iters - 1) // per_level)
+        if levels > 0:
+            t, charge = _scan_lines(pb, A[:, scanned:], B[:, scanned:], len(lines), per_line, cfg.line_scan, levels,
+                                    t, scanned)
+            limit = limit.spent(charge)
+        else:  # too small a budget to scan: the strata's centres (still no seed in it)
+            t = t.clone()
+            t[:, scanned:] = ((torch.arange(n_line) // len(lines) + 0.5) / per_line)[None, :, None, None]
     t.requires_grad_(True)
     res = _descend([t], [cfg.lr], lambda: pb.position_losses(c_of(t)), lambda: t.clamp_(0.0, 1.0), limit, cfg,
                    to_units(cfg.pos_atol_m))
@@ -480,22 +491,30 @@ def _trained_position_phase(pb: AdaptationProblem, ign: ObjectFeatures, limit: _
 
 
 def _scan_lines(pb: AdaptationProblem, A: torch.Tensor, B: torch.Tensor, n_seg: int, per_line: int, K: int,
-                t: torch.Tensor, first: int) -> Tuple[torch.Tensor, int]:
+                levels: int, t: torch.Tensor, first: int) -> Tuple[torch.Tensor, int]:
     """Start blended-segment restart k (A[:, k] + t (B[:, k] - A[:, k]), restart `first` + k of t) at
-    the best of K points of its stratum [j, j + 1] / per_line, j = k // n_seg, by the position
-    objective, in one forward-only batch. Returns t and the iterations that batch is charged: it
-    evaluates K restarts per blended restart, booked as if each were a full (forward + backward)
-    restart of an iteration, so the charge is an upper bound of its work."""
+    the best t by the position objective: K evenly spaced points of its stratum [j, j + 1] / per_line
+    (j = k // n_seg), then `levels` - 1 times K points across the two spacings around the best so
+    far (each level one forward-only batch; the search along a segment is 1-D, and its minimum is a
+    narrow V that Adam's fixed step circles). Returns t and the iterations the batches are charged:
+    K restarts per blended restart and level, booked as if each were a full (forward + backward)
+    restart of an iteration, so the charge is an upper bound of the work."""
     G, L = A.shape[:2]
     j = torch.arange(L) // n_seg  # stratum of each blended restart
-    tk = (j[:, None] + (torch.arange(K)[None] + 0.5) / K) / per_line  # (L, K)
-    with torch.no_grad():
-        c = A[:, :, None] + tk[None, :, :, None, None] * (B - A)[:, :, None]  # (G, L, K, N, F)
-        obj, _ = pb.position_losses(c.reshape((G, L * K) + c.shape[3:]))
-        best = torch.argmin(torch.nan_to_num(obj.reshape(G, L, K), nan=float("inf")), dim=-1)  # (G, L)
+    spacing = 1.0 / (per_line * K)
+    tk = ((j[:, None] + (torch.arange(K)[None] + 0.5) / K) / per_line).expand(G, -1, -1)  # (G, L, K)
+    for level in range(levels):
+        if level:  # K points across [best - spacing, best + spacing]
+            tk = (best_t[..., None] + (2 * torch.arange(K) + 1 - K) / K * spacing).clamp(0.0, 1.0)
+            spacing = 2 * spacing / K
+        with torch.no_grad():
+            c = A[:, :, None] + tk[..., None, None] * (B - A)[:, :, None]  # (G, L, K, N, F)
+            obj, _ = pb.position_losses(c.reshape((G, L * K) + c.shape[3:]))
+            best = torch.argmin(torch.nan_to_num(obj.reshape(G, L, K), nan=float("inf")), dim=-1)  # (G, L)
+        best_t = torch.gather(tk, 2, best[..., None])[..., 0]
     t = t.clone()
-    t[:, first:] = tk[torch.arange(L)[None], best][..., None, None].expand(-1, -1, t.shape[2], 1)
-    return t, -(-L * K // pb.cfg.restarts)
+    t[:, first:] = best_t[..., None, None].expand(-1, -1, t.shape[2], 1)
+    return t, levels * -(-L * K // pb.cfg.restarts)  # the caller's per_level, times the levels
 
 
 def _rotation_phase(pb: AdaptationProblem, limit: _PhaseLimit, gen):
