@@ -36,8 +36,9 @@ Restarts: position (`pos_region` "trained", the default): c_P is searched over w
 a meaning to (`OPAPolicy.trained_pos_segments`: every learned object type and, with
 config.pos_blend, the strong - far attract segment): restarts at the current features, "ignore",
 every learned type, then stratified along the segment, each started at the best of `line_scan`
-points of its stratum (forward only, so the result does not depend on the seed; charged to a work
-budget as iterations) and descended along its own segment (in the
+points of its stratum, refined `line_scan_levels` - 1 times around the best (forward only, so the
+result does not depend on the seed; charged to a work budget as iterations), and descended along
+its own segment (in the
 box between the types the network was never trained; a c_P there could fit the training scene's
 profile by an accident of extrapolation and carry nothing to new scenes). `pos_region` "box": current,
 "ignore", then uniform over the learned position types' box widened by a quarter of its span on
