@@ -479,8 +479,10 @@ def _trained_position_phase(pb: AdaptationProblem, ign: ObjectFeatures, limit: _
         per_level = -(-n_line * cfg.line_scan // R)
         levels = cfg.line_scan_levels if limit.iters is None else min(cfg.line_scan_levels, (limit.iters - 1) // per_level)
         if levels > 0:
-            t, charge = _scan_lines(pb, A[:, scanned:], B[:, scanned:], len(lines), per_line, cfg.line_scan, levels,
-                                    t, scanned)
+            # each scan is charged as if its K restarts per segment restart were full (forward +
+            # backward) restarts of an iteration: an upper bound of its work
+            t = _scan_lines(pb, A[:, scanned:], B[:, scanned:], len(lines), per_line, cfg.line_scan, levels, t, scanned)
+            charge = levels * per_level
             limit = limit.spent(charge)
         else:  # too small a budget to scan: the strata's centres (still no seed in it)
             t = t.clone()
@@ -492,14 +494,12 @@ def _trained_position_phase(pb: AdaptationProblem, ign: ObjectFeatures, limit: _
 
 
 def _scan_lines(pb: AdaptationProblem, A: torch.Tensor, B: torch.Tensor, n_seg: int, per_line: int, K: int,
-                levels: int, t: torch.Tensor, first: int) -> Tuple[torch.Tensor, int]:
+                levels: int, t: torch.Tensor, first: int) -> torch.Tensor:
     """Start blended-segment restart k (A[:, k] + t (B[:, k] - A[:, k]), restart `first` + k of t) at
     the best t by the position objective: K evenly spaced points of its stratum [j, j + 1] / per_line
     (j = k // n_seg), then `levels` - 1 times K points across the two spacings around the best so
     far (each level one forward-only batch; the search along a segment is 1-D, and its minimum is a
-    narrow V that Adam's fixed step circles). Returns t and the iterations the batches are charged:
-    K restarts per blended restart and level, booked as if each were a full (forward + backward)
-    restart of an iteration, so the charge is an upper bound of the work."""
+    narrow V that Adam's fixed step circles). Returns t with those restarts' starts."""
     G, L = A.shape[:2]
     j = torch.arange(L) // n_seg  # stratum of each blended restart
     spacing = 1.0 / (per_line * K)
@@ -515,7 +515,7 @@ def _scan_lines(pb: AdaptationProblem, A: torch.Tensor, B: torch.Tensor, n_seg: 
         best_t = torch.gather(tk, 2, best[..., None])[..., 0]
     t = t.clone()
     t[:, first:] = best_t[..., None, None].expand(-1, -1, t.shape[2], 1)
-    return t, levels * -(-L * K // pb.cfg.restarts)  # the caller's per_level, times the levels
+    return t
 
 
 def _rotation_phase(pb: AdaptationProblem, limit: _PhaseLimit, gen):
