@@ -474,36 +474,36 @@ def _trained_position_phase(pb: AdaptationProblem, ign: ObjectFeatures, limit: _
     c_of = lambda tt: A + tt * (B - A)
     scanned = R - n_line if lines and cfg.line_scan > 0 else R  # first blended-segment restart
     charge = 0
-    if scanned < R:
+    if scanned < R:  # (their random t0 were still drawn: the rotation phase's restarts stay the same)
+        stratum = torch.arange(n_line) // len(lines)  # of each blended restart, as above
         # the scan levels the phase's iteration cap pays for, one iteration left for the descent
         per_level = -(-n_line * cfg.line_scan // R)
         levels = cfg.line_scan_levels if limit.iters is None else min(cfg.line_scan_levels, (limit.iters - 1) // per_level)
         if levels > 0:
+            start = _scan_lines(pb, A[:, scanned:], B[:, scanned:], stratum, per_line, cfg.line_scan, levels)
             # each scan is charged as if its K restarts per segment restart were full (forward +
             # backward) restarts of an iteration: an upper bound of its work
-            t = _scan_lines(pb, A[:, scanned:], B[:, scanned:], len(lines), per_line, cfg.line_scan, levels, t, scanned)
             charge = levels * per_level
             limit = limit.spent(charge)
         else:  # too small a budget to scan: the strata's centres (still no seed in it)
-            t = t.clone()
-            t[:, scanned:] = ((torch.arange(n_line) // len(lines) + 0.5) / per_line)[None, :, None, None]
+            start = ((stratum + 0.5) / per_line)[None].expand(G, -1)
+        t[:, scanned:] = start[..., None, None].expand(-1, -1, N, 1)
     t.requires_grad_(True)
     res = _descend([t], [cfg.lr], lambda: pb.position_losses(c_of(t)), lambda: t.clamp_(0.0, 1.0), limit, cfg,
                    to_units(cfg.pos_atol_m))
     return res._replace(best=[c_of(res.best[0]).detach()], iterations=res.iterations + charge)
 
 
-def _scan_lines(pb: AdaptationProblem, A: torch.Tensor, B: torch.Tensor, n_seg: int, per_line: int, K: int,
-                levels: int, t: torch.Tensor, first: int) -> torch.Tensor:
-    """Start blended-segment restart k (A[:, k] + t (B[:, k] - A[:, k]), restart `first` + k of t) at
-    the best t by the position objective: K evenly spaced points of its stratum [j, j + 1] / per_line
-    (j = k // n_seg), then `levels` - 1 times K points across the two spacings around the best so
-    far (each level one forward-only batch; the search along a segment is 1-D, and its minimum is a
-    narrow V that Adam's fixed step circles). Returns t with those restarts' starts."""
+def _scan_lines(pb: AdaptationProblem, A: torch.Tensor, B: torch.Tensor, stratum: torch.Tensor, per_line: int,
+                K: int, levels: int) -> torch.Tensor:
+    """The best t by the position objective of each blended-segment restart k (A[:, k] + t (B[:, k] -
+    A[:, k])): K evenly spaced points of its stratum [j, j + 1] / per_line (j = stratum[k]), then
+    `levels` - 1 times K points across the two spacings around the best so far (each level one
+    forward-only batch; the search along a segment is 1-D, and its minimum is a narrow V that Adam's
+    fixed step circles). Returns (G, L)."""
     G, L = A.shape[:2]
-    j = torch.arange(L) // n_seg  # stratum of each blended restart
     spacing = 1.0 / (per_line * K)
-    tk = ((j[:, None] + (torch.arange(K)[None] + 0.5) / K) / per_line).expand(G, -1, -1)  # (G, L, K)
+    tk = ((stratum[:, None] + (torch.arange(K)[None] + 0.5) / K) / per_line).expand(G, -1, -1)  # (G, L, K)
     for level in range(levels):
         if level:  # K points across [best - spacing, best + spacing]
             tk = (best_t[..., None] + (2 * torch.arange(K) + 1 - K) / K * spacing).clamp(0.0, 1.0)
@@ -513,9 +513,7 @@ def _scan_lines(pb: AdaptationProblem, A: torch.Tensor, B: torch.Tensor, n_seg: 
             obj, _ = pb.position_losses(c.reshape((G, L * K) + c.shape[3:]))
             best = torch.argmin(torch.nan_to_num(obj.reshape(G, L, K), nan=float("inf")), dim=-1)  # (G, L)
         best_t = torch.gather(tk, 2, best[..., None])[..., 0]
-    t = t.clone()
-    t[:, first:] = best_t[..., None, None].expand(-1, -1, t.shape[2], 1)
-    return t
+    return best_t
 
 
 def _rotation_phase(pb: AdaptationProblem, limit: _PhaseLimit, gen):
