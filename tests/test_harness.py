@@ -74,6 +74,40 @@ def test_results_file_of_another_configuration_is_refused_untouched(reference, t
     assert path.read_bytes() == before
 
 
+def test_results_record_method_settings_and_a_changed_method_is_refused(work, reference, tmp_path):
+    """Each built-in method's settings (work costs, hyperparameters; OPA's adaptation config) are part
+    of the identity: cells of a method whose settings changed are not resumed into; another
+    method's run leaves them alone; a file that records none (written before) adopts this run's."""
+    from policies.baselines import method_class
+    from policies.baselines.opa_method import OPAMethod
+    from policies.opa.adapt import AdaptConfig
+
+    assert reference["config"]["method_settings"] == {m: method_class(m).settings() for m in CFG.methods}
+    assert reference["config"]["method_settings"]["unified"]["members"] == 5
+    opa = OPAMethod.settings()
+    assert opa["adapt"]["line_scan"] == AdaptConfig().line_scan and "seed" not in opa["adapt"]
+    assert opa["work_cost_s"] == {"adapt_iter": OPAMethod.WORK_COST_S["adapt_iter"]}
+    quiet = dict(progress=False, log=lambda *_: None, work=work)
+    path = tmp_path / "older_unified.json"
+    doc = json.loads(json.dumps(reference))
+    doc["config"]["method_settings"]["unified"]["members"] = 3  # cells of an older Unified
+    path.write_text(json.dumps(doc))
+    before = path.read_bytes()
+    with pytest.raises(ValueError, match=r"differs in \['method_settings'\]") as err:
+        run(CFG, path, **quiet)
+    assert "'members': 3" in str(err.value) and "'members': 5" in str(err.value)
+    assert path.read_bytes() == before
+    run(replace(CFG, methods=("online_star",)), path, **quiet)  # its cells are done: nothing recomputed
+    after = json.loads(path.read_text())
+    assert after["config"]["method_settings"]["unified"]["members"] == 3  # the file still says what made them
+    assert after["cells"] == reference["cells"]
+    del doc["config"]["method_settings"]
+    legacy = tmp_path / "legacy.json"
+    legacy.write_text(json.dumps(doc))
+    run(CFG, legacy, **quiet)
+    assert json.loads(legacy.read_text())["config"]["method_settings"] == reference["config"]["method_settings"]
+
+
 @pytest.mark.parametrize("argv, message", [
     (["--methods", "opa,bogus"], "unknown method"),
     (["--task", "OPA-Nope-v1"], "unknown task"),

@@ -289,12 +289,15 @@ def run_identity(config: EvalConfig, checkpoint_sha256: Optional[str]) -> dict:
     if config.perturbations != "kinematic" and not config.perturbations.endswith(".h5"):  # 'auto' of a prepared workload
         config = resolve_config(config)
     identity = dict(config.identity(), perturbations=config.perturbations)
-    from opa.evaluation.plugins import method_identities, poses_identity
+    from opa.evaluation.plugins import builtin_method_settings, method_identities, poses_identity
 
     identity["poses"] = poses_identity(config.poses)  # an outside estimator: by its code, not its name
     plugins = method_identities(config.methods)
     if plugins:  # outside methods: by their code (merged with a resumed file's, results.ResultsFile)
         identity["plugins"] = plugins
+    settings = builtin_method_settings(config.methods)
+    if settings:  # built-in methods: by their settings (merged the same way)
+        identity["method_settings"] = settings
     return normalised_identity(identity, checkpoint_sha256=checkpoint_sha256,
                                dataset_sha256=dataset_sha256(config.perturbations),
                                default_preference=task_default_preference(config.task).to_dict())

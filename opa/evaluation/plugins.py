@@ -123,6 +123,14 @@ def method_identities(methods: Iterable[str]) -> Dict[str, dict]:
     return {m: load_method(m)[1].identity() for m in methods if not is_builtin_method(m)}
 
 
+def builtin_method_settings(methods: Iterable[str]) -> Dict[str, dict]:
+    """{name: settings} of the built-in methods among `methods`
+    (`policies.baselines.base.AdaptationMethod.settings`: work costs, hyperparameters)."""
+    from policies.baselines import method_class
+
+    return {m: method_class(m).settings() for m in methods if is_builtin_method(m)}
+
+
 # ------------------------------------------------------------------------------------------------
 # pose estimators
 

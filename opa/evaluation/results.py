@@ -17,7 +17,10 @@ rotation_at_closest_rad, rotation_loss_half_angle_rad, collision_rate, goal_reac
 Resuming: a file whose "config" differs from this run's identity is refused (ValueError, file
 untouched), and so is a file of the old protocol (format 1); cells already in the file are skipped.
 The identity records files by content (the checkpoint's and the dataset's sha256, see
-`config.normalised_identity`), not by path. Every write goes to a temporary file that then replaces
+`config.normalised_identity`), not by path, and the methods by what decides their numbers: an
+outside method by its code (`plugins.method_identities`), a built-in one by its settings (work
+costs, hyperparameters, OPA's adaptation config: `plugins.builtin_method_settings`), compared for
+the methods of the run only. Every write goes to a temporary file that then replaces
 the old one, so an interrupted run never leaves a half-written file.
 
 Concurrent runs: a run holds an exclusive `fcntl` lock on the sidecar `<json>.lock` from before it
@@ -99,6 +102,9 @@ def results_lock(path: Path):
         os.close(fd)
 
 
+_PER_METHOD = ("plugins", "method_settings")  # identity keys holding one entry per method
+
+
 class ResultsFile:
     def __init__(self, path: Path, config: EvalConfig, identity: Optional[dict] = None) -> None:
         """identity: what decides the numbers (default `config.identity()`; the harness passes the
@@ -127,15 +133,16 @@ class ResultsFile:
             raise ValueError(f"--json {self.path}: exists but is not a results file of `opa eval adaptation` "
                              f"(format {FORMAT}); move it away or choose another --json")
         mine = self.identity
-        stored_plugins = dict(doc["config"].get("plugins") or {})
+        stored = {k: dict(doc["config"].get(k) or {}) for k in _PER_METHOD}
         theirs = self._comparable(dict(doc["config"]), doc.get("cells", {}))
         if theirs != json.loads(json.dumps(mine)):
             diff = sorted(k for k in set(mine) | set(theirs) if json.dumps(mine.get(k)) != json.dumps(theirs.get(k)))
             raise ValueError(f"--json {self.path} holds results of another configuration (differs in {diff}: file "
                              f"{ {k: theirs.get(k) for k in diff} } vs this run { {k: mine.get(k) for k in diff} }); "
                              "nothing was overwritten. Use the same options to resume, or another --json")
-        if stored_plugins:  # keep the code identity of outside methods resumed into this file
-            self.identity["plugins"] = {**stored_plugins, **mine.get("plugins", {})}
+        for k in _PER_METHOD:  # keep what identifies the methods of earlier runs resumed into this file
+            if stored[k]:
+                self.identity[k] = {**stored[k], **mine.get(k, {})}
         self.cells = dict(doc.get("cells", {}))
         self.scenes = doc.get("scenes")
         self.wall_time_s = float(doc.get("wall_time_s", 0.0))
@@ -152,11 +159,14 @@ class ResultsFile:
             theirs["checkpoint"] = self.identity["checkpoint"]
         elif isinstance(theirs.get("checkpoint"), str) and isinstance(self.identity.get("checkpoint"), dict):
             theirs["checkpoint"] = {"unverified": theirs["checkpoint"]}  # OPA cells of weights known by name only
-        # outside methods (plugins.method_identities): only those of this run are compared (their
-        # cells would be reused); others' cells stay in the file untouched, new ones are added
-        mine_plugins, their_plugins = self.identity.get("plugins") or {}, theirs.pop("plugins", None) or {}
-        if mine_plugins:
-            theirs["plugins"] = {k: their_plugins.get(k, v) for k, v in mine_plugins.items()}
+        # outside methods' code (plugins.method_identities) and built-in methods' settings
+        # (plugins.builtin_method_settings): only this run's methods are compared (their cells would
+        # be reused); others' cells stay in the file untouched, new ones are added. A method the file
+        # records nothing of (no cells yet, or settings recorded only since issue 11) adopts this run's.
+        for key in _PER_METHOD:
+            mine_k, theirs_k = self.identity.get(key) or {}, theirs.pop(key, None) or {}
+            if mine_k:
+                theirs[key] = {k: theirs_k.get(k, v) for k, v in mine_k.items()}
         if theirs.get("preference") is None:  # recorded before defaults were made explicit
             from opa.evaluation.config import task_default_preference
 

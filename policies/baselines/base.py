@@ -11,6 +11,7 @@ The budget bounds adaptation (learning); the final `plan` is not counted, for ev
 """
 from __future__ import annotations
 
+import inspect
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 from typing import Any, ClassVar, Dict, Optional, Sequence, Tuple
@@ -105,6 +106,18 @@ class AdaptationMethod(ABC):
     def __init__(self, seed: int = 0, preference: Optional[Preference] = None) -> None:
         self.seed = int(seed)
         self.preference = preference
+
+    @classmethod
+    def settings(cls) -> Dict[str, Any]:
+        """What decides the method's numbers besides the protocol and its seed, as the harness builds
+        it (with its defaults): the work costs it books and its keyword-only hyperparameters that have
+        a number, text or boolean default. A results file is resumed only when the methods of the run
+        have the settings recorded there (`opa.evaluation.results`); a subclass adds what else it
+        reads (`OPAMethod`: its adaptation config)."""
+        params = inspect.signature(cls.__init__).parameters.values()
+        hyper = {p.name: p.default for p in params if p.kind is p.KEYWORD_ONLY
+                 and isinstance(p.default, (bool, int, float, str)) and not isinstance(p.default, np.generic)}
+        return {"work_cost_s": dict(cls.WORK_COST_S), **hyper}
 
     @abstractmethod
     def adapt(self, scene: PlanningScene, perturbations: Sequence[Perturbation], budget: Budget) -> AdaptReport:

@@ -8,8 +8,8 @@ trajectory is exactly what the robot would execute; without one, a plain rollout
 """
 from __future__ import annotations
 
-from dataclasses import replace
-from typing import ClassVar, Dict, List, Optional, Sequence
+from dataclasses import asdict, replace
+from typing import Any, ClassVar, Dict, List, Optional, Sequence
 
 import numpy as np
 
@@ -81,6 +81,13 @@ class OPAMethod(AdaptationMethod):
         self.planner = planner
         self.adapt_config = adapt_config
         self._adapted = False
+
+    @classmethod
+    def settings(cls) -> Dict[str, Any]:
+        """The base settings and the adaptation config `adapt` runs with (`AdaptConfig`'s defaults
+        but the two fields `adapt` sets: the seed is the method's and the budget alone stops it)."""
+        adapt_cfg = {k: v for k, v in asdict(AdaptConfig()).items() if k not in ("seed", "max_iters")}
+        return {**super().settings(), "adapt": adapt_cfg}
 
     def _planner(self, scene: PlanningScene):
         return self.planner or RolloutProjector(self.agent, scene.carried, scene.carried_offset)
