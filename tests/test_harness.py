@@ -95,12 +95,19 @@ def test_results_record_method_settings_and_a_changed_method_is_refused(work, re
     before = path.read_bytes()
     with pytest.raises(ValueError, match=r"differs in \['method_settings'\]") as err:
         run(CFG, path, **quiet)
-    assert "'members': 3" in str(err.value) and "'members': 5" in str(err.value)
+    assert "'members': 3" in str(err.value) and "'members': 5" in str(err.value) and "--rerun" in str(err.value)
     assert path.read_bytes() == before
     run(replace(CFG, methods=("online_star",)), path, **quiet)  # its cells are done: nothing recomputed
     after = json.loads(path.read_text())
     assert after["config"]["method_settings"]["unified"]["members"] == 3  # the file still says what made them
     assert after["cells"] == reference["cells"]
+    from opa.evaluation.results import forget_method_cells
+
+    assert forget_method_cells(path, ["unified"]) == 2  # --rerun unified: its cells and settings go
+    run(CFG, path, **quiet)
+    again = json.loads(path.read_text())
+    assert again["results"] == reference["results"]
+    assert again["config"]["method_settings"] == reference["config"]["method_settings"]
     del doc["config"]["method_settings"]
     legacy = tmp_path / "legacy.json"
     legacy.write_text(json.dumps(doc))
@@ -116,6 +123,7 @@ def test_results_record_method_settings_and_a_changed_method_is_refused(work, re
     (["--preference", '{"distance": 0.2,'], "not valid JSON"),
     (["--preference", '{"distanc": 0.2}'], "unknown preference key"),
     (["--preference", '{"target": "moon"}'], "allowed"),
+    (["--methods", "online_star", "--rerun", "opa"], "not among --methods"),
 ])
 def test_bad_input_is_a_clear_error(argv, message, tmp_path, capsys):
     out = tmp_path / "bad.json"

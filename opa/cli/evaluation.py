@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 from pathlib import Path
+from typing import Optional, Tuple
 
 from opa.cli.framework import MAX_SEED, Command, add_backend_arguments, add_checkpoint_argument, check_int, check_output_dir, check_output_file
 
@@ -55,6 +56,9 @@ def _args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--retry-failed", action="store_true",
                    help="run the cells that failed in an earlier run again (a resumed run keeps them as failed)")
+    p.add_argument("--rerun", default=None, metavar="METHODS",
+                   help="comma-separated methods (of --methods) whose cells in the --json file are computed again, "
+                        "e.g. after their code or settings changed; the other methods' cells are kept")
 
 
 MAX_STEPS = 500  # waypoints of a planned baseline trajectory (memory grows quickly with it)
@@ -101,6 +105,18 @@ def _config(args: argparse.Namespace, task: str):
                       adapt_objects=parse_adapt_objects(args.adapt_objects, task, pref))
 
 
+def parse_rerun(text: Optional[str], methods: Tuple[str, ...]) -> Tuple[str, ...]:
+    """--rerun: methods of the run whose cells are computed again (ValueError naming the flag)."""
+    if text is None:
+        return ()
+    names = tuple(dict.fromkeys(t.strip() for t in str(text).split(",") if t.strip()))
+    bad = [n for n in names if n not in methods]
+    if bad or not names:
+        raise ValueError(f"--rerun: {bad or [text]} not among --methods {','.join(methods)}; --rerun names methods "
+                         "of this run (their cells are computed again, e.g. --rerun opa)")
+    return names
+
+
 def task_results_path(json_path: Path, task: str) -> Path:
     """Per-task results file of `--task all`: <stem>_<task slug>.json next to --json."""
     slug = task.removeprefix("OPA-").removesuffix("-v1")
@@ -125,6 +141,7 @@ def _run(args: argparse.Namespace) -> int:
     json_path = Path(args.json)
     tasks = list(TASKS) if args.task == "all" else [args.task]
     configs = [_config(args, t) for t in tasks]  # every argument checked before any work
+    rerun = parse_rerun(args.rerun, configs[0].methods)
     paths = [json_path]  # checked with the other arguments
     if args.task == "all":
         paths = [task_results_path(json_path, t) for t in tasks]
@@ -133,13 +150,16 @@ def _run(args: argparse.Namespace) -> int:
     from opa.backends import make_backend
 
     docs, wall = {}, 0.0
-    from opa.evaluation.results import forget_failed_cells
+    from opa.evaluation.results import forget_failed_cells, forget_method_cells
 
     with make_backend(args.backend, args.address, args.workers) as backend:  # one connection for every task
         for cfg, path in zip(configs, paths):
             if args.retry_failed:
                 n = forget_failed_cells(path)
                 print(f"--retry-failed: {n} failed cell(s) of {path} will run again")
+            if rerun:
+                n = forget_method_cells(path, rerun)
+                print(f"--rerun: {n} cell(s) of {', '.join(rerun)} in {path} will run again")
             res = run(cfg, path, progress=not args.no_progress, backend=backend)
             for key, err in res.failed().items():
                 print(f"FAILED cell {key}: {err}")

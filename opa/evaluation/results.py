@@ -9,7 +9,9 @@
 Failed cells (a method that raised or returned NaN, `harness.run_cell`) are kept in "cells" with
 `"failed": true`, the error and no scenes: the aggregates skip them (n says how many scenes
 count) and "failed" lists them. Resuming does not run them again (the same seed fails the same
-way); `opa eval adaptation --retry-failed` removes them first (`forget_failed_cells`).
+way); `opa eval adaptation --retry-failed` removes them first (`forget_failed_cells`), and
+`--rerun METHODS` every cell of those methods with what the file records of them
+(`forget_method_cells`: after their code or settings changed, the other methods' cells kept).
 
 metric: `opa.evaluation.metrics.METRICS` (preference_success, position_loss_m, rotation_loss_rad,
 rotation_at_closest_rad, rotation_loss_half_angle_rad, collision_rate, goal_reached_rate).
@@ -139,7 +141,9 @@ class ResultsFile:
             diff = sorted(k for k in set(mine) | set(theirs) if json.dumps(mine.get(k)) != json.dumps(theirs.get(k)))
             raise ValueError(f"--json {self.path} holds results of another configuration (differs in {diff}: file "
                              f"{ {k: theirs.get(k) for k in diff} } vs this run { {k: mine.get(k) for k in diff} }); "
-                             "nothing was overwritten. Use the same options to resume, or another --json")
+                             "nothing was overwritten. Use the same options to resume, or another --json"
+                             + ("; a method whose code or settings changed: --rerun NAMES computes its cells again"
+                                if any(k in _PER_METHOD for k in diff) else ""))
         for k in _PER_METHOD:  # keep what identifies the methods of earlier runs resumed into this file
             if stored[k]:
                 self.identity[k] = {**stored[k], **mine.get(k, {})}
@@ -209,9 +213,9 @@ def failed_cells(cells: Dict[str, dict]) -> Dict[str, str]:
     return {k: c.get("error", "?") for k, c in sorted(cells.items()) if c.get("failed")}
 
 
-def forget_failed_cells(path: Path) -> int:
-    """Remove the failed cells from results file `path` (`--retry-failed`), under its lock, so the
-    next run computes them again; returns how many. A missing file: 0."""
+def _edit_cells(path: Path, edit) -> int:
+    """Apply `edit(doc) -> removed count` to results file `path` under its lock and write it back
+    atomically when it removed anything; returns the count. A missing file: 0."""
     path = Path(path)
     if not path.exists():
         return 0
@@ -220,16 +224,53 @@ def forget_failed_cells(path: Path) -> int:
             doc = json.loads(path.read_text())
         except (OSError, json.JSONDecodeError) as exc:
             raise ValueError(f"--json {path}: exists but is not a readable results file ({exc})") from exc
-        cells = doc.get("cells", {}) if isinstance(doc, dict) else {}
-        bad = [k for k, c in cells.items() if isinstance(c, dict) and c.get("failed")]
-        if bad:
-            for k in bad:
-                del cells[k]
-            doc["failed"] = {}
+        if not isinstance(doc, dict) or not isinstance(doc.get("cells", {}), dict):
+            raise ValueError(f"--json {path}: exists but is not a results file of `opa eval adaptation`")
+        n = edit(doc)
+        if n:
             tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
             tmp.write_text(json.dumps(doc, indent=1))
             os.replace(tmp, path)
-    return len(bad)
+    return n
+
+
+def forget_failed_cells(path: Path) -> int:
+    """Remove the failed cells from results file `path` (`--retry-failed`), under its lock, so the
+    next run computes them again; returns how many. A missing file: 0."""
+    def edit(doc: dict) -> int:
+        cells = doc.get("cells", {})
+        bad = [k for k, c in cells.items() if isinstance(c, dict) and c.get("failed")]
+        for k in bad:
+            del cells[k]
+        if bad:
+            doc["failed"] = {}
+        return len(bad)
+
+    return _edit_cells(path, edit)
+
+
+def forget_method_cells(path: Path, methods: Iterable[str]) -> int:
+    """Remove every cell of `methods` from results file `path` (`--rerun`), with what the file
+    records of those methods (a built-in's settings, a plug-in's code identity), under its lock,
+    so the next run computes them again with the code of now; the other methods' cells stay.
+    Returns how many cells. A missing file: 0."""
+    methods, removed = set(methods), []
+
+    def edit(doc: dict) -> int:
+        cells = doc.get("cells", {})
+        removed.extend(k for k, c in cells.items() if isinstance(c, dict) and c.get("method") in methods)
+        for k in removed:
+            del cells[k]
+        config = doc.get("config") if isinstance(doc.get("config"), dict) else {}
+        recorded = [config[key].pop(m) for key in _PER_METHOD if isinstance(config.get(key), dict)
+                    for m in methods if m in config[key]]
+        doc["failed"] = {k: v for k, v in (doc.get("failed") or {}).items() if k not in removed}
+        for m in methods:
+            (doc.get("results") or {}).pop(m, None)
+        return len(removed) + len(recorded)  # > 0: the file changed
+
+    _edit_cells(path, edit)
+    return len(removed)
 
 
 def _stats(values) -> dict:
