@@ -295,6 +295,69 @@ def test_the_adapted_pass_comes_as_near_as_the_human_left_it():
     assert max(gaps) < 0.015 and min(gaps) > -0.04, gaps
 
 
+def test_the_whole_pass_is_the_agents_own_rollout(policy):
+    """`AdaptationProblem.pass_closest` (the hold term's pass with `pass_hold`, batched, forward only)
+    is the agent's rollout from the training start: the same closest approach to every object, for
+    every restart's features."""
+    from policies.opa.adapt import AdaptationProblem
+    from policies.opa.encoding import SceneTensors
+    from policies.opa.model import ObjectFeatures
+
+    s, g = np.zeros(DIM), np.array([8.0, 0.0, 0.0])
+    nodes = (ObjectNode(0, "a", _pose([3.0, 2.0, 0.0]), float(to_metres(1.5))),
+             ObjectNode(1, "b", _pose([6.0, -1.5, 1.0]), float(to_metres(1.0))))
+    graph = SceneGraph(nodes=nodes, source="synthetic")
+    scene = SceneTensors.from_graph(graph, DIM)
+    pert = Perturbation(poses=(_pose([1.0, 0.0, 0.0]), _pose([2.5, 1.0, 0.0])), start_step=0, end_step=1)
+    kinds = ("strong_attract", "attract", "repel")
+    current = {n: policy.ignore_features() for n in ("a", "b")}
+    pb = AdaptationProblem(policy, scene, current, [["a"]], pert, _pose(s), _pose(g), AdaptConfig(), pass_step_m=0.02)
+    c_p = torch.stack([torch.tensor(policy.typed_features(k, "ignore").c_p, dtype=torch.float32) for k in kinds])
+    closest = pb.pass_closest(c_p[None, :, None].expand(1, 3, 2, -1))  # group ["a"]: b keeps its features
+    for r, k in enumerate(kinds):
+        agent = OPAAgent(policy, step_m=0.02)
+        agent.features.update({"a": ObjectFeatures(policy.typed_features(k, "ignore").c_p, current["a"].c_r,
+                                                   current["a"].offset), "b": current["b"]})
+        poses = agent.rollout(_pose(s), _pose(g), graph, pb.pass_steps)
+        for j, node in enumerate(nodes):
+            want = _closest(poses, to_units(node.pose.p[:DIM]))
+            assert float(closest[r, j]) == pytest.approx(want, abs=1e-4), (k, node.name)
+
+
+def test_the_adapted_pass_comes_as_near_as_the_human_left_it_near_the_start():
+    """CupLowTable, a preferred distance of 0.104 m from the start table's centre (the start is above
+    it): the human drags the cup down from 0.29 m along the carry. Fitted on the correction's short
+    rollout, the strong-attract end fitted best and the robot's own pass dived 2-3 cm deeper than
+    the human left it, through the table top, in every new scene (`pass_hold=False` shows the test
+    can tell). With the hold term on the whole pass it passes where the human let go."""
+    from opa.evaluation.perturbations import kinematic_trials
+    from opa.evaluation.scenes import build_scenes
+    from opa.runner import load_agent
+    from opa_tasks.preference import Preference
+    from policies.budget import Budget
+
+    task = "OPA-CupLowTable-v1"
+    pref = Preference("start_table", 0.104, care_orientation=False)
+    (train,), _ = build_scenes(task, 0, 0, "gt", pref, steps=16)
+    ps = train.planning
+    trials = kinematic_trials(train, 2, 40, task)
+    agent = load_agent("opa_3d")
+    graph = ps.graph.without(ps.carried)
+    table = next(n for n in graph.nodes if n.name == "start_table").pose.p
+    start, goal = ps.start * ps.carried_offset, ps.goal * ps.carried_offset
+    gaps = {}
+    for whole in (True, False):
+        for t in range(2):
+            pert = trials[t][0].in_carried_frame()
+            agent.reset(start, goal, forget_features=True)
+            res = adapt(agent, graph, pert, Budget(1.0, "work"), config=AdaptConfig(pass_hold=whole))
+            assert res.attributed == ("start_table",), res.attributed
+            passed = min(np.linalg.norm(q.p - table) for q in agent.rollout(start, goal, graph, 150))
+            gaps[whole, t] = passed - np.linalg.norm(pert.end.p - table)
+    assert all(abs(gaps[True, t]) < 0.01 for t in range(2)), gaps
+    assert min(gaps[False, t] for t in range(2)) < -0.015, gaps
+
+
 def test_a_correction_that_asks_no_orientation_leaves_the_rotation_features(policy):
     """The human moves the agent nearer an object without turning it: the rotation decrease is below
     the floor (no evidence), so the object keeps its "ignore" rotation features, and in a new scene

@@ -138,12 +138,15 @@ def test_adaptation_only_touches_the_adaptable_features(policy3):
     def check(module, inputs, output):  # during adaptation: weights frozen, features differentiable
         seen.append((all(not q.requires_grad for q in policy3.parameters()), inputs[0].requires_grad))
 
-    h = policy3.pos_net.register_forward_hook(check)
+    # both networks: the position search is forward only since the twelfth round (`pass_hold`), the
+    # rotation phase differentiates through the rotation network
+    hooks = [policy3.pos_net.register_forward_hook(check), policy3.rot_net.register_forward_hook(check)]
     try:
         pert = Perturbation(poses=(_pose(s, dim), _pose(p, dim, Rotation.from_rotvec([0.5, 0, 0]))), start_step=0, end_step=5)
         res = adapt(agent, graph, pert, budget=1.0, names=["a"])
     finally:
-        h.remove()
+        for h in hooks:
+            h.remove()
     assert seen and all(frozen for frozen, _ in seen) and any(grad for _, grad in seen)
     for k, v in policy3.state_dict().items():
         assert torch.equal(v, before_state[k]), k

@@ -19,6 +19,12 @@ Losses, per candidate and random restart (the two parts are separate problems wi
       only "nearer" let the profile's approach rate pick a pass farther than the human left it:
       ScanItem 3-4 cm farther with every shipped correction.) A correction that pushes away from an
       object says nothing of this kind. Attribution compares the profile part alone.
+      With `pass_hold` (the default) the closest approach is measured on the policy's *whole* pass in
+      the training scene instead (from the start to the goal, every object acting, forward only):
+      the short rollout starts where the human took over, and can come as near as the human left
+      it while the robot's own pass from the start comes nearer (CupLowTable's start table: the
+      correction drags the cup down from 0.29 m along the carry; fitted on the short rollout the
+      pass from the start dived 2-3 cm deeper, through the table top).
   rotation: at the correction's states x*_0..x*_{T-2} the desired orientation should be the final
       one: L_R = mean_t rot_loss(w(x*_t), R*) (3-D: 2 - <x,x*> - <y,y*>; 2-D: 1 - <w,w*>).
 
@@ -38,9 +44,10 @@ config.pos_blend, the strong - far attract segment): restarts at the current fea
 every learned type, then stratified along the segment, each started at the best of `line_scan`
 points of its stratum, refined `line_scan_levels` - 1 times around the best (forward only, so the
 result does not depend on the seed; charged to a work budget as iterations), and descended along
-its own segment (in the
-box between the types the network was never trained; a c_P there could fit the training scene's
-profile by an accident of extrapolation and carry nothing to new scenes). `pos_region` "box": current,
+its own segment (with `pass_hold`, the default, not descended: the whole pass is forward only, so
+the scans are the search, and every restart is scored once on the same objective). In the box
+between the types the network was never trained: a c_P there could fit the training scene's
+profile by an accident of extrapolation and carry nothing to new scenes. `pos_region` "box": current,
 "ignore", then uniform over the learned position types' box widened by a quarter of its span on
 each side. Rotation: current, then c_R uniform over the learned rotation box and offsets uniform on
 SO(3) (normalised 4-D Gaussians; 2-D: uniform angles). c_P is NOT clipped to [repel, attract] (that
@@ -106,6 +113,12 @@ class AdaptConfig:
     # depend on the seed; 0: a random point of the stratum (before the eleventh round)
     line_scan: int = 16
     line_scan_levels: int = 3  # scans of line_scan points, each across the previous best's neighbours
+    # The hold term measured on the policy's whole pass in the training scene (from its start to its
+    # goal, every object acting; forward only) instead of on the correction's short rollout: where the
+    # robot's own pass comes nearest is what a new scene repeats. The trained-region search is then
+    # scans only (no descent). False: the short rollout's hold term (before the twelfth round).
+    pass_hold: bool = True
+    pass_step_m: float = 0.02  # the whole pass's step when adapting a bare policy (an OPAAgent's own step_m otherwise)
     min_translation_m: float = 0.02  # shorter corrections carry no position information (one policy step)
     min_score: float = 0.05  # relative loss decrease a candidate must reach to be attributed
     explain_fraction: float = 0.25  # a candidate "explains" the correction if each part's decrease is >= this x the best
@@ -222,7 +235,8 @@ class AdaptationProblem:
     together (auto mode: one candidate each; oracle mode: one group of the given names)."""
 
     def __init__(self, policy: OPAPolicy, scene: SceneTensors, current: Dict[str, ObjectFeatures],
-                 groups: List[List[str]], perturbation: Perturbation, start: Pose, goal: Pose, cfg: AdaptConfig) -> None:
+                 groups: List[List[str]], perturbation: Perturbation, start: Pose, goal: Pose, cfg: AdaptConfig,
+                 pass_step_m: Optional[float] = None) -> None:
         self.policy, self.scene, self.cfg, self.dim = policy, scene, cfg, policy.config.dim
         names = list(scene.names)
         self.G, self.N = len(groups), len(names)
@@ -242,6 +256,10 @@ class AdaptationProblem:
         self.srd_end = torch.stack([srd[self.mask[g]].min() for g in range(self.G)])  # per group (its nearest member)
         self.nt_args = (_f32(pose_position(start, self.dim)), _f32(pose_rotation(start, self.dim)),
                         _f32(pose_position(goal, self.dim)), _f32(pose_rotation(goal, self.dim)))
+        # the whole pass: the agent's step, and steps enough for a detour (as `opa eval synthetic`'s rollouts)
+        self.pass_step = float(to_units(pass_step_m if pass_step_m is not None else cfg.pass_step_m))
+        carry = float((self.nt_args[2] - self.nt_args[0]).norm())
+        self.pass_steps = int(np.ceil(1.6 * carry / self.pass_step)) + 10
 
     def full(self, k: int, own: torch.Tensor) -> torch.Tensor:
         """(G, R, N, F) group parameters -> (G*R, N, F) features of every object (others fixed)."""
@@ -249,11 +267,34 @@ class AdaptationProblem:
         f = torch.where(self.mask[:, None, :, None], own, self.fixed[k][None, None])
         return f.reshape(G * R, self.N, -1)
 
-    def position_losses(self, c_p: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
+    def pass_closest(self, c_p: torch.Tensor) -> torch.Tensor:
+        """The policy's whole pass in the training scene, forward only: from the start, `pass_steps`
+        steps of `pass_step` (the last one snaps onto the goal, as `OPAAgent.step`), every object
+        acting. Per group and restart, the closest approach to each object (G*R, N)."""
+        G, R = c_p.shape[:2]
+        B = G * R
+        with torch.no_grad():
+            nt = node_tensors(self.policy, self.scene, *self.nt_args, batch=B)
+            fp, _, _ = node_features(self.policy, self.full(0, c_p), self.fixed[1][None].expand(B, -1, -1),
+                                     self.fixed[2][None].expand(B, -1, -1))
+            start, goal = self.nt_args[0], self.nt_args[2]
+            x = start[None].expand(B, -1)
+            closest = (x[:, None] - self.obj_p[None]).norm(dim=-1)
+            least = None
+            for _ in range(self.pass_steps):
+                v, _, least = self.policy.position_step(x, nt.pos_p, nt.pos_r, fp, nt.goal, least)
+                there = (goal[None] - x).norm(dim=-1, keepdim=True) <= self.pass_step
+                x = torch.where(there, goal[None].expand_as(x), x + self.pass_step * v)
+                closest = torch.minimum(closest, (x[:, None] - self.obj_p[None]).norm(dim=-1))
+                if bool(there.all()):  # every pass is at its goal, where it stays: nothing comes nearer
+                    break
+        return closest
+
+    def position_losses(self, c_p: torch.Tensor, whole_pass: bool = False) -> Tuple[torch.Tensor, torch.Tensor]:
         """Rollout from x*_0; per group and restart (G, R): the objective (the distance-profile loss of
         the group's own object(s) plus the hold term) and the profile loss alone (what attribution
         compares: the hold term is paid only for objects the correction approached, so it would
-        favour the others)."""
+        favour the others). whole_pass: the hold term on `pass_closest` (forward only)."""
         G, R = c_p.shape[:2]
         nt = node_tensors(self.policy, self.scene, *self.nt_args, batch=G * R)
         fp, _, _ = node_features(self.policy, self.full(0, c_p), self.fixed[1][None].expand(G * R, -1, -1),
@@ -265,7 +306,7 @@ class AdaptationProblem:
         # correction, then hold_steps past its end; from its end on, the rollout's closest approach
         # should be where the human left it
         least = closest = None
-        for t in range(T1 + self.cfg.hold_steps):
+        for t in range(T1 + (0 if whole_pass else self.cfg.hold_steps)):
             v, _, least = self.policy.position_step(x, nt.pos_p, nt.pos_r, fp, nt.goal, least)
             x = x + self.step * v
             d = (x[:, None] - self.obj_p[None]).norm(dim=-1)  # (B, N)
@@ -274,7 +315,10 @@ class AdaptationProblem:
             if t >= T1 - 1:
                 closest = d if closest is None else torch.minimum(closest, d)
         prof = prof / T1
-        hold = (closest - self.gt_dist[-1][None]).abs() if self.cfg.hold_steps > 0 else 0.0
+        if whole_pass:
+            hold = (self.pass_closest(c_p) - self.gt_dist[-1][None]).abs()
+        else:
+            hold = (closest - self.gt_dist[-1][None]).abs() if self.cfg.hold_steps > 0 else 0.0
         m = self.mask.float()[:, None].expand(G, R, self.N).reshape(G * R, self.N)
         per_group = lambda per_object: ((per_object * m).sum(-1) / m.sum(-1)).reshape(G, R)
         return per_group(prof + self.approached * hold), per_group(prof)
@@ -476,18 +520,32 @@ def _trained_position_phase(pb: AdaptationProblem, ign: ObjectFeatures, limit: _
     charge = 0
     if scanned < R:  # (their random t0 were still drawn: the rotation phase's restarts stay the same)
         stratum = torch.arange(n_line) // len(lines)  # of each blended restart, as above
-        # the scan levels the phase's iteration cap pays for, one iteration left for the descent
+        # each scan is charged as if its K restarts per segment restart were full restarts of an
+        # iteration, and with the whole pass its rollout's steps (forward only: a third of a forward
+        # + backward step) as that many iterations' steps: upper bounds of its work (measured on
+        # `opa eval synthetic` scenes: a whole-pass scan costs 1.0-2.4 iterations, charged 4-6)
+        T1 = cfg.waypoints - 1
+        factor = -(-(pb.pass_steps + T1) // (3 * (T1 + cfg.hold_steps)))
         per_level = -(-n_line * cfg.line_scan // R)
-        levels = cfg.line_scan_levels if limit.iters is None else min(cfg.line_scan_levels, (limit.iters - 1) // per_level)
+        whole = cfg.pass_hold and (limit.iters is None or limit.iters >= factor * (per_level + 1))
+        if whole:  # scans, then one evaluation of every restart; no descent
+            per_level *= factor
+            left = None if limit.iters is None else limit.iters - factor
+        else:  # the scan levels the phase's iteration cap pays for, one iteration left for the descent
+            left = None if limit.iters is None else limit.iters - 1
+        levels = cfg.line_scan_levels if left is None else min(cfg.line_scan_levels, left // per_level)
         if levels > 0:
-            start = _scan_lines(pb, A[:, scanned:], B[:, scanned:], stratum, per_line, cfg.line_scan, levels)
-            # each scan is charged as if its K restarts per segment restart were full (forward +
-            # backward) restarts of an iteration: an upper bound of its work
+            start = _scan_lines(pb, A[:, scanned:], B[:, scanned:], stratum, per_line, cfg.line_scan, levels, whole)
             charge = levels * per_level
             limit = limit.spent(charge)
         else:  # too small a budget to scan: the strata's centres (still no seed in it)
             start = ((stratum + 0.5) / per_line)[None].expand(G, -1)
         t[:, scanned:] = start[..., None, None].expand(-1, -1, N, 1)
+        if whole:
+            with torch.no_grad():
+                obj, side = pb.position_losses(c_of(t), whole_pass=True)
+            stop = "converged" if levels == cfg.line_scan_levels else "budget"
+            return _Descent([c_of(t).detach()], obj, side, [float(obj.min())], charge + factor, stop)
     t.requires_grad_(True)
     res = _descend([t], [cfg.lr], lambda: pb.position_losses(c_of(t)), lambda: t.clamp_(0.0, 1.0), limit, cfg,
                    to_units(cfg.pos_atol_m))
@@ -495,7 +553,7 @@ def _trained_position_phase(pb: AdaptationProblem, ign: ObjectFeatures, limit: _
 
 
 def _scan_lines(pb: AdaptationProblem, A: torch.Tensor, B: torch.Tensor, stratum: torch.Tensor, per_line: int,
-                K: int, levels: int) -> torch.Tensor:
+                K: int, levels: int, whole_pass: bool = False) -> torch.Tensor:
     """The best t by the position objective of each blended-segment restart k (A[:, k] + t (B[:, k] -
     A[:, k])): K evenly spaced points of its stratum [j, j + 1] / per_line (j = stratum[k]), then
     `levels` - 1 times K points across the two spacings around the best so far (each level one
@@ -510,7 +568,7 @@ def _scan_lines(pb: AdaptationProblem, A: torch.Tensor, B: torch.Tensor, stratum
             spacing = 2 * spacing / K
         with torch.no_grad():
             c = A[:, :, None] + tk[..., None, None] * (B - A)[:, :, None]  # (G, L, K, N, F)
-            obj, _ = pb.position_losses(c.reshape((G, L * K) + c.shape[3:]))
+            obj, _ = pb.position_losses(c.reshape((G, L * K) + c.shape[3:]), whole_pass)
             best = torch.argmin(torch.nan_to_num(obj.reshape(G, L, K), nan=float("inf")), dim=-1)  # (G, L)
         best_t = torch.gather(tk, 2, best[..., None])[..., 0]
     return best_t
@@ -619,7 +677,8 @@ def _run(agent_or_policy, graph: SceneGraph, perturbation: Perturbation, limits:
         float("nan"), reason, time.process_time() - cpu0, (), tuple(cands), dict(dec or {}), mode)
     if not groups:
         return unchanged("no_object")
-    pb = AdaptationProblem(policy, scene, current, groups, perturbation, start, goal, cfg)
+    pb = AdaptationProblem(policy, scene, current, groups, perturbation, start, goal, cfg,
+                           agent.step_m if agent else None)
     gen = torch.Generator().manual_seed(cfg.seed)
     moved = pb.length >= to_units(cfg.min_translation_m)
     frozen = [p.requires_grad for p in policy.parameters()]
