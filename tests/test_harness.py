@@ -103,7 +103,7 @@ def test_results_record_method_settings_and_a_changed_method_is_refused(work, re
     assert after["cells"] == reference["cells"]
     from opa.evaluation.results import forget_method_cells
 
-    assert forget_method_cells(path, ["unified"]) == 2  # --rerun unified: its cells and settings go
+    assert sorted(forget_method_cells(path, ["unified"])) == ["unified|0.2|0", "unified|0.4|0"]  # --rerun unified
     run(CFG, path, **quiet)
     again = json.loads(path.read_text())
     assert again["results"] == reference["results"]

@@ -150,6 +150,7 @@ def _run(args: argparse.Namespace) -> int:
     from opa.backends import make_backend
 
     docs, wall = {}, 0.0
+    from opa.evaluation.config import cell_key
     from opa.evaluation.results import forget_failed_cells, forget_method_cells
 
     with make_backend(args.backend, args.address, args.workers) as backend:  # one connection for every task
@@ -158,8 +159,15 @@ def _run(args: argparse.Namespace) -> int:
                 n = forget_failed_cells(path)
                 print(f"--retry-failed: {n} failed cell(s) of {path} will run again")
             if rerun:
-                n = forget_method_cells(path, rerun)
-                print(f"--rerun: {n} cell(s) of {', '.join(rerun)} in {path} will run again")
+                gone = forget_method_cells(path, rerun)
+                mine = {cell_key(*c) for c in cfg.cells()}
+                print(f"--rerun: {len(gone)} cell(s) of {', '.join(rerun)} removed from {path}; this run computes them "
+                      f"again with the other cells it has to run")
+                other = sorted(k for k in gone if k not in mine)
+                if other:
+                    print(f"--rerun: {len(other)} of them are not cells of this run (other budgets or trials: "
+                          f"{', '.join(other[:6])}{' ...' if len(other) > 6 else ''}); run those options again to "
+                          "compute them")
             res = run(cfg, path, progress=not args.no_progress, backend=backend)
             for key, err in res.failed().items():
                 print(f"FAILED cell {key}: {err}")

@@ -249,11 +249,12 @@ def forget_failed_cells(path: Path) -> int:
     return _edit_cells(path, edit)
 
 
-def forget_method_cells(path: Path, methods: Iterable[str]) -> int:
+def forget_method_cells(path: Path, methods: Iterable[str]) -> List[str]:
     """Remove every cell of `methods` from results file `path` (`--rerun`), with what the file
     records of those methods (a built-in's settings, a plug-in's code identity), under its lock,
-    so the next run computes them again with the code of now; the other methods' cells stay.
-    Returns how many cells. A missing file: 0."""
+    so the next run computes them again with the code of now; the other methods' cells stay. All
+    of a method's cells go, whatever their budget, so a file never holds one method's cells of two
+    codes. Returns the keys of the cells removed (a missing file: none)."""
     methods, removed = set(methods), []
 
     def edit(doc: dict) -> int:
@@ -270,7 +271,7 @@ def forget_method_cells(path: Path, methods: Iterable[str]) -> int:
         return len(removed) + len(recorded)  # > 0: the file changed
 
     _edit_cells(path, edit)
-    return len(removed)
+    return removed
 
 
 def _stats(values) -> dict:
