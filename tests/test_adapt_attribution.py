@@ -322,6 +322,9 @@ def test_the_whole_pass_is_the_agents_own_rollout(policy):
         for j, node in enumerate(nodes):
             want = _closest(poses, to_units(node.pose.p[:DIM]))
             assert float(closest[r, j]) == pytest.approx(want, abs=1e-4), (k, node.name)
+    for bad in (0.0, -0.02, float("nan"), True):
+        with pytest.raises(ValueError, match="pass_step_m"):
+            AdaptConfig(pass_step_m=bad)
 
 
 def test_the_adapted_pass_comes_as_near_as_the_human_left_it_near_the_start():

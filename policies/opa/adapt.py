@@ -141,6 +141,9 @@ class AdaptConfig:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < least:
                 raise ValueError(f"adapt {name} must be an integer >= {least}, got {v!r}")
+        if not (isinstance(self.pass_step_m, (int, float)) and not isinstance(self.pass_step_m, bool)
+                and np.isfinite(self.pass_step_m) and self.pass_step_m > 0):
+            raise ValueError(f"adapt pass_step_m must be a finite number > 0 (metres), got {self.pass_step_m!r}")
         for name in ("tol", "pos_atol_m", "rot_atol_deg"):
             v = getattr(self, name)
             if not (np.isfinite(v) and v >= 0):
@@ -523,7 +526,7 @@ def _trained_position_phase(pb: AdaptationProblem, ign: ObjectFeatures, limit: _
         # each scan is charged as if its K restarts per segment restart were full restarts of an
         # iteration, and with the whole pass its rollout's steps (forward only: a third of a forward
         # + backward step) as that many iterations' steps: upper bounds of its work (measured on
-        # `opa eval synthetic` scenes: a whole-pass scan costs 1.0-2.4 iterations, charged 4-6)
+        # `opa eval synthetic` scenes: a whole-pass scan costs 0.9-2.4 iterations, charged 4-8)
         T1 = cfg.waypoints - 1
         factor = -(-(pb.pass_steps + T1) // (3 * (T1 + cfg.hold_steps)))
         per_level = -(-n_line * cfg.line_scan // R)
