@@ -5,7 +5,6 @@ from __future__ import annotations
 import argparse
 import json
 from pathlib import Path
-from typing import Optional, Tuple
 
 from opa.cli.framework import MAX_SEED, Command, add_backend_arguments, add_checkpoint_argument, check_int, check_output_dir, check_output_file
 
@@ -105,18 +104,6 @@ def _config(args: argparse.Namespace, task: str):
                       adapt_objects=parse_adapt_objects(args.adapt_objects, task, pref))
 
 
-def parse_rerun(text: Optional[str], methods: Tuple[str, ...]) -> Tuple[str, ...]:
-    """--rerun: methods of the run whose cells are computed again (ValueError naming the flag)."""
-    if text is None:
-        return ()
-    names = tuple(dict.fromkeys(t.strip() for t in str(text).split(",") if t.strip()))
-    bad = [n for n in names if n not in methods]
-    if bad or not names:
-        raise ValueError(f"--rerun: {bad or [text]} not among --methods {','.join(methods)}; --rerun names methods "
-                         "of this run (their cells are computed again, e.g. --rerun opa)")
-    return names
-
-
 def task_results_path(json_path: Path, task: str) -> Path:
     """Per-task results file of `--task all`: <stem>_<task slug>.json next to --json."""
     slug = task.removeprefix("OPA-").removesuffix("-v1")
@@ -141,6 +128,8 @@ def _run(args: argparse.Namespace) -> int:
     json_path = Path(args.json)
     tasks = list(TASKS) if args.task == "all" else [args.task]
     configs = [_config(args, t) for t in tasks]  # every argument checked before any work
+    from opa.evaluation.config import parse_rerun
+
     rerun = parse_rerun(args.rerun, configs[0].methods)
     paths = [json_path]  # checked with the other arguments
     if args.task == "all":
@@ -161,9 +150,9 @@ def _run(args: argparse.Namespace) -> int:
             if rerun:
                 gone = forget_method_cells(path, rerun)
                 mine = {cell_key(*c) for c in cfg.cells()}
-                print(f"--rerun: {len(gone)} cell(s) of {', '.join(rerun)} removed from {path}; this run computes them "
-                      f"again with the other cells it has to run")
                 other = sorted(k for k in gone if k not in mine)
+                print(f"--rerun: {len(gone)} cell(s) of {', '.join(rerun)} removed from {path}; this run computes "
+                      f"{len(gone) - len(other)} of them again")
                 if other:
                     print(f"--rerun: {len(other)} of them are not cells of this run (other budgets or trials: "
                           f"{', '.join(other[:6])}{' ...' if len(other) > 6 else ''}); run those options again to "

@@ -39,6 +39,11 @@ def parse_number_list(text: str, flag: str, ok, rule: str, example: str) -> Tupl
     return tuple(dict.fromkeys(out))
 
 
+def parse_names(text: str) -> Tuple[str, ...]:
+    """A comma-separated list of names, blanks dropped, duplicates dropped, order kept."""
+    return tuple(dict.fromkeys(t.strip() for t in str(text).split(",") if t.strip()))
+
+
 def parse_budgets(text: str) -> Tuple[float, ...]:
     return parse_number_list(text, "--budgets", lambda b: b > 0, "> 0 seconds", "1,10,30,60,120")
 
@@ -50,7 +55,7 @@ def parse_methods(text: str) -> Tuple[str, ...]:
     from opa.evaluation.plugins import METHOD_GROUP, _entry_points, load_method
     from policies.baselines import METHODS
 
-    names = [t.strip() for t in str(text).split(",") if t.strip()]
+    names = parse_names(text)
     eps = _entry_points(METHOD_GROUP)
     unknown = [n for n in names if n not in METHODS and ":" not in n and n not in eps]
     if unknown or not names:
@@ -163,6 +168,18 @@ def parse_preference_json(text: Optional[str], task: str):
 ADAPT_TARGET = "target"  # --adapt-objects keyword: the hidden preference's target object, per task
 
 
+def parse_rerun(text: Optional[str], methods: Tuple[str, ...]) -> Tuple[str, ...]:
+    """--rerun METHODS: methods of the run whose cells are computed again (ValueError naming the flag)."""
+    if text is None:
+        return ()
+    names = parse_names(text)
+    bad = [n for n in names if n not in methods]
+    if bad or not names:
+        raise ValueError(f"--rerun: {bad or [text]} not among --methods {','.join(methods)}; --rerun names methods "
+                         "of this run (their cells are computed again, e.g. --rerun opa)")
+    return names
+
+
 def parse_adapt_objects(text: Optional[str], task: str, preference=None) -> Optional[Tuple[str, ...]]:
     """--adapt-objects NAMES (comma-separated catalogue objects) -> tuple, None when not given.
 
@@ -175,7 +192,7 @@ def parse_adapt_objects(text: Optional[str], task: str, preference=None) -> Opti
 
     cls = task_class(task)
     allowed = [o.name for o in cls.CATALOGUE.objects if o.role != "carried"]
-    names = tuple(dict.fromkeys(t.strip() for t in str(text).split(",") if t.strip()))
+    names = parse_names(text)
     if ADAPT_TARGET in names and ADAPT_TARGET not in allowed:
         goal = (preference or cls.DEFAULT_PREFERENCE).target
         names = tuple(dict.fromkeys(goal if n == ADAPT_TARGET else n for n in names))

@@ -263,12 +263,16 @@ def forget_method_cells(path: Path, methods: Iterable[str]) -> List[str]:
         for k in removed:
             del cells[k]
         config = doc.get("config") if isinstance(doc.get("config"), dict) else {}
-        recorded = [config[key].pop(m) for key in _PER_METHOD if isinstance(config.get(key), dict)
-                    for m in methods if m in config[key]]
+        recorded = 0  # entries of these methods in the identity (settings, plug-in code)
+        for key in _PER_METHOD:
+            per_method = config.get(key)
+            for m in methods & set(per_method if isinstance(per_method, dict) else ()):
+                del per_method[m]
+                recorded += 1
         doc["failed"] = {k: v for k, v in (doc.get("failed") or {}).items() if k not in removed}
         for m in methods:
             (doc.get("results") or {}).pop(m, None)
-        return len(removed) + len(recorded)  # > 0: the file changed
+        return len(removed) + recorded  # > 0: the file changed
 
     _edit_cells(path, edit)
     return removed

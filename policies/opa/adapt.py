@@ -270,16 +270,22 @@ class AdaptationProblem:
         f = torch.where(self.mask[:, None, :, None], own, self.fixed[k][None, None])
         return f.reshape(G * R, self.N, -1)
 
-    def pass_closest(self, c_p: torch.Tensor) -> torch.Tensor:
+    def _position_nodes(self, c_p: torch.Tensor):
+        """Node tensors and position node features of (G, R, N, F) group parameters, batch G*R."""
+        B = c_p.shape[0] * c_p.shape[1]
+        nt = node_tensors(self.policy, self.scene, *self.nt_args, batch=B)
+        fp, _, _ = node_features(self.policy, self.full(0, c_p), self.fixed[1][None].expand(B, -1, -1),
+                                 self.fixed[2][None].expand(B, -1, -1))
+        return nt, fp
+
+    def pass_closest(self, c_p: torch.Tensor, nodes=None) -> torch.Tensor:
         """The policy's whole pass in the training scene, forward only: from the start, `pass_steps`
         steps of `pass_step` (the last one snaps onto the goal, as `OPAAgent.step`), every object
-        acting. Per group and restart, the closest approach to each object (G*R, N)."""
-        G, R = c_p.shape[:2]
-        B = G * R
+        acting. Per group and restart, the closest approach to each object (G*R, N). nodes:
+        `_position_nodes(c_p)` when the caller has them."""
+        B = c_p.shape[0] * c_p.shape[1]
         with torch.no_grad():
-            nt = node_tensors(self.policy, self.scene, *self.nt_args, batch=B)
-            fp, _, _ = node_features(self.policy, self.full(0, c_p), self.fixed[1][None].expand(B, -1, -1),
-                                     self.fixed[2][None].expand(B, -1, -1))
+            nt, fp = nodes if nodes is not None else self._position_nodes(c_p)
             start, goal = self.nt_args[0], self.nt_args[2]
             x = start[None].expand(B, -1)
             closest = (x[:, None] - self.obj_p[None]).norm(dim=-1)
@@ -299,9 +305,7 @@ class AdaptationProblem:
         compares: the hold term is paid only for objects the correction approached, so it would
         favour the others). whole_pass: the hold term on `pass_closest` (forward only)."""
         G, R = c_p.shape[:2]
-        nt = node_tensors(self.policy, self.scene, *self.nt_args, batch=G * R)
-        fp, _, _ = node_features(self.policy, self.full(0, c_p), self.fixed[1][None].expand(G * R, -1, -1),
-                                 self.fixed[2][None].expand(G * R, -1, -1))
+        nt, fp = self._position_nodes(c_p)
         x = self.xs[0][None].expand(G * R, -1)
         T1 = len(self.xs) - 1
         prof = 0.0
@@ -319,7 +323,7 @@ class AdaptationProblem:
                 closest = d if closest is None else torch.minimum(closest, d)
         prof = prof / T1
         if whole_pass:
-            hold = (self.pass_closest(c_p) - self.gt_dist[-1][None]).abs()
+            hold = (self.pass_closest(c_p, (nt, fp)) - self.gt_dist[-1][None]).abs()
         else:
             hold = (closest - self.gt_dist[-1][None]).abs() if self.cfg.hold_steps > 0 else 0.0
         m = self.mask.float()[:, None].expand(G, R, self.N).reshape(G * R, self.N)
