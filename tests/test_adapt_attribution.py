@@ -499,3 +499,73 @@ def test_rotation_converges_per_restart_and_recovers_the_preferred_offset(policy
         rel = np.asarray(pert.preference.relative_orientation_wxyz)
         errors.append(2 * np.degrees(np.arccos(min(1.0, abs(float(off @ rel))))))
     assert len(errors) == 10 and max(errors) < 5.0, np.round(errors, 1)
+
+
+def test_the_rotation_loss_is_the_whole_graphs_for_every_group(policy):
+    """`AdaptationProblem.rotation_losses` runs the network on each group's own edges and reuses the
+    others' (computed once): its losses and gradients are those of `rotation_action` on the whole
+    graph with the group's features put in (auto mode: one group per object; oracle: two objects)."""
+    from policies.opa.adapt import AdaptationProblem
+    from policies.opa.encoding import SceneTensors
+    from policies.opa.node_tensors import node_features, node_tensors
+    from policies.geometry import rotation_loss
+
+    s, g, _, graph = _four_object_scene(np.random.default_rng(5), policy)
+    scene = SceneTensors.from_graph(graph, DIM)
+    names = list(scene.names)
+    pert = Perturbation(poses=(_pose([2.0, 0.3, 0.0]), _pose([3.4, 1.2, 0.2], Rotation.from_rotvec([0.3, -0.5, 1.0]))),
+                        start_step=0, end_step=1)
+    gen = torch.Generator().manual_seed(0)
+    current = {n: policy.typed_features(k, r) for n, k, r in zip(names, ("repel", "attract", "repel", "attract"),
+                                                                   ("ignore", "care", "care", "ignore"))}
+    for groups in ([[n] for n in names], [["obj1", "obj2"]]):
+        pb = AdaptationProblem(policy, scene, current, groups, pert, _pose(s), _pose(g), AdaptConfig())
+        G, R, N = len(groups), 5, len(names)
+        c_r = (pb.fixed[1] + 0.5 * torch.randn((G, R, N, pb.fixed[1].shape[-1]), generator=gen)).requires_grad_(True)
+        off = random_offsets(gen, (G, R, N), DIM).requires_grad_(True)
+        got = pb.rotation_losses(c_r, off)
+        got.sum().backward()
+        grads = c_r.grad.clone(), off.grad.clone()
+        c_r.grad = off.grad = None
+        # the whole graph, as the agent acts: every node's edge computed, the group's features in place
+        T1 = len(pb.xs) - 1
+        B = G * R
+        nt = node_tensors(policy, scene, *pb.nt_args, batch=B * T1)
+        mine = lambda k, p: torch.where(pb.mask[:, None, :, None], p, pb.fixed[k][None, None]).reshape(B, N, -1)
+        _, fr, fo = node_features(policy, pb.fixed[0][None].expand(B, -1, -1), mine(1, c_r), mine(2, off))
+        rep = lambda t: t.unsqueeze(1).expand((B, T1) + t.shape[1:]).reshape((B * T1,) + t.shape[1:])
+        agent = pb.xs[:-1][None].expand(B, -1, -1).reshape(B * T1, DIM)
+        w, _ = policy.rotation_action(agent, nt.rot_p, nt.rot_r, nt.rot_R, rep(fo), rep(fr))
+        want = rotation_loss(w, pb.w_star[None]).reshape(G, R, T1).mean(-1)
+        want.sum().backward()
+        assert torch.allclose(got, want, rtol=1e-6, atol=1e-7), (groups, got, want)
+        assert float(want.std()) > 1e-3  # the restarts differ: the comparison is not of one number
+        outside = ~pb.mask[:, None, :, None]  # other objects' entries get no gradient in either
+        for mine_g, want_g in zip(grads, (c_r.grad, off.grad)):
+            scale = float(want_g.abs().max())  # float32 sums in another order: agreement to its rounding
+            assert float((mine_g - want_g).abs().max()) <= 1e-5 * scale, groups
+            assert float(mine_g.masked_select(outside).abs().max()) == 0.0
+            assert scale > 0.0
+    with pytest.raises(ValueError, match="same number of objects"):
+        AdaptationProblem(policy, scene, current, [["obj0"], ["obj1", "obj2"]], pert, _pose(s), _pose(g), AdaptConfig())
+
+
+def test_the_whole_pass_search_scores_every_restart_where_it_ends(policy):
+    """With `pass_hold` the position search is the scans, and each restart's objective is the one
+    the scans computed (the fixed restarts' with the first scan): exactly what scoring the found
+    features afresh gives."""
+    from policies.opa.adapt import AdaptationProblem, _PhaseLimit, _position_phase
+    from policies.opa.encoding import SceneTensors
+
+    s, g, _, graph = _four_object_scene(np.random.default_rng(2), policy)
+    scene = SceneTensors.from_graph(graph, DIM)
+    names = list(scene.names)
+    pert = Perturbation(poses=(_pose([2.0, 0.3, 0.0]), _pose([3.4, 1.4, 0.2])), start_step=0, end_step=1)
+    current = {n: policy.ignore_features() for n in names}
+    pb = AdaptationProblem(policy, scene, current, [[n] for n in names], pert, _pose(s), _pose(g), AdaptConfig())
+    res = _position_phase(pb, current, policy.ignore_features(), _PhaseLimit(np.inf, None, "max_iters"),
+                          torch.Generator().manual_seed(0))
+    assert res.stop_reason == "converged" and res.best[0].shape[:2] == (len(names), AdaptConfig().restarts)
+    with torch.no_grad():
+        obj, side = pb.position_losses(res.best[0], whole_pass=True)
+    assert torch.equal(obj, res.loss) and torch.equal(side, res.side)

@@ -135,18 +135,26 @@ def test_adaptation_only_touches_the_adaptable_features(policy3):
     b_before = agent.features_for(["a", "b"])[1].copy()
     seen = []
 
-    def check(module, inputs, output):  # during adaptation: weights frozen, features differentiable
-        seen.append((all(not q.requires_grad for q in policy3.parameters()), inputs[0].requires_grad))
+    def watched(net):  # during adaptation: weights frozen, features differentiable
+        edges = net.edges
 
-    # both networks: the position search is forward only since the twelfth round (`pass_hold`), the
-    # rotation phase differentiates through the rotation network
-    hooks = [policy3.pos_net.register_forward_hook(check), policy3.rot_net.register_forward_hook(check)]
+        def check(x):
+            seen.append((all(not q.requires_grad for q in policy3.parameters()), x.requires_grad))
+            return edges(x)
+        return check
+
+    # both networks, at `RelationNetwork.edges` (what every call runs; the rotation loss calls it
+    # directly on the adapted edges): the position search is forward only since the twelfth round
+    # (`pass_hold`), the rotation phase differentiates through the rotation network
+    nets = (policy3.pos_net, policy3.rot_net)
+    for net in nets:
+        net.edges = watched(net)
     try:
         pert = Perturbation(poses=(_pose(s, dim), _pose(p, dim, Rotation.from_rotvec([0.5, 0, 0]))), start_step=0, end_step=5)
         res = adapt(agent, graph, pert, budget=1.0, names=["a"])
     finally:
-        for h in hooks:
-            h.remove()
+        for net in nets:
+            del net.edges
     assert seen and all(frozen for frozen, _ in seen) and any(grad for _, grad in seen)
     for k, v in policy3.state_dict().items():
         assert torch.equal(v, before_state[k]), k

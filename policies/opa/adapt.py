@@ -62,6 +62,12 @@ phase also stops at `max_iters` or when every restart's best loss improved by at
 (relative) plus a small absolute floor over `patience` iterations (judged per restart: a sum over
 restarts is dominated by the ones stuck on a plateau and stopped the ones still descending). The
 optimiser is `torch.optim.Adam`, one over all restarts (a batch dimension).
+
+Work: a group's restarts change only its own objects' features, so the rotation loss runs the
+network on those edges alone and reuses every other node's, computed once per problem (in a task
+scene one edge of up to ten per restart and state); the whole-pass scans score the fixed restarts
+in the first scan's batch instead of in a separate pass. Neither changes a number: the same
+adapted features, losses and iterations as computing everything afresh (`test_adapt_attribution`).
 """
 from __future__ import annotations
 
@@ -244,6 +250,10 @@ class AdaptationProblem:
         names = list(scene.names)
         self.G, self.N = len(groups), len(names)
         self.mask = torch.tensor([[n in g for n in names] for g in groups])  # (G, N)
+        sizes = set(self.mask.sum(1).tolist())
+        if len(sizes) != 1:
+            raise ValueError(f"adaptation groups must all have the same number of objects, got groups {groups}")
+        self.members = self.mask.nonzero()[:, 1].reshape(self.G, -1)  # (G, k): each group's objects, in scene order
         self.fixed = [_f32(np.array([getattr(current[n], k) for n in names])) for k in ("c_p", "c_r", "offset")]
         x0, x1 = pose_position(perturbation.start, self.dim), pose_position(perturbation.end, self.dim)
         T = cfg.waypoints
@@ -263,6 +273,23 @@ class AdaptationProblem:
         self.pass_step = float(to_units(pass_step_m if pass_step_m is not None else cfg.pass_step_m))
         carry = float((self.nt_args[2] - self.nt_args[0]).norm())
         self.pass_steps = int(np.ceil(1.6 * carry / self.pass_step)) + 10
+        self._rotation_constants()
+
+    def _rotation_constants(self) -> None:
+        """What the rotation loss needs that no restart changes, computed once: at the correction's
+        states x*_0..x*_{T-2} (T1 of them), every node's size-relative distance (T1, N+2), and with
+        the fixed features its offset orientation and rotation-network outputs (`rotation_edges`).
+        A group's restarts change only its own objects' edges; the others' (every other object, the
+        start and the goal) are these, in every restart and iteration."""
+        T1 = len(self.xs) - 1
+        with torch.no_grad():
+            nt = node_tensors(self.policy, self.scene, *self.nt_args, batch=T1)
+            _, _, srd = self.policy.size_relative_distance(self.xs[:-1], nt.rot_p, nt.rot_r)
+            _, fr, fo = node_features(self.policy, self.fixed[0][None], self.fixed[1][None], self.fixed[2][None])
+            mod = self.policy.modified_orientation(nt.rot_R[:1], fo).expand(T1, -1, -1)
+            gain, logit = self.policy.rotation_edges(srd, mod, fr.expand(T1, -1, -1))
+        self.rot_srd, self.rot_fixed = srd, (mod, gain, logit)
+        self.member_rot = self.scene.rotations[self.members][:, None, None]  # (G, 1, 1, k[, 3, 3])
 
     def full(self, k: int, own: torch.Tensor) -> torch.Tensor:
         """(G, R, N, F) group parameters -> (G*R, N, F) features of every object (others fixed)."""
@@ -331,16 +358,28 @@ class AdaptationProblem:
         return per_group(prof + self.approached * hold), per_group(prof)
 
     def rotation_losses(self, c_r: torch.Tensor, off: torch.Tensor) -> torch.Tensor:
-        """Desired orientation at x*_0..x*_{T-2} vs the final orientation; (G, R)."""
+        """Desired orientation at x*_0..x*_{T-2} vs the final orientation; (G, R). c_r, off: (G, R, N, F)
+        group parameters (only the group's own objects' entries are read). The network runs on the
+        group's own edges alone; every other node's are `_rotation_constants` (the same numbers as
+        the whole graph's, at a fraction of the work: in a task scene 1 edge of up to 10)."""
         G, R = c_r.shape[:2]
         T1 = len(self.xs) - 1
-        B = G * R
-        nt = node_tensors(self.policy, self.scene, *self.nt_args, batch=B * T1)
-        _, fr, fo = node_features(self.policy, self.fixed[0][None].expand(B, -1, -1), self.full(1, c_r), self.full(2, off))
-        rep = lambda t: t.unsqueeze(1).expand((B, T1) + t.shape[1:]).reshape((B * T1,) + t.shape[1:])
-        agent = self.xs[:-1][None].expand(B, -1, -1).reshape(B * T1, self.dim)
-        w, _ = self.policy.rotation_action(agent, nt.rot_p, nt.rot_r, nt.rot_R, rep(fo), rep(fr))
-        return rotation_loss(w, self.w_star[None]).reshape(G, R, T1).mean(-1)
+        at = self.members[:, None, None].expand(-1, R, T1, -1)  # (G, R, T1, k)
+
+        def own(p: torch.Tensor) -> torch.Tensor:  # (G, R, N, F) -> the group's objects at every state (G, R, T1, k, F)
+            idx = self.members[:, None, :, None].expand(-1, R, -1, p.shape[-1])
+            return torch.gather(p, 2, idx)[:, :, None].expand(-1, -1, T1, -1, -1)
+
+        def put(fixed: torch.Tensor, mine: torch.Tensor) -> torch.Tensor:  # the group's edges into every node's
+            idx = at.reshape(at.shape + (1,) * (mine.dim() - 4)).expand(mine.shape)
+            return torch.scatter(fixed.expand((G, R) + fixed.shape), 3, idx, mine)
+
+        mod = self.policy.modified_orientation(self.member_rot, own(off))
+        srd = self.rot_srd[:, self.members].permute(1, 0, 2)[:, None].expand(-1, R, -1, -1)  # (G, R, T1, k)
+        gain, logit = self.policy.rotation_edges(srd, mod, own(c_r))
+        fmod, fgain, flogit = self.rot_fixed
+        w, _ = self.policy.rotation_combine(put(fmod, mod), put(fgain, gain), put(flogit, logit))
+        return rotation_loss(w, self.w_star).mean(-1)
 
 
 @dataclass(frozen=True)
@@ -535,23 +574,25 @@ def _trained_position_phase(pb: AdaptationProblem, ign: ObjectFeatures, limit: _
         factor = -(-(pb.pass_steps + T1) // (3 * (T1 + cfg.hold_steps)))
         per_level = -(-n_line * cfg.line_scan // R)
         whole = cfg.pass_hold and (limit.iters is None or limit.iters >= factor * (per_level + 1))
-        if whole:  # scans, then one evaluation of every restart; no descent
+        if whole:  # scans and every restart's score (the fixed ones' with the first scan); no descent
             per_level *= factor
             left = None if limit.iters is None else limit.iters - factor
         else:  # the scan levels the phase's iteration cap pays for, one iteration left for the descent
             left = None if limit.iters is None else limit.iters - 1
         levels = cfg.line_scan_levels if left is None else min(cfg.line_scan_levels, left // per_level)
         if levels > 0:
-            start = _scan_lines(pb, A[:, scanned:], B[:, scanned:], stratum, per_line, cfg.line_scan, levels, whole)
+            scan = _scan_lines(pb, A[:, scanned:], B[:, scanned:], stratum, per_line, cfg.line_scan, levels, whole,
+                               also=c_of(t)[:, :scanned] if whole else None)
+            start = scan.t
             charge = levels * per_level
             limit = limit.spent(charge)
         else:  # too small a budget to scan: the strata's centres (still no seed in it)
             start = ((stratum + 0.5) / per_line)[None].expand(G, -1)
         t[:, scanned:] = start[..., None, None].expand(-1, -1, N, 1)
-        if whole:
-            with torch.no_grad():
-                obj, side = pb.position_losses(c_of(t), whole_pass=True)
+        if whole:  # (whole pays for at least one level) the scans scored every restart where it ends
+            obj, side = torch.cat([scan.also_obj, scan.obj], 1), torch.cat([scan.also_side, scan.side], 1)
             stop = "converged" if levels == cfg.line_scan_levels else "budget"
+            # charged as the separate scoring of every restart it replaces (up to R more rows in the first scan)
             return _Descent([c_of(t).detach()], obj, side, [float(obj.min())], charge + factor, stop)
     t.requires_grad_(True)
     res = _descend([t], [cfg.lr], lambda: pb.position_losses(c_of(t)), lambda: t.clamp_(0.0, 1.0), limit, cfg,
@@ -559,26 +600,45 @@ def _trained_position_phase(pb: AdaptationProblem, ign: ObjectFeatures, limit: _
     return res._replace(best=[c_of(res.best[0]).detach()], iterations=res.iterations + charge)
 
 
+class _Scan(NamedTuple):
+    """What `_scan_lines` found: per restart the best t (G, L) and its objective and side loss
+    (G, L); `also_obj` / `also_side` (G, E): those of the features scored with the first scan."""
+
+    t: torch.Tensor
+    obj: torch.Tensor
+    side: torch.Tensor
+    also_obj: Optional[torch.Tensor]
+    also_side: Optional[torch.Tensor]
+
+
 def _scan_lines(pb: AdaptationProblem, A: torch.Tensor, B: torch.Tensor, stratum: torch.Tensor, per_line: int,
-                K: int, levels: int, whole_pass: bool = False) -> torch.Tensor:
+                K: int, levels: int, whole_pass: bool = False, also: Optional[torch.Tensor] = None) -> _Scan:
     """The best t by the position objective of each blended-segment restart k (A[:, k] + t (B[:, k] -
     A[:, k])): K evenly spaced points of its stratum [j, j + 1] / per_line (j = stratum[k]), then
     `levels` - 1 times K points across the two spacings around the best so far (each level one
     forward-only batch; the search along a segment is 1-D, and its minimum is a narrow V that Adam's
-    fixed step circles). Returns (G, L)."""
+    fixed step circles). also: (G, E, N, F) more features, scored in the first level's batch (a
+    whole pass costs about as much for a few rows more as for none: one batch, not two)."""
     G, L = A.shape[:2]
     spacing = 1.0 / (per_line * K)
     tk = ((stratum[:, None] + (torch.arange(K)[None] + 0.5) / K) / per_line).expand(G, -1, -1)  # (G, L, K)
+    also_obj = also_side = None
     for level in range(levels):
         if level:  # K points across [best - spacing, best + spacing]
             tk = (best_t[..., None] + (2 * torch.arange(K) + 1 - K) / K * spacing).clamp(0.0, 1.0)
             spacing = 2 * spacing / K
         with torch.no_grad():
             c = A[:, :, None] + tk[..., None, None] * (B - A)[:, :, None]  # (G, L, K, N, F)
-            obj, _ = pb.position_losses(c.reshape((G, L * K) + c.shape[3:]), whole_pass)
-            best = torch.argmin(torch.nan_to_num(obj.reshape(G, L, K), nan=float("inf")), dim=-1)  # (G, L)
-        best_t = torch.gather(tk, 2, best[..., None])[..., 0]
-    return best_t
+            c = c.reshape((G, L * K) + c.shape[3:])
+            if level == 0 and also is not None:
+                c = torch.cat([c, also], 1)
+            obj, side = pb.position_losses(c, whole_pass)
+            if level == 0 and also is not None:
+                also_obj, also_side = obj[:, L * K:], side[:, L * K:]
+            obj, side = obj[:, :L * K].reshape(G, L, K), side[:, :L * K].reshape(G, L, K)
+            best = torch.argmin(torch.nan_to_num(obj, nan=float("inf")), dim=-1)[..., None]  # (G, L, 1)
+        best_t = torch.gather(tk, 2, best)[..., 0]
+    return _Scan(best_t, torch.gather(obj, 2, best)[..., 0], torch.gather(side, 2, best)[..., 0], also_obj, also_side)
 
 
 def _rotation_phase(pb: AdaptationProblem, limit: _PhaseLimit, gen):
@@ -684,14 +744,14 @@ def _run(agent_or_policy, graph: SceneGraph, perturbation: Perturbation, limits:
         float("nan"), reason, time.process_time() - cpu0, (), tuple(cands), dict(dec or {}), mode)
     if not groups:
         return unchanged("no_object")
-    pb = AdaptationProblem(policy, scene, current, groups, perturbation, start, goal, cfg,
-                           agent.step_m if agent else None)
-    gen = torch.Generator().manual_seed(cfg.seed)
-    moved = pb.length >= to_units(cfg.min_translation_m)
     frozen = [p.requires_grad for p in policy.parameters()]
     for p in policy.parameters():
         p.requires_grad_(False)  # core weights and start/goal tables frozen: gradients reach only object features
     try:
+        pb = AdaptationProblem(policy, scene, current, groups, perturbation, start, goal, cfg,
+                               agent.step_m if agent else None)
+        gen = torch.Generator().manual_seed(cfg.seed)
+        moved = pb.length >= to_units(cfg.min_translation_m)
         with torch.no_grad():
             own = lambda k: pb.fixed[k][None, None].expand(pb.G, 1, -1, -1)
             base_p = pb.position_losses(own(0))[1][:, 0] if moved else torch.zeros(pb.G)  # own-object profile per group

@@ -190,7 +190,9 @@ class RelationNetwork(nn.Module):
             self._fused = (key, layers)
         return self._fused[1]
 
-    def forward(self, x: torch.Tensor, mask: Optional[torch.Tensor]) -> Tuple[torch.Tensor, torch.Tensor]:
+    def edges(self, x: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
+        """Per edge, on its own: the edge feature (..., N, n_out) and the (scaled) attention logit (..., N).
+        Each edge's output depends on its input alone, so edges that do not change can be computed once."""
         weights = self._weights()
         if self._frozen(weights):
             layers = self._fused_layers(weights)
@@ -203,9 +205,18 @@ class RelationNetwork(nn.Module):
             e, logit = self.edge(x), self.attn(x).squeeze(-1)
         if self.attn_scale != 1.0:
             logit = logit * self.attn_scale
+        return e, logit
+
+    @staticmethod
+    def attention(logit: torch.Tensor, mask: Optional[torch.Tensor]) -> torch.Tensor:
+        """Softmax of the logits over the nodes (masked nodes get none)."""
         if mask is not None:
             logit = logit.masked_fill(~mask, _MASKED_LOGIT)
-        return e, torch.softmax(logit, dim=-1)
+        return torch.softmax(logit, dim=-1)
+
+    def forward(self, x: torch.Tensor, mask: Optional[torch.Tensor]) -> Tuple[torch.Tensor, torch.Tensor]:
+        e, logit = self.edges(x)
+        return e, self.attention(logit, mask)
 
 
 class OPAPolicy(nn.Module):
@@ -230,7 +241,8 @@ class OPAPolicy(nn.Module):
         self.register_buffer("identity_offset", torch.tensor([0.0] if c.dim == 2 else [1.0, 0.0, 0.0, 0.0]))
 
     # --- geometry -------------------------------------------------------------------------------
-    def _size_relative_distance(self, agent: torch.Tensor, nodes_p: torch.Tensor, nodes_r: torch.Tensor):
+    def size_relative_distance(self, agent: torch.Tensor, nodes_p: torch.Tensor, nodes_r: torch.Tensor):
+        """(offsets to the nodes (..., N, d), distances (..., N), size-relative distances (..., N), clipped)."""
         rel = nodes_p - agent.unsqueeze(-2)
         dist = torch.sqrt((rel * rel).sum(-1) + 1e-12)
         srd = (dist / (nodes_r + self.config.agent_radius)).clamp(max=self.config.srd_clip)
@@ -250,7 +262,7 @@ class OPAPolicy(nn.Module):
         if self.config.goal_radius_scale > 0:
             gd = self.config.goal_radius_scale * torch.sqrt(((goal - agent) ** 2).sum(-1) + 1e-12)
             nodes_r = torch.cat([nodes_r[..., :-1], gd.unsqueeze(-1)], dim=-1)
-        return self._size_relative_distance(agent, nodes_p, nodes_r)
+        return self.size_relative_distance(agent, nodes_p, nodes_r)
 
     @staticmethod
     def _passed(srd, least_srd):
@@ -299,10 +311,18 @@ class OPAPolicy(nn.Module):
 
     def rotation_action(self, agent, nodes_p, nodes_r, nodes_rot, offsets, c_r, mask=None):
         """Desired orientation at the next step, encoded (B, rot_dim), and attention (B, N)."""
-        _, _, srd = self._size_relative_distance(agent, nodes_p, nodes_r)
+        _, _, srd = self.size_relative_distance(agent, nodes_p, nodes_r)
         mod = self.modified_orientation(nodes_rot, offsets)
-        x = torch.cat([mod, srd.unsqueeze(-1), c_r], dim=-1)
-        gain, a = self.rot_net(x, mask)
+        return self.rotation_combine(mod, *self.rotation_edges(srd, mod, c_r), mask)
+
+    def rotation_edges(self, srd: torch.Tensor, mod: torch.Tensor, c_r: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
+        """The rotation network on each node alone: (gain (..., N, 1), attention logit (..., N)) from
+        the node's size-relative distance (..., N), offset orientation (`modified_orientation`) and c_R."""
+        return self.rot_net.edges(torch.cat([mod, srd.unsqueeze(-1), c_r], dim=-1))
+
+    def rotation_combine(self, mod: torch.Tensor, gain: torch.Tensor, logit: torch.Tensor, mask=None):
+        """`rotation_edges`' outputs of every node -> (desired orientation (..., rot_dim), attention (..., N))."""
+        a = self.rot_net.attention(logit, mask)
         # The edge is the node's (offset) orientation times a positive learned magnitude: edges are
         # weighted rotations, so only the offset can rotate (an MLP could absorb a fixed rotation,
         # which in 2-D is linear, and the learned offset would then mean nothing).
