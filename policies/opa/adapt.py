@@ -627,13 +627,12 @@ def _scan_lines(pb: AdaptationProblem, A: torch.Tensor, B: torch.Tensor, stratum
         if level:  # K points across [best - spacing, best + spacing]
             tk = (best_t[..., None] + (2 * torch.arange(K) + 1 - K) / K * spacing).clamp(0.0, 1.0)
             spacing = 2 * spacing / K
+        extra = also if level == 0 else None
         with torch.no_grad():
             c = A[:, :, None] + tk[..., None, None] * (B - A)[:, :, None]  # (G, L, K, N, F)
             c = c.reshape((G, L * K) + c.shape[3:])
-            if level == 0 and also is not None:
-                c = torch.cat([c, also], 1)
-            obj, side = pb.position_losses(c, whole_pass)
-            if level == 0 and also is not None:
+            obj, side = pb.position_losses(c if extra is None else torch.cat([c, extra], 1), whole_pass)
+            if extra is not None:
                 also_obj, also_side = obj[:, L * K:], side[:, L * K:]
             obj, side = obj[:, :L * K].reshape(G, L, K), side[:, :L * K].reshape(G, L, K)
             best = torch.argmin(torch.nan_to_num(obj, nan=float("inf")), dim=-1)[..., None]  # (G, L, 1)
