@@ -88,6 +88,17 @@ def clearance(spec, pose: Pose, points) -> np.ndarray:
     return np.maximum(signed_distance(np.atleast_2d(np.asarray(points, dtype=float)), spec, pose), 0.0)
 
 
+def gripper_clearance(spec, pose: Pose, tcp: Pose) -> float:
+    """Smallest gap (m, negative when inside) between `spec` posed at `pose` and the gripper at TCP pose
+    `tcp`: the metrics' collision check's hand spheres (`opa_tasks.collision.HAND_SPHERES`), so a scene
+    sampler and the check agree on where the hand is."""
+    from opa_tasks.collision import HAND_SPHERES, signed_distance
+
+    z, r = np.array(HAND_SPHERES).T
+    centres = tcp.p + z[:, None] * tcp.R[:, 2]
+    return float((signed_distance(centres, spec, pose) - r).min())
+
+
 def segment_points(a, b, step: float = 0.02) -> np.ndarray:
     """Points (N, 3) every `step` m along the straight segment a -> b, both ends included."""
     a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)

@@ -14,6 +14,7 @@ from opa_tasks.base import (
     clearance,
     displaced_xy,
     draw_until,
+    gripper_clearance,
     moved_or_kept,
     rects_overlap,
     segment_points,
@@ -138,6 +139,7 @@ MIN_MOVE = 0.3  # a moved start / goal is at least this far from its training po
 MIN_CARRY = 0.4  # m, start and goal at least this far apart (xy)
 ARM_CLEAR = (0.3, 0.8)  # start / goal within this xy distance range of the robot base
 ITEM_CLEAR = 0.035  # item centre to any static body along every carry line (its half thickness + 5 mm)
+GRIPPER_CLEAR = 0.005  # the gripper (the collision check's hand spheres) to a fixture at the preferred pose: the same 5 mm
 
 
 def _rect(pose, local):
@@ -219,8 +221,9 @@ class ScanItemEnv(OPATaskEnv):
       ``layout_tries`` = draws used) if the start, the goal or the default preference's preferred
       TCP pose is out of IK reach, if the item on a straight line start -> goal, start -> preferred
       pose -> goal comes within 3.5 cm of the gantry, at the start / goal / preferred pose within
-      3.5 cm of the printer or bin, or the hand at the preferred pose within 5 cm of the gantry, or
-      if no camera could find a tag of the scanner (``OPATaskEnv._preference_objects_in_view``)
+      3.5 cm of the printer or bin, or the hand at the preferred pose within 5 cm of the gantry or
+      (the collision check's hand spheres, ``gripper_clearance``) within 5 mm of the printer or bin,
+      or if no camera could find a tag of the scanner (``OPATaskEnv._preference_objects_in_view``)
     - ``randomize_preference``: distance in [0.2, 0.32] m, upright with a yaw in [-pi/2, pi/2] about the scanner's z
 
     **Success Conditions:**
@@ -277,6 +280,9 @@ class ScanItemEnv(OPATaskEnv):
             if clearance(CATALOGUE.get(name), layout.object_poses[name], np.vstack([a, b, item_pref.p])).min() < ITEM_CLEAR:
                 return None
         if clearance(CATALOGUE.get("scanner"), scanner, hand).min() < 0.05:
+            return None
+        # the preference turns the gripper on its side: where it points, it must not stand in a fixture
+        if any(gripper_clearance(CATALOGUE.get(n), layout.object_poses[n], tcp_pref) < GRIPPER_CLEAR for n in ("printer", "bin")):
             return None
         if not all(self._reachable(t) for t in (layout.start_tcp, layout.goal_tcp, tcp_pref)):
             return None

@@ -130,3 +130,60 @@ def test_a_new_scene_never_puts_the_preference_object_out_of_every_cameras_view(
     for s in range(1000, 1010):  # the evaluation's scenes: every one shows its preference object
         env.reset(seed=0, options={"scene": "new", "scene_seed": s})
         assert u._preference_objects_in_view(u._layout), s
+
+
+def test_gripper_clearance_is_where_the_collision_check_puts_the_hand():
+    """The samplers' gripper rule and the metrics' collision check agree: a TCP pose collides with
+    the printer exactly when the hand (its spheres) or the carried item is deeper than the tolerance."""
+    from opa_tasks.base import gripper_clearance
+    from opa_tasks.collision import TOLERANCE_M, CollisionProbe, check_path, signed_distance
+    from opa_tasks.poses import Pose
+    from opa_tasks.scan_item import CARRIED_OFFSET, CATALOGUE
+    from scipy.spatial.transform import Rotation
+
+    printer, spec = Pose([0.0, 0.0, 0.06], [1.0, 0.0, 0.0, 0.0]), CATALOGUE.get("printer")
+    probe = CollisionProbe.for_task(CATALOGUE)
+    rng = np.random.default_rng(0)
+    verdicts = []
+    for _ in range(300):
+        R = Rotation.random(random_state=int(rng.integers(2**31 - 1))).as_matrix()
+        tcp = Pose.from_rotation(R, rng.uniform([-0.1, -0.25, 0.1], [0.35, 0.25, 0.55]))
+        hand = -gripper_clearance(spec, printer, tcp)
+        item = tcp * CARRIED_OFFSET
+        item_depth = -signed_distance(item.p + probe.carried_points @ item.R.T, spec, printer).min()
+        report = check_path(tcp.p[None], tcp.R[None], CARRIED_OFFSET, CATALOGUE, {"printer": printer}, probe)
+        assert report.any == (max(hand, item_depth) > TOLERANCE_M)
+        verdicts.append(hand > TOLERANCE_M)
+    assert 0.1 < np.mean(verdicts) < 0.9  # the draws test both sides of the rule
+
+
+def test_scan_item_never_asks_for_a_preferred_pose_with_the_gripper_in_a_fixture(make_task_env, monkeypatch):
+    """ScanItem's preference turns the gripper on its side. In scene 17002 the first admissible draw,
+    without the gripper rule, puts the hand inside the printer's frame at the preferred pose (every
+    OPA trial there collided with the printer); the sampler now redraws it, and no scene of a run of
+    seeds asks for such a pose."""
+    from opa_tasks import scan_item
+    from opa_tasks.base import gripper_clearance
+
+    env = make_task_env("OPA-ScanItem-v1", "state")
+    u = env.unwrapped
+
+    def gripper_gaps(layout):
+        _, tcp = u.preferred_poses(layout)
+        return [gripper_clearance(scan_item.CATALOGUE.get(n), layout.object_poses[n], tcp) for n in ("printer", "bin")]
+
+    try:
+        env.reset(seed=0, options={"scene": "new", "scene_seed": 17002})
+        ruled = u._layout
+        assert min(gripper_gaps(ruled)) >= scan_item.GRIPPER_CLEAR
+        with monkeypatch.context() as m:
+            m.setattr(scan_item, "GRIPPER_CLEAR", -np.inf)  # the rule off: the old sampler
+            env.reset(seed=0, options={"scene": "new", "scene_seed": 17002})
+            unruled = u._layout
+        assert min(gripper_gaps(unruled)) < 0.0
+        assert not np.allclose(unruled.object_poses["scanner"].p, ruled.object_poses["scanner"].p)
+        for s in range(1000, 1012):
+            env.reset(seed=0, options={"scene": "new", "scene_seed": s})
+            assert min(gripper_gaps(u._layout)) >= scan_item.GRIPPER_CLEAR, s
+    finally:
+        env.close()
