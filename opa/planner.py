@@ -26,6 +26,11 @@ class Planner:
     # its orientation and gives up position. With the can turned as preferred, the wrist at its
     # limit moved CanInspection knots up to 0.18 m off the policy's pass.
     FALLBACK_ORIENTATION_COST = SCORE_M_PER_RAD
+    # A turn the policy does not make (to the goal's orientation, which the optimisation enforces)
+    # may slow the arm to half speed (`_retimed` adds the control steps). At full speed a carry that
+    # holds the preferred orientation up to a goal 3.1 rad away had to start turning 0.38 m before
+    # it, ahead of its closest approach (ScanItem new-21000: 1.2 rad off the preference there).
+    TASK_TURN_SLOWDOWN = 2.0
 
     def __init__(self, agent, ik, carried_name: str, carried_offset: Pose, plan_steps: int,
                  control_step_m: float = CONTROL_STEP_M) -> None:
@@ -78,7 +83,7 @@ class Planner:
         else:
             dp = np.linalg.norm(np.diff([p.p for p in knots], axis=0), axis=1)
             limits = StepLimits(max(1.25 * stride * step_m, 1.1 * float(dp.max()), 1.5 * start.distance_to(goal) / n),
-                                float(min(max(stride * self.sub * self.ROT_STEP_RAD, 1.5 * start.angle_to(goal) / n), 3.0)))
+                                float(min(max(self.TASK_TURN_SLOWDOWN * stride * self.sub * self.ROT_STEP_RAD, 1.5 * start.angle_to(goal) / n), 3.0)))
             # Where the policy itself turns faster than that, the plan may too (and slows down to):
             # a carry that starts 2.6 rad from the preferred orientation next to the object turns
             # before it passes it, not 0.33 m later (CanInspection).

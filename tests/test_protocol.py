@@ -206,20 +206,20 @@ def test_opa_planner_projects_knots_as_the_protocol_scores_them(train):
     assert sum(not r for r in reachable) <= 2, reachable  # the turn is mostly reachable: the test means something
 
 
-def _opa_adapted_to_the_shipped_correction(seed: int, label: str):
+def _opa_adapted_to_the_shipped_correction(seed: int, label: str, task: str = TASK):
     """(new scene `label` of run seed `seed`, OPA's planner, the OPA method) after adapting to the
-    shipped correction of trial 0 (work budget: deterministic), as `opa eval adaptation` does."""
+    shipped correction of trial 0 of `task` (work budget: deterministic), as `opa eval adaptation` does."""
     from opa.evaluation.perturbations import dataset_trials, resolve_source
     from opa.planner import Planner
     from opa.runner import load_agent
     from policies.baselines import Budget, make_method
 
-    scenes, _ = build_scenes(TASK, 3, seed, "gt", None, steps=30)
+    scenes, _ = build_scenes(task, 3, seed, "gt", None, steps=30)
     train, new = scenes[0], next(sc for sc in scenes if sc.label == label)
     agent = load_agent("opa_3d")
     planner = Planner(agent, PandaIK(train.robot_base), train.planning.carried, train.planning.carried_offset, plan_steps=200)
     method = make_method("opa", seed=0, agent=agent, planner=planner)
-    perts = dataset_trials(resolve_source("auto", TASK, train.preference), TASK, 1, train.preference)[0]
+    perts = dataset_trials(resolve_source("auto", task, train.preference), task, 1, train.preference)[0]
     method.adapt(train.planning, perts, Budget(1.0, "work"))
     return new, planner, method
 
@@ -259,6 +259,27 @@ def test_opa_plan_turns_where_the_policy_turns_and_slows_down_to():
     near = min(plan, key=lambda q: np.linalg.norm(q.p - nominal[k].p))
     assert np.linalg.norm(near.p - nominal[k].p) < 0.02 and near.angle_to(nominal[k]) < 0.2, near.angle_to(nominal[k])
     assert max(a.angle_to(b) for a, b in zip(plan[:-1], plan[1:])) <= Planner.ROT_STEP_RAD + 1e-6
+
+
+def test_opa_plan_may_slow_down_for_the_goals_turn_and_keeps_the_preference_at_the_pass():
+    """A turn the policy does not make (to the goal's orientation) may take the arm at half speed.
+    ScanItem new-21000 (run seed 20): the policy holds the preferred orientation up to the goal,
+    3.1 rad from it; at full speed the plan began that turn before the closest approach and passed
+    the scanner 1.2 rad off the preference. Now it passes in the preferred orientation, and the
+    arm slows down for the turn: no control step turns more than ROT_STEP_RAD."""
+    from opa.planner import Planner
+
+    new, planner, _ = _opa_adapted_to_the_shipped_correction(20, "new-21000", "OPA-ScanItem-v1")
+    ps = new.planning
+    plan = [t * ps.carried_offset for t in planner.plan(ps.graph, ps.start, ps.goal, new.start_qpos)]
+    nominal = planner.nominal(ps.graph, ps.start * ps.carried_offset, ps.goal * ps.carried_offset)
+    target = new.gt_poses[new.preference.target]
+    _, _, ang_nominal = new.preference.errors(np.array([q.p for q in nominal]), np.array([q.R for q in nominal]), target)
+    assert ang_nominal[-1] < 0.1 and nominal[-1].angle_to(ps.goal * ps.carried_offset) > 3.0  # the test means something
+    d, err, ang = new.preference.errors(np.array([q.p for q in plan]), np.array([q.R for q in plan]), target)
+    k = int(np.argmin(d))
+    assert abs(err[k]) < 0.05 and ang[k] < 0.35, (err[k], ang[k])
+    assert max(a.angle_to(b) for a, b in zip(plan[:-1], plan[1:])) <= Planner.ROT_STEP_RAD + 1e-6  # the arm slowed down
 
 
 def test_the_demo_screens_its_new_scenes_by_the_protocols_feasibility_rule(ik):
