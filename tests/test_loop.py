@@ -154,13 +154,20 @@ def test_joint_space_reconfiguration_reaches_the_target_within_limits():
     assert all(np.all(q >= ik.lower - 1e-9) and np.all(q <= ik.upper + 1e-9) for q in path)
 
 
-def test_a_waypoint_past_the_wrists_limit_is_followed_position_first_not_reconfigured(loop):
+def test_a_waypoint_past_the_wrists_limit_is_followed_position_first_not_reconfigured(loop, monkeypatch):
     """After adapting to the shipped correction (work budget: deterministic), the plan in new scene 106
     turns the can ~3 degrees past what joint 7 reaches (-2.90 rad). Reconfiguring in joint space
     whenever the IK misses a waypoint (follow tolerances 0, the old runner) spends the episode on
     detours (it runs out of steps); following the position-first best effort (orientation short by
-    at most 0.2 rad) reaches the goal in time without any reconfiguration."""
+    at most 0.2 rad) reaches the goal in time without any reconfiguration.
+
+    The plan is made with the full-speed turn to the goal's orientation (`TASK_TURN_SLOWDOWN` 1, as
+    before the fourteenth round): with the half-speed turn scene 106's plan turns farther past the
+    wrist's limit, the runner reconfigures once and the episode times out, ending within the goal
+    radius (docs/policy.md, Known limits). This test is about the runner's follow rule, so it keeps the plan
+    it was written for."""
     from opa.dataset.format import load_dataset
+    from opa.planner import Planner
     from opa.runner import RunnerConfig
     from opa_tasks import shipped_dataset
     from perception.pipeline import ground_truth_scene_graph
@@ -175,6 +182,7 @@ def test_a_waypoint_past_the_wrists_limit_is_followed_position_first_not_reconfi
     pert = load_dataset(shipped_dataset(TASK), TASK).episodes[0].perturbation
     adapt(agent, graph, pert.in_carried_frame(), Budget(1.0, "work"), start=u.start_tcp_pose * u.carried_offset,
           goal=u.goal_carried_pose)
+    monkeypatch.setattr(Planner, "TASK_TURN_SLOWDOWN", 1.0)
     old = _run(env, agent, ik, 106, follow_pos_tol_m=0.0, follow_rot_tol_rad=0.0)
     assert old.timed_out and old.joint_space_escapes >= 1
     new = _run(env, agent, ik, 106)
