@@ -74,6 +74,46 @@ def test_results_file_of_another_configuration_is_refused_untouched(reference, t
     assert path.read_bytes() == before
 
 
+def test_results_of_other_scenes_are_refused_untouched(work, reference, tmp_path):
+    """A scene label names a sampler draw, not a scene: when a task's scene rules change, "new-1000" is
+    another scene. The file records the digest of its scenes' contents; resuming it on other scenes
+    is refused untouched, and so is merging it with a run on other scenes. A file of before the
+    digest is compared by its labels, resumed, and given the digest."""
+    from opa.evaluation.merge import merge
+    from opa.evaluation.scenes import layouts_sha256
+
+    digest = reference["scenes"]["layouts_sha256"]
+    assert digest == layouts_sha256(list(work.scenes)) and len(digest) == 64
+    moved = dict(work.scenes[1].gt_poses)
+    name = sorted(moved)[0]
+    moved[name] = replace(moved[name], p=moved[name].p + [1e-3, 0.0, 0.0])  # one object 1 mm away
+    assert layouts_sha256([work.scenes[0], replace(work.scenes[1], gt_poses=moved)]) != digest
+    moved[name] = replace(moved[name], p=moved[name].p - [1e-3 - 1e-8, 0.0, 0.0])  # float noise is not another scene
+    assert layouts_sha256([work.scenes[0], replace(work.scenes[1], gt_poses=moved)]) == digest
+
+    quiet = dict(progress=False, log=lambda *_: None, work=work)
+    doc = json.loads(json.dumps(reference))
+    del doc["cells"]["unified|0.4|0"]  # a cell left to run
+    path = tmp_path / "older_scenes.json"
+    for key, value in (("layouts_sha256", "0" * 64), ("kept", ["new-999"])):
+        other = json.loads(json.dumps(doc))
+        other["scenes"][key] = value  # as if written before a task's scene rules changed
+        path.write_text(json.dumps(other))
+        before = path.read_bytes()
+        with pytest.raises(ValueError, match=rf"computed on other scenes .*differ in \['{key}'\].*Nothing was overwritten"):
+            run(CFG, path, **quiet)
+        assert path.read_bytes() == before
+    other = json.loads(json.dumps(reference))
+    other["scenes"]["layouts_sha256"] = "0" * 64
+    with pytest.raises(ValueError, match="computed on different scenes"):
+        merge([("a.json", reference), ("b.json", other)])
+    del doc["scenes"]["layouts_sha256"]  # written before the digest was recorded
+    path.write_text(json.dumps(doc))
+    run(CFG, path, **quiet)
+    again = json.loads(path.read_text())
+    assert again["scenes"]["layouts_sha256"] == digest and again["results"] == reference["results"]
+
+
 def test_results_record_method_settings_and_a_changed_method_is_refused(work, reference, tmp_path):
     """Each built-in method's settings (work costs, hyperparameters; OPA's adaptation config) are part
     of the identity: cells of a method whose settings changed are not resumed into; another

@@ -184,11 +184,12 @@ def _run_cell(method: str, budget: float, trial: int, seed: int, work: Workload,
 
 
 def prepare(config: EvalConfig, perturbations_path: Optional[Path] = None, log=print,
-            checkpoint_path: Optional[str] = None) -> Workload:
+            checkpoint_path: Optional[str] = None, check_scenes=None) -> Workload:
     """Build the scenes (simulator, renderer for perception) and the perturbations of every trial.
 
     checkpoint_path: the (verified, snapshotted) checkpoint file `opa` uses; default: the file
-    `config.checkpoint` resolves to, used in place."""
+    `config.checkpoint` resolves to, used in place. check_scenes(scene report dict): called once the
+    scenes are built, before anything is written (a resumed file refuses other scenes)."""
     from opa.evaluation.perturbations import dataset_trials, kinematic_trials, resolve_source, save_perturbations
     from opa.evaluation.scenes import build_scenes
 
@@ -207,6 +208,8 @@ def prepare(config: EvalConfig, perturbations_path: Optional[Path] = None, log=p
     for sc in scenes:
         if sc.planning.graph.missing:
             log(f"  scene {sc.planning.name}: not perceived: {list(sc.planning.graph.missing)}")
+    if check_scenes is not None:
+        check_scenes(report.to_dict())
     source = config.perturbations if config.perturbations == "kinematic" or config.perturbations.endswith(".h5") \
         else resolve_source(config.perturbations, config.task, pref)
     if source == "kinematic":
@@ -361,10 +364,14 @@ def _run_locked(config: EvalConfig, json_path: Path, progress: bool, log, work: 
     n_before = len(results.cells)
     bar = None
     t0 = time.perf_counter()
+    same_scenes = False  # a file of other scenes is refused untouched
     try:
-        work = work or prepare(config, json_path.with_name(json_path.stem + ".perturbations.json"), log,
-                               checkpoint_path=ckpt_copy)
-        results.scenes = work.scene_report
+        if work is None:
+            work = prepare(config, json_path.with_name(json_path.stem + ".perturbations.json"), log,
+                           checkpoint_path=ckpt_copy, check_scenes=results.adopt_scenes)
+        else:
+            results.adopt_scenes(work.scene_report)
+        same_scenes = True
         from tqdm import tqdm
 
         bar = tqdm(total=len(todo), desc="cells", unit="cell", disable=not progress, file=sys.stderr)
@@ -392,7 +399,7 @@ def _run_locked(config: EvalConfig, json_path: Path, progress: bool, log, work: 
         if bar is not None:
             bar.close()
         results.wall_time_s += time.perf_counter() - t0
-        if existed or len(results.cells) > n_before:  # nothing finished: write nothing
+        if same_scenes and (existed or len(results.cells) > n_before):  # nothing finished: write nothing
             results.save()
     return results
 

@@ -97,6 +97,11 @@ def merge(files: List[Tuple[str, dict]]) -> List[Merged]:
                 raise ValueError(f"opa eval report: {path} and {ref_path} are results of different protocols of {task} "
                                  f"(differ in {diff}: { {k: mine[k] for k in diff} } vs { {k: proto[k] for k in diff} }); "
                                  "only runs of the same protocol are comparable. Nothing was written")
+            ours, theirs = ((d.get("scenes") or {}).get("layouts_sha256") for d in (doc, ref))
+            if ours and theirs and ours != theirs:
+                raise ValueError(f"opa eval report: {path} and {ref_path} were computed on different scenes of {task} "
+                                 f"(layouts_sha256 {ours[:12]} vs {theirs[:12]}: the task's scene rules changed between "
+                                 "the two runs); only runs on the same scenes are comparable. Nothing was written")
             run = doc.get("run", {})
             trials = max(trials, int(run.get("trials", 1)))
             for key, c in doc["cells"].items():

@@ -18,6 +18,9 @@ rotation_at_closest_rad, rotation_loss_half_angle_rad, collision_rate, goal_reac
 
 Resuming: a file whose "config" differs from this run's identity is refused (ValueError, file
 untouched), and so is a file of the old protocol (format 1); cells already in the file are skipped.
+So is a file whose cells were computed on other scenes (`ResultsFile.adopt_scenes`: the kept
+labels and the digest of the scenes' contents, `scenes.layouts_sha256`, which a change of a task's
+scene rules changes while its labels stay).
 The identity records files by content (the checkpoint's and the dataset's sha256, see
 `config.normalised_identity`), not by path, and the methods by what decides their numbers: an
 outside method by its code (`plugins.method_identities`), a built-in one by its settings (work
@@ -176,6 +179,22 @@ class ResultsFile:
 
             theirs["preference"] = task_default_preference(theirs.get("task", self.config.task)).to_dict()
         return json.loads(json.dumps(theirs))
+
+    def adopt_scenes(self, report: Optional[dict]) -> None:
+        """Record the scenes this run built (`SceneSetReport.to_dict()`). ValueError, the file untouched,
+        when the file's cells were computed on other scenes: other kept labels, or another
+        `layouts_sha256` (the task's scene rules changed since). Files of before the digest was
+        recorded are compared by their labels only, and get the digest with this run's cells."""
+        stored = self.scenes or {}
+        if self.cells and report is not None and stored:
+            diff = [k for k in ("kept", "layouts_sha256") if k in stored and k in report and stored[k] != report[k]]
+            if diff:
+                what = {k: (stored[k], report[k]) if k == "kept" else (stored[k][:12], report[k][:12]) for k in diff}
+                raise ValueError(f"--json {self.path}: its {len(self.cells)} cell(s) were computed on other scenes than "
+                                 f"this run builds (differ in {diff}: file vs this run {what}); the task's scene rules "
+                                 "or the feasibility check changed since it was written. Nothing was overwritten: "
+                                 "choose another --json, or move the file away to compute every cell on these scenes")
+        self.scenes = report
 
     def done(self, method: str, budget: float, trial: int) -> bool:
         return cell_key(method, budget, trial) in self.cells

@@ -63,16 +63,40 @@ class EvalScene:
 
 @dataclass
 class SceneSetReport:
-    """How the new scenes were chosen: kept labels, rejected (infeasible) labels."""
+    """How the new scenes were chosen: kept labels, rejected (infeasible) labels, and the digest of
+    what the kept scenes are (`layouts_sha256`; None until the scenes are built)."""
 
     scene_set: str
     kept: List[str] = field(default_factory=list)
     rejected: List[str] = field(default_factory=list)
+    layouts_sha256: Optional[str] = None
 
     def to_dict(self) -> dict:
         tried = len(self.kept) + len(self.rejected)
-        return {"scene_set": self.scene_set, "kept": list(self.kept), "rejected": list(self.rejected),
-                "rejection_rate": (len(self.rejected) / tried) if tried else 0.0}
+        d = {"scene_set": self.scene_set, "kept": list(self.kept), "rejected": list(self.rejected),
+             "rejection_rate": (len(self.rejected) / tried) if tried else 0.0}
+        if self.layouts_sha256 is not None:
+            d["layouts_sha256"] = self.layouts_sha256
+        return d
+
+
+LAYOUT_DECIMALS = 5  # 10 um: the last bits of a float32 pose read back from the simulator do not make another scene
+
+
+def layouts_sha256(scenes: List["EvalScene"]) -> str:
+    """sha256 of what the scenes are: every scene's label, ground-truth object poses, start, goal and
+    preference. A scene label names a sampler draw, not its content: when a task's scene rules
+    change, "new-1009" is another scene, and a results file resumed across the change would mix them."""
+    import hashlib
+    import json
+
+    def pose(p: Pose) -> list:
+        return [round(float(v), LAYOUT_DECIMALS) + 0.0 for v in (*p.p, *p.q)]  # + 0.0: no "-0.0"
+
+    rows = [{"label": sc.label, "objects": {n: pose(p) for n, p in sorted(sc.gt_poses.items())},
+             "start": pose(sc.planning.start), "goal": pose(sc.planning.goal), "preference": sc.preference.to_dict()}
+            for sc in scenes]
+    return hashlib.sha256(json.dumps(rows, sort_keys=True).encode()).hexdigest()
 
 
 def oracle_plans(scene: EvalScene):
@@ -223,6 +247,7 @@ def build_scenes(task: str, n_new: int, seed: int, poses: str, preference: Optio
                                      f"{pref_txt} (no plan meets it); choose another preference or scene set")
                 report.kept.append(sc.label)
                 out.append(sc)
+        report.layouts_sha256 = layouts_sha256(out)
         return out, report
     finally:
         env.close()
