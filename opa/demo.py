@@ -13,7 +13,9 @@
 Writes ``OUT/demo.mp4`` (before / human correction / after, training scene), ``OUT/paths.png``
 (carried-object paths) and ``OUT/demo.json`` (or ``--json``): the table below as JSON,
 ``{"before"|"after": {"train_scene"|"new_scenes": {position_loss_m, rotation_loss_rad,
-goal_reached_rate, min_distance_m}}}``, plus ``adapt_attributed`` (the object(s) adaptation
+goal_reached_rate, min_distance_m, contact_rate}}}`` (``contact_rate``: the episodes in which the
+arm pushed against an object or the scenery, the simulator's contacts; ``per_scene`` names them
+in ``contact_objects`` with ``contact_steps``), plus ``adapt_attributed`` (the object(s) adaptation
 attributed the correction to; ``[]`` with ``adapt_stop_reason`` "no_object" / "no_improvement"
 when none), ``adapt_mode`` ("auto", or "oracle" with ``--adapt-objects``), ``adapt_candidates``
 and ``adapt_loss_decrease`` (per candidate), ``new_scene_seeds`` (the scenes used) and
@@ -76,12 +78,14 @@ def summarise(results: Sequence[EpisodeResult]) -> dict:
         "rotation_loss_rad": float(np.mean([r.rotation_loss_rad for r in results])),
         "goal_reached_rate": float(np.mean([r.goal_reached for r in results])),
         "min_distance_m": float(np.mean([r.min_distance_m for r in results])),
+        "contact_rate": float(np.mean([r.contact_steps > 0 for r in results])),
         "episodes": len(results),
     }
 
 
 def format_table(table: dict, target: str) -> str:
-    head = f"{'':7} {'scene':17} {'min dist to ' + target:>24} {'position loss':>14} {'orientation error':>18} {'goal reached':>13}"
+    head = (f"{'':7} {'scene':17} {'min dist to ' + target:>24} {'position loss':>14} {'orientation error':>18} "
+            f"{'goal reached':>13} {'arm contact':>12}")
     lines = [head, "-" * len(head)]
     for when in ("before", "after"):
         for key, label in (("train_scene", "training scene"), ("new_scenes", "new scenes")):
@@ -89,7 +93,13 @@ def format_table(table: dict, target: str) -> str:
             n = row["episodes"]
             label = label if n == 1 else f"{label} (x{n})"
             lines.append(f"{when:7} {label:17} {row['min_distance_m']:>22.3f} m {row['position_loss_m']:>12.3f} m "
-                         f"{np.rad2deg(row['rotation_loss_rad']):>14.1f} deg {row['goal_reached_rate'] * n:>9.0f}/{n}")
+                         f"{np.rad2deg(row['rotation_loss_rad']):>14.1f} deg {row['goal_reached_rate'] * n:>9.0f}/{n} "
+                         f"{row['contact_rate'] * n:>10.0f}/{n}")
+    hits = [f"{when} {'training scene' if r['scene_seed'] is None else 'new scene %d' % r['scene_seed']}: "
+            f"{', '.join(r['contact_objects'])} ({r['contact_steps']} steps)"
+            for when in ("before", "after") for r in table.get("per_scene", {}).get(when, []) if r.get("contact_steps")]
+    if hits:  # the arm is stopped where it pushes: that scene's position loss is the blocked arm's, not the plan's
+        lines.append("arm pushed against (the simulator's contacts): " + "; ".join(hits))
     return "\n".join(lines)
 
 

@@ -15,7 +15,10 @@ One episode (`run_episode`):
 
 Metrics are the task's own `evaluate()` per step: position loss = the smallest
 |distance(carried, preference object) - preferred distance| over the episode, rotation loss = the
-smallest angle to the preferred orientation (as in the paper's evaluation).
+smallest angle to the preferred orientation (as in the paper's evaluation). Robot contacts are the
+simulator's (`OPATaskEnv.robot_contacts`: a link pushing against an object or the scenery), per
+step: an episode that presses the hand against an object says so, since the arm is stopped there
+and that episode's position loss is then the blocked arm's, not the plan's.
 """
 from __future__ import annotations
 
@@ -91,6 +94,15 @@ class EpisodeResult:
     scene_seed: Optional[int] = None
     initial_graph: Optional[SceneGraph] = None  # the scene graph the first plan was made from
     joint_space_escapes: int = 0  # joint-space reconfigurations (the Cartesian plan was not followable there)
+    robot_contacts: List[tuple] = field(default_factory=list)  # per step: what the arm pushed against (names)
+
+    @property
+    def contact_steps(self) -> int:
+        return sum(1 for c in self.robot_contacts if c)
+
+    @property
+    def contact_objects(self) -> List[str]:
+        return sorted({name for c in self.robot_contacts for name in c})
 
     @property
     def position_loss_m(self) -> float:
@@ -116,7 +128,8 @@ class EpisodeResult:
         return {"position_loss_m": self.position_loss_m, "rotation_loss_rad": self.rotation_loss_rad,
                 "min_distance_m": self.min_distance_m, "goal_reached": bool(self.goal_reached),
                 "steps": self.steps, "timed_out": self.timed_out, "wall_time_s": self.wall_time_s,
-                "joint_space_reconfigurations": self.joint_space_escapes}
+                "joint_space_reconfigurations": self.joint_space_escapes, "contact_steps": self.contact_steps,
+                "contact_objects": self.contact_objects}
 
 
 POSITION_FIRST = 0.1  # the IK's orientation weight when a waypoint is followed position first
@@ -225,9 +238,11 @@ class _Track:
     d_pref: List[float] = field(default_factory=list)
     d_err: List[float] = field(default_factory=list)
     ang: List[float] = field(default_factory=list)
+    contacts: List[tuple] = field(default_factory=list)
 
     def record(self, u, ev: dict) -> None:
-        """Append the current poses and the task's evaluate() `ev` of this state."""
+        """Append the current poses, the task's evaluate() `ev` of this state and the arm's contacts."""
+        self.contacts.append(u.robot_contacts())
         self.tcp.append(u.tcp_pose())
         self.carried.append(u.carried_pose())
         self.d_pref.append(float(to_numpy(ev["distance_to_preference"]).reshape(-1)[0]))
@@ -397,4 +412,4 @@ class _Episode:
             sim_time_s=self.step / float(u.control_freq), wall_time_s=time.perf_counter() - t_wall, plans=self.n_plans,
             ik_unreached_steps=self.unreached, timings_ms=self.timings, perturbation=self.pert,
             graph_source=self.graph.source, scene_seed=u.scene_seed, initial_graph=self.first_graph,
-            joint_space_escapes=self.escapes)
+            joint_space_escapes=self.escapes, robot_contacts=t.contacts)

@@ -14,6 +14,7 @@ and it costs nothing per step. It still collides with the fingers and with the s
 """
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass
 from typing import Any, ClassVar, Dict, List, Mapping, Optional, Sequence, Tuple
 
@@ -36,6 +37,10 @@ ROBOT_BASE = Pose(np.array([-0.615, 0.0, 0.0]), np.array([1.0, 0.0, 0.0, 0.0]))
 # TCP pointing straight down, fingers closing along world y (the Panda's usual top grasp)
 TCP_DOWN_Q = np.array([0.0, 1.0, 0.0, 0.0])
 SCENES = ("train", "new")
+# A contact that pushes (N s per physics step; a finger resting on the carried can stays below 1e-2).
+# Bodies within PhysX's contact offset that do not touch report contacts with zero impulse.
+CONTACT_IMPULSE_NS = 1e-4
+_SCENE_PREFIX = re.compile(r"^scene-\d+_")  # ManiSkill names a sub-scene's actors "scene-<i>_<name>"
 _MANISKILL_KEYS = ("reconfigure", "env_idx", "reset_to_env_states")
 _OPA_KEYS = ("scene", "scene_seed", "layout", "preference", "randomize_preference")
 SEED_MAX = 2**31 - 1
@@ -508,6 +513,23 @@ class OPATaskEnv(BaseEnv):
 
     def carried_pose(self) -> Pose:
         return Pose.from_sapien(self.objects[self.carried_name].pose)
+
+    def robot_contacts(self) -> Tuple[str, ...]:
+        """The scene's bodies (catalogue objects and scenery, by name) a robot link pushes against after
+        the last physics step: the simulator's contacts whose impulse exceeds CONTACT_IMPULSE_NS,
+        sorted. The carried object is not among them: it is attached to the gripper, and being
+        kinematic it makes no contacts with static bodies (its own collisions are the protocol's
+        geometric check, `opa_tasks.collision`)."""
+        robot = {c for link in self.agent.robot.links for c in link._objs}
+        hit = set()
+        for contact in self.scene.get_contacts():
+            a, b = contact.bodies
+            if (a in robot) == (b in robot):
+                continue
+            name = _SCENE_PREFIX.sub("", (b if a in robot else a).entity.name)
+            if name != self.carried_name and sum(float(np.linalg.norm(p.impulse)) for p in contact.points) > CONTACT_IMPULSE_NS:
+                hit.add(name)
+        return tuple(sorted(hit))
 
     def ground_truth_poses(self) -> Dict[str, Pose]:
         """World pose of every catalogue object, in catalogue order."""

@@ -119,7 +119,10 @@ def test_demo_cli_writes_the_table(tmp_path, capsys):
     table = json.loads((tmp_path / "t.json").read_text())
     for when in ("before", "after"):
         for scene in ("train_scene", "new_scenes"):
-            assert set(table[when][scene]) >= {"position_loss_m", "rotation_loss_rad", "goal_reached_rate"}
+            assert set(table[when][scene]) >= {"position_loss_m", "rotation_loss_rad", "goal_reached_rate", "contact_rate"}
+        for r in table["per_scene"][when]:  # what the arm pushed against, per episode (the simulator's contacts)
+            assert (r["contact_steps"] > 0) == bool(r["contact_objects"]) and r["contact_steps"] <= r["steps"] + 1
+    assert "arm contact" in printed
     assert table["after"]["train_scene"]["position_loss_m"] < table["before"]["train_scene"]["position_loss_m"]
     assert table["new_scene_seeds"] == [101] and table["new_scenes_rejected"] == []  # 101 is feasible
     assert "new scenes: seeds [101]" in printed

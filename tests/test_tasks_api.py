@@ -115,3 +115,31 @@ def test_front_door_make_refuses_an_unknown_camera():
 
     with pytest.raises(ValueError, match=r"has no camera .*cam_nope.*cameras: \[.*cam_left"):
         opa_tasks.make(TASK, obs_mode="rgbd", sensor_configs={"cam_nope": {"width": 64}})
+
+
+def test_robot_contacts_name_what_the_arm_pushes_against(env_factory):
+    """`robot_contacts()` is the simulator's contacts of the arm with the scene: none while the gripper
+    only holds the carried can (that is the grip), the bodies under the hand once it is driven 0.4 m
+    below its start, into the workbench."""
+    import numpy as np
+
+    from opa.runner import gripper_action, robot_qpos
+    from opa_tasks.poses import Pose
+    from policies.planning.ik import PandaIK
+
+    env = env_factory(TASK, "state")
+    u = env.unwrapped
+    env.reset(seed=0, options={"scene": "train"})
+    q, grip = robot_qpos(env)[:7], gripper_action(env)
+    env.step(np.concatenate([q, [grip]]))
+    assert u.robot_contacts() == ()
+    tcp = u.tcp_pose()
+    down = PandaIK(Pose.from_sapien(u.agent.robot.pose)).solve(Pose(tcp.p - [0.0, 0.0, 0.4], tcp.q), q, 200)
+    seen = []
+    for _ in range(20):
+        env.step(np.concatenate([down.q, [grip]]))
+        seen.append(u.robot_contacts())
+    hit = {name for step in seen for name in step}
+    assert hit and hit <= set(u.catalogue.names()) | {"workbench", "floor"}, hit
+    assert u.carried_name not in hit
+    assert u.tcp_pose().p[2] > tcp.p[2] - 0.4 + 0.05  # the bench stopped the hand well above its target
