@@ -37,8 +37,8 @@ ROBOT_BASE = Pose(np.array([-0.615, 0.0, 0.0]), np.array([1.0, 0.0, 0.0, 0.0]))
 # TCP pointing straight down, fingers closing along world y (the Panda's usual top grasp)
 TCP_DOWN_Q = np.array([0.0, 1.0, 0.0, 0.0])
 SCENES = ("train", "new")
-# A contact that pushes (N s per physics step; a finger resting on the carried can stays below 1e-2).
-# Bodies within PhysX's contact offset that do not touch report contacts with zero impulse.
+# A contact that pushes (N s per physics step; the hand pressed against CanInspection's inspector
+# reaches 2). Bodies within PhysX's contact offset that do not touch report contacts with zero impulse.
 CONTACT_IMPULSE_NS = 1e-4
 _SCENE_PREFIX = re.compile(r"^scene-\d+_")  # ManiSkill names a sub-scene's actors "scene-<i>_<name>"
 _MANISKILL_KEYS = ("reconfigure", "env_idx", "reset_to_env_states")
