@@ -520,9 +520,9 @@ class OPATaskEnv(BaseEnv):
         sorted. The carried object is not among them: it is attached to the gripper, and being
         kinematic it makes no contacts with static bodies (its own collisions are the protocol's
         geometric check, `opa_tasks.collision`)."""
-        robot = {c for link in self.agent.robot.links for c in link._objs}
+        robot = {body for link in self.agent.robot.links for body in link._bodies}  # as ManiSkill's own contact queries
         hit = set()
-        for contact in self.scene.get_contacts():
+        for contact in self.scene.px.get_contacts():  # the CPU query ManiSkill's get_pairwise_contact_impulses uses
             a, b = contact.bodies
             if (a in robot) == (b in robot):
                 continue
