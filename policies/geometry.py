@@ -7,14 +7,19 @@ encoded as ``[cos, sin]``.
 """
 from __future__ import annotations
 
+from typing import Optional
+
 import torch
 
 EPS = 1e-8
 
 
-def safe_normalize(v: torch.Tensor, dim: int = -1) -> torch.Tensor:
-    """Unit vectors along `dim`; a zero vector stays finite (no NaN in forward or backward)."""
-    return v / torch.sqrt((v * v).sum(dim=dim, keepdim=True) + EPS)
+def safe_normalize(v: torch.Tensor, dim: int = -1, sq: Optional[torch.Tensor] = None) -> torch.Tensor:
+    """Unit vectors along `dim`; a zero vector stays finite (no NaN in forward or backward).
+    sq: ``(v * v).sum(dim, keepdim=True)`` where the caller has it already (two small ops fewer)."""
+    if sq is None:
+        sq = (v * v).sum(dim=dim, keepdim=True)
+    return v / torch.sqrt(sq + EPS)
 
 
 def _quadratic_form() -> torch.Tensor:

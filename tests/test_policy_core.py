@@ -60,6 +60,23 @@ def test_frozen_relation_network_is_the_trained_one_and_follows_every_weight_upd
     assert xg.grad is not None and torch.isfinite(xg.grad).all() and xg.grad.abs().sum() > 0
 
 
+def test_frozen_network_follows_loaded_weights_and_dtype_after_acting():
+    """The frozen path lists its weights once: loading other weights or converting the dtype after it
+    has acted must still give the function of the weights now held, not of the first ones."""
+    pol, other = OPAPolicy(PolicyConfig(dim=3), seed=5), OPAPolicy(PolicyConfig(dim=3), seed=6)
+    for p in (pol, other):
+        with torch.no_grad():
+            p.pos_net.attn[-1].weight.normal_()
+    x = torch.randn(3, 5, pol.pos_net.edge[0].in_features)
+    with torch.no_grad():
+        before = pol.pos_net(x, None)
+        pol.load_state_dict(other.state_dict())
+        after, want = pol.pos_net(x, None), other.pos_net(x, None)
+        assert not torch.allclose(before[0], after[0])
+        assert torch.equal(after[0], want[0]) and torch.equal(after[1], want[1])
+        pol.double()
+        e, a = pol.pos_net(x.double(), None)
+    assert e.dtype == torch.float64 and torch.allclose(e.float(), want[0], atol=1e-5) and torch.allclose(a.float(), want[1], atol=1e-6)
 def test_quaternion_matrices_match_scipy():
     from scipy.spatial.transform import Rotation
 

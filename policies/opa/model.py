@@ -165,13 +165,18 @@ class RelationNetwork(nn.Module):
         nn.init.zeros_(self.attn[-1].bias)
         self.attn_scale = 1.0
         self._fused: Optional[Tuple[tuple, list]] = None  # (weight versions, fused layers): see _fused_layers
+        self._weight_list: Optional[List[torch.Tensor]] = None  # see _weights
 
     def _linear_pairs(self) -> List[Tuple[nn.Linear, nn.Linear]]:
         return [(a, b) for a, b in zip(self.edge, self.attn) if isinstance(a, nn.Linear)]
 
     def _weights(self) -> List[torch.Tensor]:
-        # not self.parameters(): that walks the module tree, a cost paid at every step of every rollout
-        return [t for a, b in self._linear_pairs() for t in (a.weight, a.bias, b.weight, b.bias)]
+        # Listed once (not self.parameters() or a walk of the layers at every call: ~10 us, paid at every
+        # step of every rollout). The Parameter objects outlive load_state_dict and .to(), which change
+        # their data in place; replacing a layer is not supported after the first call.
+        if self._weight_list is None:
+            self._weight_list = [t for a, b in self._linear_pairs() for t in (a.weight, a.bias, b.weight, b.bias)]
+        return self._weight_list
 
     def _frozen(self, weights: List[torch.Tensor]) -> bool:
         """No gradient can reach the weights: acting, evaluating, adapting (features only)."""
@@ -258,11 +263,14 @@ class OPAPolicy(nn.Module):
     # --- the two networks -----------------------------------------------------------------------
     def _pos_srd(self, agent, nodes_p, nodes_r, goal):
         """Offsets, distances and size-relative distances to the position nodes (the goal LAST, its
-        radius scaled with the goal distance when `goal_radius_scale` > 0)."""
+        radius scaled with the goal distance when `goal_radius_scale` > 0), and the unit direction to
+        the goal (..., 1, d) for the edge input (from the same difference: each small op costs µs)."""
+        to_goal = goal - agent
+        sq = (to_goal * to_goal).sum(-1, keepdim=True)
         if self.config.goal_radius_scale > 0:
-            gd = self.config.goal_radius_scale * torch.sqrt(((goal - agent) ** 2).sum(-1) + 1e-12)
-            nodes_r = torch.cat([nodes_r[..., :-1], gd.unsqueeze(-1)], dim=-1)
-        return self.size_relative_distance(agent, nodes_p, nodes_r)
+            nodes_r = torch.cat([nodes_r[..., :-1], self.config.goal_radius_scale * torch.sqrt(sq + 1e-12)], dim=-1)
+        rel, dist, srd = self.size_relative_distance(agent, nodes_p, nodes_r)
+        return rel, dist, srd, safe_normalize(to_goal, sq=sq).unsqueeze(-2)
 
     @staticmethod
     def _passed(srd, least_srd):
@@ -285,26 +293,24 @@ class OPAPolicy(nn.Module):
         agent (B, d); nodes_p (B, N, d); nodes_r (B, N) radii; c_p (B, N, Fp); goal (B, d); mask (B, N) bool;
         passed (B, N): the pass memory (`pass_memory`), used with config.pos_memory (None: nothing passed yet).
         The goal is the LAST node; with `goal_radius_scale` > 0 its radius is scaled with the goal distance."""
-        return self._position(agent, *self._pos_srd(agent, nodes_p, nodes_r, goal), c_p, goal, mask, passed)
+        return self._position(*self._pos_srd(agent, nodes_p, nodes_r, goal), c_p, mask, passed)
 
     def position_step(self, agent, nodes_p, nodes_r, c_p, goal, least_srd=None, mask=None):
         """A rollout's step: `position_action` with the pass memory carried along, from one distance
         computation. least_srd: as in `pass_memory` (None: the first state). Returns (direction (B, d),
         attention (B, N), least srd so far including this state (B, N))."""
-        rel, dist, srd = self._pos_srd(agent, nodes_p, nodes_r, goal)
+        rel, dist, srd, to_goal = self._pos_srd(agent, nodes_p, nodes_r, goal)
         passed, least = self._passed(srd, least_srd)
-        v, a = self._position(agent, rel, dist, srd, c_p, goal, mask, passed)
+        v, a = self._position(rel, dist, srd, to_goal, c_p, mask, passed)
         return v, a, least
 
-    def _position(self, agent, rel, dist, srd, c_p, goal, mask, passed):
+    def _position(self, rel, dist, srd, to_goal, c_p, mask, passed):
         direction = rel / (dist.unsqueeze(-1) + 1e-9)
-        to_goal = safe_normalize(goal - agent).unsqueeze(-2)
         goal_rel = (direction * to_goal).sum(-1)
-        parts = [direction, srd.unsqueeze(-1), goal_rel.unsqueeze(-1)]
+        scalars = [srd, goal_rel]  # one stack, not an unsqueeze each
         if self.config.pos_memory:
-            mem = torch.zeros_like(srd) if passed is None else passed.to(srd.dtype).clamp(0.0, self.config.srd_clip)
-            parts.append(mem.unsqueeze(-1))
-        x = torch.cat(parts + [c_p], dim=-1)
+            scalars.append(torch.zeros_like(srd) if passed is None else passed.to(srd.dtype).clamp(0.0, self.config.srd_clip))
+        x = torch.cat([direction, torch.stack(scalars, dim=-1), c_p], dim=-1)
         e, a = self.pos_net(x, mask)
         v = (a.unsqueeze(-1) * e).sum(-2)
         return safe_normalize(v), a
