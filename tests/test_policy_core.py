@@ -77,6 +77,8 @@ def test_frozen_network_follows_loaded_weights_and_dtype_after_acting():
         pol.double()
         e, a = pol.pos_net(x.double(), None)
     assert e.dtype == torch.float64 and torch.allclose(e.float(), want[0], atol=1e-5) and torch.allclose(a.float(), want[1], atol=1e-6)
+
+
 def test_quaternion_matrices_match_scipy():
     from scipy.spatial.transform import Rotation
 
