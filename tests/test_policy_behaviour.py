@@ -163,9 +163,10 @@ def test_adaptation_only_touches_the_adaptable_features(policy3):
     assert not np.array_equal(res.features["a"].c_r, b_before.c_r) or not np.array_equal(res.features["a"].offset, b_before.offset)
 
 
-def test_adapted_features_stay_finite_and_within_the_generous_bound(policy):
+def test_adapted_features_stay_finite_and_within_their_bounds(policy):
     """c_P is no longer clipped to [repel, attract] (that pinned it at "attract"); every feature stays
-    finite and within `feature_bound` spans of the learned types' box centre."""
+    finite, c_P within `feature_bound` spans of the learned types' box centre, c_R (a rot_blend
+    checkpoint) inside the learned ignore - far care box."""
     from policies.opa.adapt import AdaptConfig
 
     dim = policy.config.dim
@@ -182,9 +183,11 @@ def test_adapted_features_stay_finite_and_within_the_generous_bound(policy):
     for v in (f.c_p, f.c_r, f.offset):
         assert np.isfinite(v).all()
     k = AdaptConfig().feature_bound
-    for key, c in (("c_p", f.c_p), ("c_r", f.c_r)):
-        lo, hi = bounds[key]
-        assert np.linalg.norm(c - 0.5 * (lo + hi)) <= k * np.linalg.norm(hi - lo) + 1e-5
+    lo, hi = bounds["c_p"]
+    assert np.linalg.norm(f.c_p - 0.5 * (lo + hi)) <= k * np.linalg.norm(hi - lo) + 1e-5
+    lo, hi = bounds["c_r"]
+    assert policy.config.rot_blend  # c_R is held in the learned box, ignore to far care
+    assert np.all(f.c_r >= lo - 1e-6) and np.all(f.c_r <= hi + 1e-6)
     if dim == 3:
         assert abs(np.linalg.norm(f.offset) - 1.0) < 1e-6
     assert np.isfinite(res.loss_history).all() and res.wall_time_s > 0
@@ -219,3 +222,39 @@ def test_objects_the_correction_never_comes_near_keep_their_features(policy3):
     after = agent.features["far"]
     assert np.array_equal(after.c_p, far_before.c_p) and np.array_equal(after.c_r, far_before.c_r)
     assert np.array_equal(after.offset, far_before.offset)
+
+
+def test_far_care_turns_from_farther_out_than_care_and_both_let_go_once_passed(policy):
+    """Pre-training's care - far care continuum: 1.8 reaches before the object (outside care's
+    reach, inside far care's) far care has turned toward the object's frame and care has not; 3 reaches
+    past it neither holds the turn (the agent returns toward the start - goal orientation)."""
+    from policies.opa.encoding import encoding_to_pose
+
+    dim = policy.config.dim
+    radius = 2.0
+    reach = radius + policy.config.agent_radius
+    s, g = np.zeros(dim), np.zeros(dim)
+    g[0] = 20.0
+    o = np.zeros(dim)
+    o[0], o[1] = 8.0, 0.5 * reach
+    graph = SceneGraph(nodes=(ObjectNode(0, "thing", _pose(o, dim, Rotation.from_rotvec([0, 0, 0.5])), float(to_metres(radius))),),
+                       source="synthetic")
+    start, goal = _pose(s, dim), _pose(g, dim)
+    agent = OPAAgent(policy)
+
+    def turn_at(kind, srd, before):
+        agent.features["thing"] = policy.typed_features("none", kind)
+        x = np.array(o)
+        x[1] = 0.0
+        x[0] += (-1 if before else 1) * np.sqrt((srd * reach) ** 2 - o[1] ** 2)
+        agent.reset(start, goal)
+        a = agent.act(_pose(x, dim), graph, goal)
+        return np.degrees(encoding_to_pose(x, a.w, dim).angle_to(start))
+
+    true = syn.true_care_offset(dim)
+    care_frame = Rotation.from_rotvec([0, 0, 0.5]) * (Rotation.from_rotvec([0, 0, true]) if dim == 2 else true)
+    target = np.degrees(Pose.from_rotation(care_frame).angle_to(start))  # the learned offset is within 10 deg of it
+    assert target > 30
+    assert turn_at("far_care", 1.8, True) > 0.7 * target > 3 * turn_at("care", 1.8, True)
+    for kind in ("care", "far_care"):  # care lets go less crisply (10-20 deg are left at 2-3.5 reaches)
+        assert turn_at(kind, 3.0, False) < 0.3 * target

@@ -228,3 +228,30 @@ def test_blended_long_range_objects_pull_to_a_shell_between_the_two():
                 unblended += 1
                 assert a == b
     assert blended > 5 and unblended > 5, (blended, unblended)
+
+
+def test_far_care_turns_from_farther_out_and_blends_interpolate_the_reach():
+    """The rotation expert's care weight: care turns inside CARE_FULL and not beyond CARE_ZERO, far
+    care the same from farther out, a blend in between; the rotation data label care objects as that
+    blend (node_type care, node_mix_type far care, node_mix the fraction), ignore objects unblended."""
+    from policies.opa import synthetic as syn
+
+    srd = np.array([1.0, 1.5, 1.9, 2.6])
+    assert syn.care_weight(srd).tolist() == [1.0, 0.0, 0.0, 0.0]
+    assert syn.care_weight(srd, 1.0).tolist() == [1.0, 1.0, 1.0, 0.0]
+    half = syn.care_weight(srd, 0.5)
+    assert half[0] == 1.0 and 0.0 < half[2] < 1.0 and half[3] == 0.0
+    assert half[1] == pytest.approx(1.0)  # the blend's full reach is 1.55
+    ids = pdata.ROT_TYPE_ID
+    seen = {"care": 0, "far": 0, "blend": 0, "ignore": 0}
+    for i in range(60):
+        t = pdata.rotation_trajectory(3, 2, i)
+        typ, mix_typ, mix = t["node_type"][0], t["node_mix_type"][0], t["node_mix"][0]
+        assert (typ[1:] == mix_typ[1:]).all() and (mix[1:] == 0).all()  # start and goal are never blended
+        if typ[0] == ids["ignore"]:
+            assert mix_typ[0] == ids["ignore"] and mix[0] == 0 and not t["changing"].any()
+            seen["ignore"] += 1
+        else:
+            assert (typ[0], mix_typ[0]) == (ids["care"], ids["far_care"]) and 0 <= mix[0] <= 1
+            seen["care" if mix[0] == 0 else "far" if mix[0] == 1 else "blend"] += 1
+    assert min(seen.values()) >= 5, seen

@@ -52,9 +52,12 @@ profile by an accident of extrapolation and carry nothing to new scenes. `pos_re
 each side. Rotation: current, then c_R uniform over the learned rotation box and offsets uniform on
 SO(3) (normalised 4-D Gaussians; 2-D: uniform angles). c_P is NOT clipped to [repel, attract] (that
 pinned every correction at "attract"; the segment reaches past attract's passing distance on both
-sides); c_R, and c_P in the box search, are only held within `feature_bound` spans of their box's
-centre (a generous norm bound: beyond it the network was never trained, so a feature there means
-nothing). Offsets are renormalised / wrapped; a restart
+sides); c_P in the box search is only held within `feature_bound` spans of its box's centre (a
+generous norm bound: beyond it the network was never trained, so a feature there means nothing).
+c_R: with config.rot_blend (pre-training had far care and care - far care blends, whose reaches
+cover where the tasks' corrections begin) it is held in the learned types' box, ignore to far care:
+past far care the network turns at every distance and holds the turn to the goal; without it (older
+checkpoints) within `feature_bound` spans, as c_P. Offsets are renormalised / wrapped; a restart
 that produces non-finite values goes back to its best finite state with its Adam moments reset.
 Budget (seconds, or a `policies.budget.Budget`): position gets `pos_budget_fraction` of it, rotation
 the rest (wall clock: time; work: iterations at ADAPT_ITER_COST_S, never more than it pays for). Each
@@ -649,8 +652,13 @@ def _rotation_phase(pb: AdaptationProblem, limit: _PhaseLimit, gen):
     c_r.requires_grad_(True)
     off.requires_grad_(True)
 
+    # With far care in pre-training (config.rot_blend) the learned types span the reaches the tasks'
+    # corrections need, so c_R stays on them: past far care the network turns at every distance.
+    hold = (lambda c: torch.minimum(torch.maximum(c, lo), lo + span)) if pb.policy.config.rot_blend \
+        else (lambda c: _bounded(c, centre, cfg.feature_bound * radius))
+
     def proj():
-        c_r.copy_(_bounded(c_r, centre, cfg.feature_bound * radius))
+        c_r.copy_(hold(c_r))
         if dim == 3:
             off.copy_(off / off.norm(dim=-1, keepdim=True).clamp(min=1e-6))
         else:

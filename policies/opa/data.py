@@ -17,8 +17,9 @@ kind "pos" arrays (nodes = [object A, object B, goal]; node_type 0 repel, 1 attr
     label (M, d) unit direction of the expert's next step, traj (M,) trajectory index. Each
     trajectory holds its expert steps followed by as many corrective samples (states displaced off
     the path, labelled back toward it; see `synthetic.corrective_samples`).
-kind "rot" arrays (nodes = [object, start, goal]; node_type 0 ignore / 1 care, 2 start, 3 goal):
-    agent, goal, nodes_p, nodes_r, node_type, traj as above; nodes_rot (M, 3) angles (2-D) or
+kind "rot" arrays (nodes = [object, start, goal]; node_type 0 ignore / 1 care, 2 start, 3 goal,
+4 far care): agent, goal, nodes_p, nodes_r, node_type, traj as above; node_mix_type / node_mix as
+for pos (a care object's blend toward far care, 1 for far care itself); nodes_rot (M, 3) angles (2-D) or
     (M, 3, 3, 3) rotation matrices (3-D); label (M, 2 | 6) desired orientation at the next step;
     changing (M,) bool: the step is under a care object's influence (used to balance batches).
 
@@ -42,18 +43,19 @@ from typing import Any, Dict, List, Optional, Union
 import numpy as np
 
 from policies.opa import synthetic as syn
-from policies.opa.node_types import POS_TYPES
+from policies.opa.node_types import POS_TYPES, ROT_TYPES
 from policies.opa.paths import default_data_dir  # noqa: F401 (part of this module's API)
 from policies.units import DEFAULT_AGENT_RADIUS, DEFAULT_GOAL_RADIUS, UNITS_PER_METRE
 
 # 2: strong-attract and none objects (node_type 3, 4), task-scale radii; 3: + far attract (5), long
 # range; 4: + long-range objects with a shell between the two (node_mix_type, node_mix); 5: + long-range
-# objects beside the start or beyond the goal, and every node's pass memory (node_passed)
-DATA_FORMAT = 5
+# objects beside the start or beyond the goal, and every node's pass memory (node_passed); 6: rotation
+# far care objects and care - far care blends (rot node_mix_type, node_mix)
+DATA_FORMAT = 6
 KINDS = ("pos", "rot")
 # pos: 5 kinds x task-scale radii x objects beyond the ends; with the pass memory 12 000 scenes
 # (and 24 epochs) imitate the long-range shells better than 3000 (12 epochs): issue 11, seventh round
-DEFAULT_N = {"pos": 12000, "rot": 2000}
+DEFAULT_N = {"pos": 12000, "rot": 3000}
 DEFAULT_SEED = {"pos": 1, "rot": 2}
 TEST_FRACTION = 0.1
 
@@ -71,9 +73,14 @@ POS_TYPE_ID = {k: POS_TYPES.index(k) for k in POS_KINDS}  # rows of the policy's
 # outside every reach, lines that cross the reach or pass up to 2.5 reaches off (outside the reach of
 # attract, repel and none - "beyond it, no effect" - inside the pull of the long-range kinds).
 OBJECT_KW = dict(radius_range=syn.TRAIN_RADIUS_RANGE, log_radius=True, ends_clear=True, max_lateral=2.5)
-# The rotation scenes' one object: its care weight is 0 beyond 1.4 reaches, so farther objects only
+# The rotation scenes' one object: care's weight is 0 beyond 1.4 reaches, so farther objects only
 # dilute the care examples.
 ROT_MAX_LATERAL = 1.6
+# A care object is care, far care or a blend of the two (mix uniform), a third each; the object stands
+# up to ROT_MAX_LATERAL reaches off the line plus how much farther its blend reaches, so every blend is
+# seen beyond where it stops turning (an ignore object draws a mix too, for the same distances).
+ROT_CARE_MIX_WEIGHTS = (1 / 3, 1 / 3, 1 / 3)  # care, far care, blend
+ROT_TYPE_ID = {k: i for i, k in enumerate(ROT_TYPES)}  # rows of the policy's rotation type table
 # Share of long-range objects whose shell is drawn uniformly between strong and far attract's, their
 # features the same blend of the two types' (MIXED_SHELL_FRACTION). With the two shells alone the
 # network learned no continuum: a c_P between the two types switched from one shell to the other
@@ -145,10 +152,14 @@ def position_trajectory(dim: int, seed: int, index: int, step: float = syn.DEFAU
 
 
 def rotation_trajectory(dim: int, seed: int, index: int, step: float = syn.DEFAULT_STEP) -> Dict[str, np.ndarray]:
-    """One rotation expert trajectory: one care or ignore object, start/goal orientation matching."""
+    """One rotation expert trajectory: one ignore or care object (care, far care or a blend of the
+    two), start/goal orientation matching."""
     rng = np.random.default_rng([seed, index])
     start, goal = syn.sample_start_goal(rng, dim, syn.TRAIN_START_GOAL_DISTANCE_RANGE)
-    po, ro = syn.sample_object_near_path(rng, start, goal, **{**OBJECT_KW, "max_lateral": ROT_MAX_LATERAL})
+    kind = int(rng.choice(3, p=ROT_CARE_MIX_WEIGHTS))
+    mix = (0.0, 1.0, float(rng.uniform()))[kind]
+    max_lateral = ROT_MAX_LATERAL + mix * (syn.FAR_CARE_ZERO - syn.CARE_ZERO)
+    po, ro = syn.sample_object_near_path(rng, start, goal, **{**OBJECT_KW, "max_lateral": max_lateral})
     # The path near the object is shaped by any position kind (or none), so the network sees all the
     # distances at which the eval and the tasks pass objects.
     path_kind = POS_KINDS[int(rng.integers(len(POS_KINDS)))]
@@ -159,9 +170,10 @@ def rotation_trajectory(dim: int, seed: int, index: int, step: float = syn.DEFAU
     robj = syn.random_orientation(rng, dim)
     target = syn.encode_orientation(syn.apply_offset(robj, syn.true_care_offset(dim), dim), dim) if care else None
     labels, w = syn.rotation_expert(path[1:], start, goal, syn.encode_orientation(rs, dim),
-                                    syn.encode_orientation(rg, dim), po, ro, target)
+                                    syn.encode_orientation(rg, dim), po, ro, target, care_mix=mix)
     states = path[:-1]
     T = len(states)
+    ends = (ROT_TYPE_ID["start"], ROT_TYPE_ID["goal"])
     if dim == 2:
         rots = np.tile(np.array([robj, rs, rg])[None], (T, 1))
     else:
@@ -170,7 +182,9 @@ def rotation_trajectory(dim: int, seed: int, index: int, step: float = syn.DEFAU
         "agent": states, "goal": np.tile(goal, (T, 1)),
         "nodes_p": np.tile(np.stack([po, start, goal])[None], (T, 1, 1)),
         "nodes_r": np.tile(np.array([ro, DEFAULT_GOAL_RADIUS, DEFAULT_GOAL_RADIUS])[None], (T, 1)),
-        "node_type": np.tile(np.array([1 if care else 0, 2, 3])[None], (T, 1)),
+        "node_type": np.tile(np.array([ROT_TYPE_ID["care" if care else "ignore"], *ends])[None], (T, 1)),
+        "node_mix_type": np.tile(np.array([ROT_TYPE_ID["far_care" if care else "ignore"], *ends])[None], (T, 1)),
+        "node_mix": np.tile(np.array([mix if care else 0.0, 0.0, 0.0])[None], (T, 1)),
         "nodes_rot": rots, "label": labels, "changing": w > 0.01,
     }
 

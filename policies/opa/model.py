@@ -20,8 +20,8 @@ MLP, carries the relative rotation: a free MLP output absorbs a fixed rotation (
 and leaves the offset meaningless.
 
 Learned per-type tables are used in training (position: repel / attract / goal, and with
-config.pos_types = 5 strong attract / none, 6 also far attract; rotation: ignore / care / start / goal, plus one learned
-care offset). The goal is the last position node; with config.goal_radius_scale > 0 its radius is
+config.pos_types = 5 strong attract / none, 6 also far attract; rotation: ignore / care / start / goal, with
+config.rot_blend also far care, plus one learned care offset shared by care and far care). The goal is the last position node; with config.goal_radius_scale > 0 its radius is
 that times the current goal distance (as the reference code). At test time every object gets its
 own adaptable (c_P, c_R, offset), initialised by `ignore_features()`:
     c_P = c_none when the table has the learned neutral type (pos_types = 5), else
@@ -42,12 +42,11 @@ import torch
 from torch import nn
 
 from policies.geometry import angle_to_vec, gram_schmidt_6d, matrix_to_6d, quat_wxyz_to_matrix, safe_normalize
-from policies.opa.node_types import POS_TYPE_COUNTS, POS_TYPES
+from policies.opa.node_types import POS_TYPE_COUNTS, POS_TYPES, ROT_TYPES
 from policies.units import DEFAULT_AGENT_RADIUS, DEFAULT_GOAL_RADIUS
 
-ROT_TYPES: Tuple[str, ...] = ("ignore", "care", "start", "goal")
 REPEL, ATTRACT, POS_GOAL, STRONG_ATTRACT, POS_NONE, FAR_ATTRACT = 0, 1, 2, 3, 4, 5
-IGNORE, CARE, ROT_START, ROT_GOAL = 0, 1, 2, 3
+IGNORE, CARE, ROT_START, ROT_GOAL, FAR_CARE = 0, 1, 2, 3, 4
 LAMBDA_P = 0.5
 LAMBDA_R = 0.0
 _MASKED_LOGIT = -1e9  # not -inf: a softmax over a fully masked row must stay finite
@@ -77,6 +76,10 @@ class PolicyConfig:
     # goal from the way back (the same agent-object-goal geometry, opposite expert directions), and
     # passes such objects by (see docs/policy.md, Model).
     pos_memory: bool = False
+    # True: the rotation table also has a far care type and pre-training blended care and far care
+    # (data format 6), so every c_R on the care - far care segment means a turn that starts that far
+    # out and ends once the object is passed (see `synthetic.care_weight`).
+    rot_blend: bool = False
 
     def __post_init__(self) -> None:
         if self.dim not in (2, 3):
@@ -102,6 +105,10 @@ class PolicyConfig:
     @property
     def n_pos_types(self) -> int:
         return self.pos_types
+
+    @property
+    def n_rot_types(self) -> int:
+        return len(ROT_TYPES) if self.rot_blend else 4
 
     @property
     def rot_dim(self) -> int:
@@ -237,7 +244,7 @@ class OPAPolicy(nn.Module):
             self.pos_net = RelationNetwork(c.dim + 2 + int(c.pos_memory) + c.pos_feat_dim, c.dim, c.hidden, c.layers)
             self.rot_net = RelationNetwork(c.rot_dim + 1 + c.rot_feat_dim, 1, c.hidden, c.layers)
         self.pos_table = nn.Parameter(0.1 * torch.randn(c.n_pos_types, c.pos_feat_dim, generator=gen))
-        self.rot_table = nn.Parameter(0.1 * torch.randn(len(ROT_TYPES), c.rot_feat_dim, generator=gen))
+        self.rot_table = nn.Parameter(0.1 * torch.randn(c.n_rot_types, c.rot_feat_dim, generator=gen))
         # Starts at identity: the offset is then pulled straight toward the true one (no 180-deg saddle).
         self.care_offset = nn.Parameter(torch.tensor([0.0] if c.dim == 2 else [1.0, 0.0, 0.0, 0.0]))
         # Where "ignore" sits between repel (0) and attract (1); calibrated after training (see
@@ -345,11 +352,16 @@ class OPAPolicy(nn.Module):
         w = mix.to(self.pos_table.dtype).unsqueeze(-1)
         return (1 - w) * self.pos_table[types] + w * self.pos_table[mix_types]
 
-    def typed_rot_features(self, types: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
-        """(c_R, offsets) for rotation node types: only 'care' nodes get the learned offset."""
-        care = (types == CARE).unsqueeze(-1)
+    def typed_rot_features(self, types: torch.Tensor, mix_types: Optional[torch.Tensor] = None,
+                           mix: Optional[torch.Tensor] = None) -> Tuple[torch.Tensor, torch.Tensor]:
+        """(c_R, offsets) for rotation node types: only care and far care nodes get the learned offset;
+        with mix_types / mix, c_R = (1 - mix) * c(types) + mix * c(mix_types)."""
+        care = ((types == CARE) | (types == FAR_CARE)).unsqueeze(-1)
         off = torch.where(care, self.care_offset.expand(types.shape + (-1,)), self.identity_offset.expand(types.shape + (-1,)))
-        return self.rot_table[types], off
+        if mix_types is None:
+            return self.rot_table[types], off
+        w = mix.to(self.rot_table.dtype).unsqueeze(-1)
+        return (1 - w) * self.rot_table[types] + w * self.rot_table[mix_types], off
 
     # --- test-time features ---------------------------------------------------------------------
     def ignore_features(self) -> ObjectFeatures:
@@ -366,14 +378,14 @@ class OPAPolicy(nn.Module):
 
     def typed_features(self, pos_type: str, rot_type: str) -> ObjectFeatures:
         """The learned training-table features of a type pair, e.g. ("attract", "care")."""
-        allowed = self.object_pos_types()
-        if pos_type not in allowed or rot_type not in ROT_TYPES[:2]:
+        allowed, rot_allowed = self.object_pos_types(), self.object_rot_types()
+        if pos_type not in allowed or rot_type not in rot_allowed:
             raise ValueError(f"typed_features: pos_type must be one of {allowed} and rot_type one of "
-                             f"{ROT_TYPES[:2]}, got {pos_type!r}, {rot_type!r}")
+                             f"{rot_allowed}, got {pos_type!r}, {rot_type!r}")
         with torch.no_grad():
             c_p = self.pos_table[POS_TYPES.index(pos_type)].numpy().astype(np.float64)
             c_r = self.rot_table[ROT_TYPES.index(rot_type)].numpy().astype(np.float64)
-            off = (self.care_offset if rot_type == "care" else self.identity_offset).detach().numpy().astype(np.float64)
+            off = (self.identity_offset if rot_type == "ignore" else self.care_offset).detach().numpy().astype(np.float64)
         if self.config.dim == 3:
             off = off / np.linalg.norm(off)
         return ObjectFeatures(c_p.copy(), c_r.copy(), off.copy())
@@ -381,6 +393,10 @@ class OPAPolicy(nn.Module):
     def object_pos_types(self) -> Tuple[str, ...]:
         """The position types an object can have in training (all but the goal)."""
         return tuple(t for t in POS_TYPES[: self.config.n_pos_types] if t != "goal")
+
+    def object_rot_types(self) -> Tuple[str, ...]:
+        """The rotation types an object can have in training (all but start and goal)."""
+        return tuple(t for t in ROT_TYPES[: self.config.n_rot_types] if t not in ("start", "goal"))
 
     def trained_pos_segments(self) -> np.ndarray:
         """(S, 2, Fp) segments of c_P that pre-training gave a meaning to: each object type's learned
@@ -393,10 +409,11 @@ class OPAPolicy(nn.Module):
         return np.array(segs)
 
     def feature_bounds(self) -> Dict[str, Tuple[np.ndarray, np.ndarray]]:
-        """Box of the learned object types: c_P over repel / attract (/ strong attract), c_R over ignore / care."""
+        """Box of the learned object types: c_P over the object position types, c_R over ignore / care
+        (/ far care)."""
         with torch.no_grad():
             p = self.pos_table[[POS_TYPES.index(t) for t in self.object_pos_types()]].numpy().astype(np.float64)
-            r = self.rot_table[[IGNORE, CARE]].numpy().astype(np.float64)
+            r = self.rot_table[[ROT_TYPES.index(t) for t in self.object_rot_types()]].numpy().astype(np.float64)
         return {"c_p": (p.min(0), p.max(0)), "c_r": (r.min(0), r.max(0))}
 
     def learned_care_offset(self) -> np.ndarray:

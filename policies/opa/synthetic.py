@@ -12,7 +12,8 @@ Rotation expert: the desired orientation at a point x is the chordal interpolati
 goal orientation by progress lambda = d(x, start) / (d(x, start) + d(x, goal)); a *care* object
 blends in its orientation times the fixed training offset with weight 1 while its size-relative
 distance is <= CARE_FULL and 0 beyond CARE_ZERO (smoothstep between), so the expert turns to the
-object's frame when near it and returns afterwards. An *ignore* object has no influence.
+object's frame when near it and returns afterwards; a *far care* object (and a blend of the two) the
+same from farther out (FAR_CARE_FULL, FAR_CARE_ZERO). An *ignore* object has no influence.
 """
 from __future__ import annotations
 
@@ -47,6 +48,13 @@ BAND_KINDS = ("attract", "repel") + LONG_RANGE_KINDS  # the kinds that shape a b
 DEFAULT_STEP = 0.2  # policy step (units) the expert paths are resampled at (2 cm)
 CARE_FULL = 1.1
 CARE_ZERO = 1.4
+# A *far care* object turns the agent from farther away (full weight to 2.0 reaches, none beyond 2.5);
+# pre-training blends care and far care (`care_mix` m: the reach interpolated), so a c_R between the
+# two learned types means a turn that starts m of the way farther out and still ends once the object
+# is passed. The tasks' corrections begin 1.0-1.6 reaches from their object (CanInspection, ScanItem):
+# with care alone, fitting them asked for a c_R past care, where the network turns everywhere.
+FAR_CARE_FULL = 2.0
+FAR_CARE_ZERO = 2.5
 MAX_START_GOAL_ANGLE_DEG = 120.0
 # The one care offset of the training data (right-multiplied): 2-D -90 deg (paper Fig. 3),
 # 3-D a fixed non-axis rotation of 120 deg.
@@ -212,8 +220,12 @@ def resample(path: np.ndarray, step: float) -> np.ndarray:
 
 
 # --- rotation expert ---------------------------------------------------------------------------
-def care_weight(srd: np.ndarray) -> np.ndarray:
-    t = np.clip((CARE_ZERO - srd) / (CARE_ZERO - CARE_FULL), 0.0, 1.0)
+def care_weight(srd: np.ndarray, care_mix: float = 0.0) -> np.ndarray:
+    """Care weight at size-relative distances `srd`: 1 up to the full reach, 0 beyond the zero reach
+    (smoothstep between); care_mix m interpolates both reaches from care's (0) to far care's (1)."""
+    full = CARE_FULL + care_mix * (FAR_CARE_FULL - CARE_FULL)
+    zero = CARE_ZERO + care_mix * (FAR_CARE_ZERO - CARE_ZERO)
+    t = np.clip((zero - srd) / (zero - full), 0.0, 1.0)
     return t * t * (3.0 - 2.0 * t)
 
 
@@ -237,10 +249,11 @@ def normalise_encoding(w: np.ndarray) -> np.ndarray:
 
 def rotation_expert(points: np.ndarray, start: np.ndarray, goal: np.ndarray, enc_start: np.ndarray,
                     enc_goal: np.ndarray, obj_p: Optional[np.ndarray], obj_radius: float, enc_obj_target: Optional[np.ndarray],
-                    agent_radius: float = DEFAULT_AGENT_RADIUS) -> Tuple[np.ndarray, np.ndarray]:
+                    agent_radius: float = DEFAULT_AGENT_RADIUS, care_mix: float = 0.0) -> Tuple[np.ndarray, np.ndarray]:
     """Desired orientation encodings (T, rot_dim) at `points` and the care weight (T,) of the object.
 
-    enc_obj_target: encoding of the object's orientation times the offset (None: ignore object)."""
+    enc_obj_target: encoding of the object's orientation times the offset (None: ignore object);
+    care_mix: 0 care, 1 far care, between a blend (`care_weight`)."""
     ds = np.linalg.norm(points - start, axis=1)
     dg = np.linalg.norm(points - goal, axis=1)
     lam = (ds / (ds + dg + 1e-12))[:, None]
@@ -248,7 +261,7 @@ def rotation_expert(points: np.ndarray, start: np.ndarray, goal: np.ndarray, enc
     if enc_obj_target is None:
         return normalise_encoding(base), np.zeros(len(points))
     srd = np.linalg.norm(points - obj_p, axis=1) / (obj_radius + agent_radius)
-    w = care_weight(srd)
+    w = care_weight(srd, care_mix)
     label = normalise_encoding((1 - w)[:, None] * normalise_encoding(base) + w[:, None] * enc_obj_target)
     return label, w
 

@@ -38,7 +38,7 @@ def position_loss(policy: OPAPolicy, b: Dict[str, torch.Tensor]) -> torch.Tensor
 
 
 def orientation_loss(policy: OPAPolicy, b: Dict[str, torch.Tensor]) -> torch.Tensor:
-    c_r, off = policy.typed_rot_features(b["node_type"])
+    c_r, off = policy.typed_rot_features(b["node_type"], b.get("node_mix_type"), b.get("node_mix"))
     w, _ = policy.rotation_action(b["agent"], b["nodes_p"], b["nodes_r"], b["nodes_rot"], off, c_r)
     return rotation_loss(w, b["label"]).mean()
 
@@ -103,11 +103,13 @@ def _load_data(cfg: TrainConfig):
                              f"expected dim={cfg.dim} kind={kind!r}")
         data_meta[kind] = tr.pop("meta")
         te.pop("meta")
-        n_types = cfg.policy_config().n_pos_types if kind == "pos" else 4
+        pc = cfg.policy_config()
+        n_types = pc.n_pos_types if kind == "pos" else pc.n_rot_types
         top = max(int(tr[k].max()) for k in ("node_type", "node_mix_type") if k in tr)
         if top >= n_types:
+            setting = f"pos_types={cfg.pos_types}" if kind == "pos" else f"rot_blend={cfg.rot_blend}"
             raise ValueError(f"{d}: data hold node type {top} but the policy has {n_types} "
-                             f"{kind} types (pos_types={cfg.pos_types}); regenerate the data or set pos_types")
+                             f"{kind} types ({setting}); regenerate the data or set {setting.split('=')[0]}")
         data[kind] = (_tensors(tr), _tensors(te))
     return data, data_meta
 

@@ -34,6 +34,7 @@ class TrainConfig:
     goal_radius_scale: float = 1.0  # goal node radius = this x the goal distance, as the reference code
     pos_blend: bool = True  # the data blend strong and far attract (format 4): see PolicyConfig.pos_blend
     pos_memory: bool = True  # position edges get the pass memory (format 5 data): see PolicyConfig.pos_memory
+    rot_blend: bool = True  # rotation far care and care - far care blends (format 6 data): see PolicyConfig.rot_blend
 
     def __post_init__(self) -> None:
         if self.dim not in (2, 3):
@@ -56,7 +57,7 @@ class TrainConfig:
         return PolicyConfig(dim=self.dim, pos_feat_dim=self.pos_feat_dim, rot_feat_dim=self.rot_feat_dim,
                             hidden=self.hidden, layers=self.layers, pos_types=self.pos_types,
                             goal_radius_scale=self.goal_radius_scale, pos_blend=self.pos_blend,
-                            pos_memory=self.pos_memory)
+                            pos_memory=self.pos_memory, rot_blend=self.rot_blend)
 
     def to_dict(self) -> Dict[str, Any]:
         return asdict(self)
