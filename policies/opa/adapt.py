@@ -654,7 +654,7 @@ def _rotation_phase(pb: AdaptationProblem, limit: _PhaseLimit, gen):
 
     # With far care in pre-training (config.rot_blend) the learned types span the reaches the tasks'
     # corrections need, so c_R stays on them: past far care the network turns at every distance.
-    hold = (lambda c: torch.minimum(torch.maximum(c, lo), lo + span)) if pb.policy.config.rot_blend \
+    hold = (lambda c: torch.clamp(c, lo, lo + span)) if pb.policy.config.rot_blend \
         else (lambda c: _bounded(c, centre, cfg.feature_bound * radius))
 
     def proj():

@@ -108,7 +108,7 @@ class PolicyConfig:
 
     @property
     def n_rot_types(self) -> int:
-        return len(ROT_TYPES) if self.rot_blend else 4
+        return len(ROT_TYPES) if self.rot_blend else ROT_TYPES.index("far_care")
 
     @property
     def rot_dim(self) -> int:
@@ -231,6 +231,15 @@ class RelationNetwork(nn.Module):
         return e, self.attention(logit, mask)
 
 
+def _typed_rows(table: torch.Tensor, types: torch.Tensor, mix_types: Optional[torch.Tensor],
+                mix: Optional[torch.Tensor]) -> torch.Tensor:
+    """Rows of a type table; with mix_types / mix, (1 - mix) * table[types] + mix * table[mix_types]."""
+    if mix_types is None:
+        return table[types]
+    w = mix.to(table.dtype).unsqueeze(-1)
+    return (1 - w) * table[types] + w * table[mix_types]
+
+
 class OPAPolicy(nn.Module):
     """The graph policy. See the module docstring for the edge inputs and aggregation."""
 
@@ -347,10 +356,7 @@ class OPAPolicy(nn.Module):
     def typed_pos_features(self, types: torch.Tensor, mix_types: Optional[torch.Tensor] = None,
                            mix: Optional[torch.Tensor] = None) -> torch.Tensor:
         """c_P of position node types; with mix_types / mix, (1 - mix) * c(types) + mix * c(mix_types)."""
-        if mix_types is None:
-            return self.pos_table[types]
-        w = mix.to(self.pos_table.dtype).unsqueeze(-1)
-        return (1 - w) * self.pos_table[types] + w * self.pos_table[mix_types]
+        return _typed_rows(self.pos_table, types, mix_types, mix)
 
     def typed_rot_features(self, types: torch.Tensor, mix_types: Optional[torch.Tensor] = None,
                            mix: Optional[torch.Tensor] = None) -> Tuple[torch.Tensor, torch.Tensor]:
@@ -358,10 +364,7 @@ class OPAPolicy(nn.Module):
         with mix_types / mix, c_R = (1 - mix) * c(types) + mix * c(mix_types)."""
         care = ((types == CARE) | (types == FAR_CARE)).unsqueeze(-1)
         off = torch.where(care, self.care_offset.expand(types.shape + (-1,)), self.identity_offset.expand(types.shape + (-1,)))
-        if mix_types is None:
-            return self.rot_table[types], off
-        w = mix.to(self.rot_table.dtype).unsqueeze(-1)
-        return (1 - w) * self.rot_table[types] + w * self.rot_table[mix_types], off
+        return _typed_rows(self.rot_table, types, mix_types, mix), off
 
     # --- test-time features ---------------------------------------------------------------------
     def ignore_features(self) -> ObjectFeatures:

@@ -107,9 +107,9 @@ def _load_data(cfg: TrainConfig):
         n_types = pc.n_pos_types if kind == "pos" else pc.n_rot_types
         top = max(int(tr[k].max()) for k in ("node_type", "node_mix_type") if k in tr)
         if top >= n_types:
-            setting = f"pos_types={cfg.pos_types}" if kind == "pos" else f"rot_blend={cfg.rot_blend}"
+            name = "pos_types" if kind == "pos" else "rot_blend"
             raise ValueError(f"{d}: data hold node type {top} but the policy has {n_types} "
-                             f"{kind} types ({setting}); regenerate the data or set {setting.split('=')[0]}")
+                             f"{kind} types ({name}={getattr(cfg, name)}); regenerate the data or set {name}")
         data[kind] = (_tensors(tr), _tensors(te))
     return data, data_meta
 
