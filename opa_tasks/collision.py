@@ -78,13 +78,18 @@ class CollisionProbe:
         return CollisionProbe(pts, centres, radii)
 
 
+PARTS = ("carried", "gripper")  # what a collision is of: the carried object's surface points, the hand spheres
+
+
 @dataclass(frozen=True)
 class CollisionReport:
-    """Per waypoint: collided (bool), the deepest penetration (m, >= 0) and which object."""
+    """Per waypoint: collided (bool), the deepest penetration (m, >= 0), which object and which part
+    of the probe (`PARTS`) went deepest."""
 
     collided: np.ndarray
     depth_m: np.ndarray
     objects: Tuple[Optional[str], ...]
+    parts: Tuple[Optional[str], ...] = ()
 
     @property
     def any(self) -> bool:
@@ -93,6 +98,16 @@ class CollisionReport:
     def first_object(self) -> Optional[str]:
         hits = [o for o, c in zip(self.objects, self.collided) if c]
         return hits[0] if hits else None
+
+    def first_part(self) -> Optional[str]:
+        """The part that collided first ("carried" or "gripper"), None without a collision."""
+        hits = [p for p, c in zip(self.parts, self.collided) if c]
+        return hits[0] if hits else None
+
+    @property
+    def max_depth_m(self) -> float:
+        """The deepest penetration along the path (m; 0 when nothing touches)."""
+        return float(self.depth_m.max()) if len(self.depth_m) else 0.0
 
 
 def check_path(tcp_positions: np.ndarray, tcp_rotations: np.ndarray, carried_offset: Pose,
@@ -113,15 +128,18 @@ def check_path(tcp_positions: np.ndarray, tcp_rotations: np.ndarray, carried_off
     T = len(P)
     depth = np.zeros(T)
     which: List[Optional[str]] = [None] * T
+    part: List[Optional[str]] = [None] * T
     for name, pose in object_poses.items():
         if name == catalogue.carried.name or name in exclude:
             continue
         spec = catalogue.get(name)
-        pen = np.maximum(-signed_distance(carried_pts, spec, pose).min(axis=1), 0.0)
-        pen = np.maximum(pen, np.maximum(probe.hand_radii[None] - signed_distance(hand_pts, spec, pose), 0.0).max(axis=1))
+        pen_c = np.maximum(-signed_distance(carried_pts, spec, pose).min(axis=1), 0.0)
+        pen_h = np.maximum(probe.hand_radii[None] - signed_distance(hand_pts, spec, pose), 0.0).max(axis=1)
+        pen = np.maximum(pen_c, pen_h)
         deeper = pen > depth
         depth = np.where(deeper, pen, depth)
         for t in np.flatnonzero(deeper):
-            which[t] = name
+            which[t], part[t] = name, PARTS[int(pen_h[t] > pen_c[t])]
     collided = depth > tolerance_m
-    return CollisionReport(collided, depth, tuple(w if c else None for w, c in zip(which, collided)))
+    return CollisionReport(collided, depth, tuple(w if c else None for w, c in zip(which, collided)),
+                           tuple(p if c else None for p, c in zip(part, collided)))

@@ -43,6 +43,32 @@ def test_results_shape_and_outputs(reference, tmp_path):
         assert (tmp_path / "plots" / p.split("/")[-1]).stat().st_size > 10_000
 
 
+def test_misses_by_cause_account_for_every_new_scene_plan_that_fails(reference):
+    """The markdown's miss breakdown counts each failed new-scene plan once, by its first cause."""
+    from opa.evaluation.report import markdown_table, miss_cause, miss_causes
+    from opa.evaluation.results import scene_records
+    from opa_tasks.collision import PARTS
+
+    for m, per_budget in reference["results"].items():
+        for b, r in per_budget.items():
+            n, by = miss_causes(reference, m, b)
+            s = r["new"]["preference_success"]
+            assert n == s["n"] and sum(by.values()) == round(n * (1 - s["mean"]))
+            for rec in scene_records(reference["cells"].values(), m, float(b), 1, "new"):
+                assert (rec["collision_part"] in PARTS) == rec["collided"]
+    rec = dict(scene_records(reference["cells"].values(), "unified", 0.2, 1, "new")[0])
+    rec.update(preference_success=False, collided=True, collision_object="inspector", collision_part="gripper")
+    assert miss_cause(rec) == "inspector (gripper)"
+    rec.update(collided=False, goal_reached=True)
+    assert miss_cause(rec) == "preference not met"
+    rec.pop("collision_part")  # a file written before parts were recorded
+    rec.update(collided=True)
+    assert miss_cause(rec) == "inspector (?)"
+    table = markdown_table(reference)
+    assert ("New-scene misses by cause" in table) == any(miss_causes(reference, m, b)[1] for m in reference["results"]
+                                                         for b in reference["results"][m])
+
+
 def test_same_seed_same_numbers(work, reference, tmp_path):
     path = tmp_path / "again.json"
     run(CFG, path, progress=False, log=lambda *_: None, work=work)

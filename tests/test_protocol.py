@@ -54,6 +54,7 @@ def test_a_plan_through_the_preference_object_collides_and_fails(train, ik):
     # through the torso (closest approach ~0), scored as drawn ...
     m, vals = _score(train, ik, _via(train, inspector.p, desired), project=False)
     assert m.collided and m.collision_object == "inspector" and m.closest_approach_m < 0.05
+    assert m.collision_part in ("carried", "gripper") and m.collision_depth_m > 0.1  # deep in the torso
     assert vals["collision_rate"] == [1.0] and vals["preference_success"] == [0.0]
     # ... which the arm cannot even execute: the protocol scores the reachable projection of it
     m_exec, _ = _score(train, ik, _via(train, inspector.p, desired))
@@ -84,6 +85,7 @@ def test_unadapted_plan_fails_and_the_oracle_plan_succeeds(train, ik):
     line = straight_line(train.planning.start, train.planning.goal, train.planning.steps)
     m, vals = _score(train, ik, line)
     assert not m.preference_success and not m.collided and m.goal_reached
+    assert m.collision_part is None and m.collision_object is None
     ok, met = feasible(train, ik, CLS.CATALOGUE, Tolerances.of_task(CLS))
     assert ok and met["preference_success"] and met["position_loss_m"] < 0.05, met
     assert set(vals) == set(METRICS)

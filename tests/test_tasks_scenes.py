@@ -134,7 +134,8 @@ def test_a_new_scene_never_puts_the_preference_object_out_of_every_cameras_view(
 
 def test_gripper_clearance_is_where_the_collision_check_puts_the_hand():
     """The samplers' gripper rule and the metrics' collision check agree: a TCP pose collides with
-    the printer exactly when the hand (its spheres) or the carried item is deeper than the tolerance."""
+    the printer exactly when the hand (its spheres) or the carried item is deeper than the tolerance,
+    and the report names the part that went deeper and how deep."""
     from opa_tasks.base import gripper_clearance
     from opa_tasks.collision import TOLERANCE_M, CollisionProbe, check_path, signed_distance
     from opa_tasks.poses import Pose
@@ -144,7 +145,7 @@ def test_gripper_clearance_is_where_the_collision_check_puts_the_hand():
     printer, spec = Pose([0.0, 0.0, 0.06], [1.0, 0.0, 0.0, 0.0]), CATALOGUE.get("printer")
     probe = CollisionProbe.for_task(CATALOGUE)
     rng = np.random.default_rng(0)
-    verdicts = []
+    verdicts, parts = [], []
     for _ in range(300):
         R = Rotation.random(random_state=int(rng.integers(2**31 - 1))).as_matrix()
         tcp = Pose.from_rotation(R, rng.uniform([-0.1, -0.25, 0.1], [0.35, 0.25, 0.55]))
@@ -153,8 +154,15 @@ def test_gripper_clearance_is_where_the_collision_check_puts_the_hand():
         item_depth = -signed_distance(item.p + probe.carried_points @ item.R.T, spec, printer).min()
         report = check_path(tcp.p[None], tcp.R[None], CARRIED_OFFSET, CATALOGUE, {"printer": printer}, probe)
         assert report.any == (max(hand, item_depth) > TOLERANCE_M)
+        assert report.max_depth_m == pytest.approx(max(hand, item_depth, 0.0), abs=1e-9)
+        parts.append(report.first_part())
+        if report.any:
+            assert parts[-1] == ("gripper" if hand > item_depth else "carried")
+        else:
+            assert parts[-1] is None
         verdicts.append(hand > TOLERANCE_M)
     assert 0.1 < np.mean(verdicts) < 0.9  # the draws test both sides of the rule
+    assert {"carried", "gripper"} <= set(parts)  # and both parts collide in some draw
 
 
 def test_scan_item_never_asks_for_a_preferred_pose_with_the_gripper_in_a_fixture(make_task_env, monkeypatch):

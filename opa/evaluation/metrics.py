@@ -18,6 +18,9 @@ rotation_loss_rad: the smallest geodesic angle to the preferred orientation alon
     rotation_loss_half_angle_rad: min arccos|q . q*| (the authors' evaluation code: half the
     geodesic angle). None when the preference does not care about orientation.
 collided / goal_reached: per plan; aggregated as collision_rate and goal_reached_rate.
+collision_object / collision_part / collision_depth_m: per plan, for diagnosis (not aggregated): what
+    the first colliding waypoint hit, with which part ("carried": the carried object, "gripper": the
+    hand), and the deepest penetration along the plan.
 """
 from __future__ import annotations
 
@@ -68,6 +71,8 @@ class TrajectoryMetrics:
     collision_object: Optional[str]
     goal_reached: bool
     unreachable_waypoints: int = 0  # waypoints the IK projection had to move
+    collision_part: Optional[str] = None  # "carried" (the object's surface) or "gripper" (the hand), first collision
+    collision_depth_m: float = 0.0  # deepest penetration into any object along the plan (0: nothing touches)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -104,7 +109,7 @@ def trajectory_metrics(tcp: Trajectory, carried_offset: Pose, gt_poses: Dict[str
         rotation_at_closest_rad=float(ang[k]) if care else None,
         rotation_loss_half_angle_rad=float(ang.min() / 2) if care else None,  # arccos|q.q*| = geodesic / 2
         preference_met=met, collided=coll.any, collision_object=coll.first_object(), goal_reached=bool(reached),
-        unreachable_waypoints=int(unreachable))
+        unreachable_waypoints=int(unreachable), collision_part=coll.first_part(), collision_depth_m=coll.max_depth_m)
 
 
 def executable_plan(tcp: Trajectory, ik, steps: int, q_start=None) -> tuple:

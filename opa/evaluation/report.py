@@ -1,8 +1,9 @@
 """Markdown table and the two figures of the paper (Fig. 5: original vs new; Fig. 6: loss vs time)."""
 from __future__ import annotations
 
+from collections import Counter
 from pathlib import Path
-from typing import Dict, List, Optional
+from typing import Dict, List, Optional, Tuple
 
 import numpy as np
 
@@ -47,6 +48,14 @@ def markdown_table(doc: dict, title: str = "") -> str:
                          f"{_fmt(r['new']['rotation_at_closest_rad'])} | {_fmt(r['new']['rotation_loss_half_angle_rad'])} | "
                          f"{'–' if comb is None else f'{comb[0]:.3f}'} | {_pair(r, 'collision_rate', True)} | "
                          f"{_pair(r, 'goal_reached_rate', True)} |")
+    causes = [(m, b, miss_causes(doc, m, b)) for m in _ordered(res) for b in res[m]]
+    if any(n for _, _, (n, _) in causes):
+        lines += ["", "New-scene misses by cause (the first that applies: collision, with the object hit first and "
+                  "the part that hit it; goal not reached; preference not met):", "",
+                  "| method | budget (s) | misses / plans | causes |", "|---|---|---|---|"]
+        for m, b, (n, by) in causes:
+            cause = ", ".join(f"{k} {v}" for k, v in by.most_common()) or "–"
+            lines.append(f"| {LABELS.get(m, m)} | {b} | {sum(by.values())} / {n} | {cause} |")
     failed = doc.get("failed") or {}
     if failed:  # their scenes are not in the means above (n in the JSON says how many are)
         lines += ["", f"{len(failed)} failed cell(s), left out of the means (rerun with `--retry-failed`):"]
@@ -90,6 +99,23 @@ def plot_generalisation(doc: dict, path: Path) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=130)
     plt.close(fig)
+
+
+def miss_cause(record: dict) -> Optional[str]:
+    """Why a scored plan is not a `preference_success` (None: it is). A collision comes first, as
+    "<object> (<part>)" ("carried" or "gripper"; "?" in files written before parts were recorded)."""
+    if record["preference_success"]:
+        return None
+    if record["collided"]:
+        return f"{record.get('collision_object')} ({record.get('collision_part') or '?'})"
+    return "goal not reached" if not record["goal_reached"] else "preference not met"
+
+
+def miss_causes(doc: dict, method: str, budget: str) -> Tuple[int, Counter]:
+    """(new-scene plans, their misses counted by `miss_cause`) of one method and budget."""
+    trials = doc.get("run", {}).get("trials", 10 ** 9)
+    records = scene_records(doc["cells"].values(), method, float(budget), trials, "new")
+    return len(records), Counter(c for c in map(miss_cause, records) if c is not None)
 
 
 def combined_loss(doc: dict, method: str, budget: str, kinds=("original", "new")) -> Optional[tuple]:
