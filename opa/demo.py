@@ -7,7 +7,9 @@
 2. one shipped perturbation (the simulated human's correction, `opa_tasks/data/<task>.h5`) is
    replayed; with ``--preference`` (a preference other than the shipped one) the simulated human
    makes a fresh correction in the training scene instead;
-3. the policy adapts (only the object features change) within the time budget (1 s);
+3. the policy adapts (only the object features change) within the budget (1 s; ``clock`` "work" by
+   default, as `opa eval adaptation`: the iterations 1 s pays for on the reference machine, so the
+   demo gives the same numbers on a slow or loaded machine; "wall": stop after 1 s of wall time);
 4. it runs again in the training scene and the same 5 new scenes.
 
 Writes ``OUT/demo.mp4`` (before / human correction / after, training scene), ``OUT/paths.png``
@@ -18,7 +20,8 @@ arm pushed against an object or the scenery, the simulator's contacts; ``per_sce
 in ``contact_objects`` with ``contact_steps``), plus ``adapt_attributed`` (the object(s) adaptation
 attributed the correction to; ``[]`` with ``adapt_stop_reason`` "no_object" / "no_improvement"
 when none), ``adapt_mode`` ("auto", or "oracle" with ``--adapt-objects``), ``adapt_candidates``
-and ``adapt_loss_decrease`` (per candidate), ``new_scene_seeds`` (the scenes used) and
+and ``adapt_loss_decrease`` (per candidate), ``adapt_budget_s`` / ``adapt_clock`` (the budget and
+what it counted), ``new_scene_seeds`` (the scenes used) and
 ``new_scenes_rejected`` (candidates skipped as infeasible).
 """
 from __future__ import annotations
@@ -54,9 +57,16 @@ class DemoConfig:
     dataset: Optional[Path] = None
     perturbation_index: int = 0
     budget_s: float = 1.0
+    clock: str = "work"  # `policies.budget.CLOCKS`: "work" (deterministic, the harness's default) or "wall"
     video: bool = True
     progress: bool = True
     adapt_objects: Optional[Sequence[str]] = None  # oracle attribution (None: adaptation attributes the correction)
+
+    def __post_init__(self) -> None:
+        from policies.budget import CLOCKS
+
+        if self.clock not in CLOCKS:  # refused before any episode runs, not at adaptation half-way through
+            raise ValueError(f"demo clock must be one of {list(CLOCKS)}, got {self.clock!r}")
 
 
 @dataclass
@@ -259,12 +269,14 @@ class _DemoRun:
 
     def adapt(self, pert: Perturbation):
         """One-shot adaptation from `pert` in the training scene; returns (AdaptResult, wall seconds)."""
+        from policies.budget import Budget
         from policies.opa.adapt import adapt
 
         self.bar.set_postfix_str("adapting")
         ta = time.perf_counter()
         names = None if self.cfg.adapt_objects is None else list(self.cfg.adapt_objects)
-        res = adapt(self.agent, self.train_graph, pert.in_carried_frame(), self.cfg.budget_s, start=self.start_c,
+        budget = Budget(self.cfg.budget_s, self.cfg.clock)
+        res = adapt(self.agent, self.train_graph, pert.in_carried_frame(), budget, start=self.start_c,
                     goal=self.goal_c, names=names)
         elapsed = time.perf_counter() - ta
         self.bar.update(1)
@@ -302,7 +314,8 @@ def _table(cfg: DemoConfig, u, before: Tuple[EpisodeResult, List[EpisodeResult]]
         "perception": cfg.perception, "perception_every": cfg.perception_every,
         "new_scene_seeds": [int(s) for s in new_seeds], "new_scenes_rejected": [int(s) for s in rejected],
         "perturbation": source,
-        "adapt_time_s": adapt_time, "adapt_stop_reason": adapt_res.stop_reason,
+        "adapt_time_s": adapt_time, "adapt_budget_s": cfg.budget_s, "adapt_clock": cfg.clock,
+        "adapt_stop_reason": adapt_res.stop_reason,
         "adapt_mode": adapt_res.mode, "adapt_attributed": list(adapt_res.attributed),
         "adapt_candidates": list(adapt_res.candidates),
         "adapt_loss_decrease": {k: float(v) for k, v in adapt_res.loss_decrease.items()},

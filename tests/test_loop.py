@@ -109,6 +109,21 @@ def test_demo_refuses_a_bad_preference(capsys):
     assert "distanse" in capsys.readouterr().err
 
 
+def test_demo_refuses_a_clock_it_does_not_know(capsys):
+    """Refused by the parser and by DemoConfig, before any episode runs (not at adaptation)."""
+    from opa.cli import main
+    from opa.cli.framework import CLOCKS as CLI_CLOCKS
+    from opa.demo import DemoConfig
+    from policies.budget import CLOCKS
+
+    assert CLI_CLOCKS == CLOCKS  # the parsers' copy (kept free of numpy) is the budget's own list
+    with pytest.raises(SystemExit) as exit_:  # argparse's usage error
+        main(["demo", "--clock", "cpu", "--out", "/nonexistent/never"])
+    assert exit_.value.code == 2 and "--clock" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="demo clock must be one of"):
+        DemoConfig(clock="cpu")
+
+
 def test_demo_cli_writes_the_table(tmp_path, capsys):
     from opa.cli import main
 
@@ -125,6 +140,8 @@ def test_demo_cli_writes_the_table(tmp_path, capsys):
     assert "arm contact" in printed
     assert table["after"]["train_scene"]["position_loss_m"] < table["before"]["train_scene"]["position_loss_m"]
     assert table["new_scene_seeds"] == [101] and table["new_scenes_rejected"] == []  # 101 is feasible
+    # the harness's clock by default: 1 s of work at the reference machine's cost per iteration
+    assert table["adapt_clock"] == "work" and table["adapt_budget_s"] == 1.0
     assert "new scenes: seeds [101]" in printed
     assert (out / "paths.png").stat().st_size > 10_000
 
@@ -133,8 +150,10 @@ def test_demo_with_a_custom_preference_uses_a_fresh_correction(tmp_path, capsys)
     from opa.cli import main
 
     pref = '{"distance": 0.3}'
-    assert main(["demo", "--no-perception", "--new-scenes", "1", "--no-video", "--out", str(tmp_path), "--preference", pref]) == 0
+    assert main(["demo", "--no-perception", "--new-scenes", "1", "--no-video", "--out", str(tmp_path), "--preference", pref,
+                 "--clock", "wall"]) == 0
     table = json.loads((tmp_path / "demo.json").read_text())
+    assert table["adapt_clock"] == "wall"
     assert table["preference"]["distance"] == 0.3 and table["preference"]["target"] == "inspector"
     assert table["perturbation"].startswith("fresh")
     assert table["after"]["train_scene"]["position_loss_m"] < table["before"]["train_scene"]["position_loss_m"]

@@ -6,7 +6,7 @@ import argparse
 import json
 from pathlib import Path
 
-from opa.cli.framework import MAX_SEED, Command, add_backend_arguments, add_checkpoint_argument, check_int, check_output_dir, check_output_file
+from opa.cli.framework import CLOCKS, MAX_SEED, Command, add_backend_arguments, add_checkpoint_argument, check_int, check_output_dir, check_output_file
 
 
 def _execution_args(p: argparse.ArgumentParser) -> None:
@@ -46,7 +46,7 @@ def _args(p: argparse.ArgumentParser) -> None:
                         "(missing keys from the task's default)")
     p.add_argument("--perturbations", default="auto",
                    help="'auto' (shipped dataset if it matches the preference, else kinematic), 'kinematic', or a dataset PATH.h5")
-    p.add_argument("--clock", default="work", choices=("work", "wall"),
+    p.add_argument("--clock", default="work", choices=CLOCKS,
                    help="budget clock: 'work' (deterministic, calibrated seconds; default) or 'wall' (wall-clock time)")
     _execution_args(p)
     p.add_argument("--json", required=True, help="results file (resumed if it exists with the same configuration)")
@@ -199,7 +199,7 @@ def _robustness_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0, help="run seed (scenes, corrections, method seeds, noise draws)")
     p.add_argument("--preference", default=None, help="hidden preference as JSON, as for `opa eval adaptation`")
     p.add_argument("--perturbations", default="auto", help="'auto', 'kinematic' or a dataset PATH.h5, as for `opa eval adaptation`")
-    p.add_argument("--clock", default="work", choices=("work", "wall"), help="budget clock (default work)")
+    p.add_argument("--clock", default="work", choices=CLOCKS, help="budget clock (default work)")
     _execution_args(p)
     p.add_argument("--json", required=True,
                    help="summary file (rows + configuration); each noise level's cells go to <stem>.levels/<level>.json, "

@@ -100,6 +100,7 @@ def check_int(value, option: str, lo: Optional[int] = None, hi: Optional[int] = 
 
 
 MAX_SEED = 2**31 - 1  # numpy / torch / SAPIEN seeds
+CLOCKS = ("work", "wall")  # `policies.budget.CLOCKS`, spelt here so that parsers need not import numpy
 
 
 # --- interrupts ---------------------------------------------------------------------------------

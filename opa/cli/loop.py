@@ -11,8 +11,8 @@ import sys
 import time
 from pathlib import Path
 
-from opa.cli.framework import (MAX_SEED, Command, add_checkpoint_argument, Interrupted, check_int, check_output_dir,
-                               check_output_file, interruptible, write_json)
+from opa.cli.framework import (CLOCKS, MAX_SEED, Command, add_checkpoint_argument, Interrupted, check_int,
+                               check_output_dir, check_output_file, interruptible, write_json)
 
 DEFAULT_TASK = "OPA-CanInspection-v1"
 DEFAULT_CHECKPOINT = "opa_3d"
@@ -48,6 +48,10 @@ def _demo_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--dataset", default=None, help="perturbation dataset (.h5) to replay from (default: the shipped one)")
     p.add_argument("--perturbation-index", type=int, default=0, help="which perturbation of the dataset (default 0)")
     p.add_argument("--budget-s", type=float, default=1.0, help="adaptation time budget in seconds (default %(default)s)")
+    p.add_argument("--clock", choices=CLOCKS, default="work",
+                   help="what the budget counts: 'work' (the iterations it pays for on the reference machine, as "
+                        "`opa eval adaptation`: the same numbers on any machine) or 'wall' (wall-clock time) "
+                        "(default %(default)s)")
     p.add_argument("--no-video", action="store_true", help="skip the mp4")
     p.add_argument("--adapt-objects", default=None, metavar="NAMES",
                    help="comma-separated objects the correction is about (the paper's oracle attribution, adapted "
@@ -77,7 +81,8 @@ def _demo_run(args) -> int:
     cfg = DemoConfig(task=args.task, checkpoint=args.checkpoint, out=Path(args.out), json_path=Path(args.json) if args.json else None,
                      preference=pref, perception=not args.no_perception, perception_every=args.perception_every,
                      new_scenes=args.new_scenes, dataset=Path(args.dataset) if args.dataset else None,
-                     perturbation_index=args.perturbation_index, budget_s=args.budget_s, video=not args.no_video,
+                     perturbation_index=args.perturbation_index, budget_s=args.budget_s, clock=args.clock,
+                     video=not args.no_video,
                      progress=sys.stderr.isatty(), adapt_objects=adapt_objects)
     try:
         with interruptible():  # the closed loop's QP solver can turn a signal into another error
