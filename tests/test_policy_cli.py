@@ -44,6 +44,11 @@ def test_bench_policy_reports_forward_time_per_object_count(tmp_path):
     res = json.loads(out.read_text())
     assert set(res["forward_ms_median"]) == {"1", "4", "8", "16"}
     assert all(v > 0 for v in res["forward_ms_median"].values())
+    # the forward is many tiny ops: in those units it is the ms figure over the host's op time
+    assert res["torch_op_us_median"] > 0 and set(res["forward_in_torch_ops"]) == set(res["forward_ms_median"])
+    for n, ms in res["forward_ms_median"].items():
+        assert res["forward_in_torch_ops"][n] == pytest.approx(1e3 * ms / res["torch_op_us_median"])
+        assert res["forward_in_torch_ops"][n] > 10  # two relation networks are far more than ten small ops
     assert set(res["adapt_s_median_vs_restarts"]) == {"1", "2", "4", "8", "16"}
 
 

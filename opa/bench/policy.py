@@ -1,4 +1,5 @@
-"""`opa bench policy`: forward time per step vs object count, agent step time, adaptation time vs restarts.
+"""`opa bench policy`: forward time per step vs object count, agent step time, adaptation time vs restarts,
+and the host's speed at tiny torch ops (`torch_op_us_median`; `forward_in_torch_ops` = the forward in those units).
 
 Single-threaded torch (the project's machines share their cores). Forward = both relation networks
 (position + rotation) on prepared tensors, batch 1, under `torch.inference_mode`; agent step adds the
@@ -36,6 +37,19 @@ def random_graph(rng: np.random.Generator, n: int) -> SceneGraph:
                                                                rng.uniform(-0.4, 0.4, 3)), float(rng.uniform(0.05, 0.15)))
                   for i in range(n))
     return SceneGraph(nodes=nodes, source="bench")
+
+
+def torch_op_us(repeats: int = 2000) -> float:
+    """Median time (µs) of one tiny torch op (`tensor + 1.0` on 3 floats): the host's speed at small ops,
+    which is what the forward's time is made of (it varies 2x between hours on a shared machine)."""
+    x = torch.zeros(3)
+    times = []
+    for i in range(repeats + 50):
+        t = time.perf_counter()
+        x + 1.0
+        if i >= 50:
+            times.append(time.perf_counter() - t)
+    return 1e6 * float(np.median(times))
 
 
 def forward_ms(policy: OPAPolicy, n_objects: int, repeats: int, seed: int = 0) -> float:
@@ -80,7 +94,10 @@ def run_bench(policy: OPAPolicy, repeats: int = 200, restarts: Sequence[int] = R
     torch.set_num_threads(1)
     out: Dict = {"device": "cpu", "torch_threads": torch.get_num_threads(), "dim": policy.config.dim,
                  "load_average_1min": os.getloadavg()[0] if hasattr(os, "getloadavg") else None}
+    out["torch_op_us_median"] = torch_op_us()
     out["forward_ms_median"] = {str(n): forward_ms(policy, n, repeats) for n in OBJECT_COUNTS}
+    # the forward in tiny-op units: comparable across hours and hosts, unlike its milliseconds
+    out["forward_in_torch_ops"] = {n: 1e3 * ms / out["torch_op_us_median"] for n, ms in out["forward_ms_median"].items()}
     out["agent_step_ms_median"] = {str(n): agent_step_ms(policy, n, max(10, repeats // 4)) for n in OBJECT_COUNTS}
     adapt_t, adapt_cpu, rot_err, pos_ok = {}, {}, {}, {}
     for r in restarts:

@@ -154,7 +154,8 @@ def _bench_run(args: argparse.Namespace) -> int:
     if args.repeats < 1 or args.scenes < 1:
         raise ValueError(f"--repeats and --scenes must be >= 1, got {args.repeats} and {args.scenes}")
     res = run_bench(checkpoints.load(args.checkpoint), repeats=args.repeats, scenes=args.scenes)
-    print("forward ms (median):", {k: round(v, 4) for k, v in res["forward_ms_median"].items()})
+    print("forward ms (median):", {k: round(v, 4) for k, v in res["forward_ms_median"].items()},
+          f"(a tiny torch op, tensor + 1.0: {res['torch_op_us_median']:.1f} us on this host now)")
     print("agent step ms (median):", {k: round(v, 4) for k, v in res["agent_step_ms_median"].items()})
     print("adaptation s vs restarts (median wall):", {k: round(v, 4) for k, v in res["adapt_s_median_vs_restarts"].items()})
     print("adaptation s vs restarts (median CPU):", {k: round(v, 4) for k, v in res["adapt_cpu_s_median_vs_restarts"].items()})
