@@ -68,6 +68,44 @@ def test_a_plan_through_the_preference_object_collides_and_fails(train, ik):
     assert vals["collision_rate"] == [1.0] and vals["preference_success"] == [0.0]
 
 
+def test_fixture_clearance_lifts_plans_clear_of_obstacles_but_never_of_the_target(train, ik):
+    """`--fixture-clearance lift`: a plan through a distractor is lifted clear of it, one through the
+    preference object still collides, and a plan that touches nothing keeps its scores."""
+    from opa.evaluation.clearance import MAX_LIFT_M, lift_clear, obstacle_poses
+
+    cat = CLS.CATALOGUE
+    obstacles = obstacle_poses(train, cat)
+    assert "gauge_block" in obstacles and "inspector" not in obstacles  # a distractor; the target is none
+    line = straight_line(train.planning.start, train.planning.goal, train.planning.steps)
+    m, _ = _score(train, ik, line)
+    m_lift, _ = _score(train, ik, lift_clear(line, train, cat))
+    for k, v in m.to_dict().items():
+        assert m_lift.to_dict()[k] == pytest.approx(v, abs=1e-9), k
+    through = _via(train, obstacles["gauge_block"].p + np.array([0.0, 0.0, 0.02]))
+    m, _ = _score(train, ik, through, project=False)
+    assert m.collided and m.collision_object == "gauge_block", m.to_dict()
+    lifted = lift_clear(through, train, cat)
+    m, _ = _score(train, ik, lifted, project=False)
+    assert not m.collided, m.to_dict()
+    rise = lifted.positions[:, 2] - resample(list(through.poses()), len(lifted)).positions[:, 2]
+    assert np.allclose(lifted.positions[[0, -1]], through.positions[[0, -1]]) and 0.0 < rise.max() <= MAX_LIFT_M + 1e-9
+    inspector = train.gt_poses["inspector"]
+    m, _ = _score(train, ik, lift_clear(_via(train, inspector.p), train, cat), project=False)
+    assert m.collided and m.collision_object == "inspector"
+
+
+def test_fixture_clearance_is_part_of_a_runs_identity_and_checked():
+    from opa.cli.framework import CLEARANCE_MODES as CLI_MODES
+    from opa.evaluation.config import CLEARANCE_MODES
+
+    base = EvalConfig(task=TASK, methods=("opa",), budgets=(1.0,))
+    assert CLI_MODES == CLEARANCE_MODES
+    assert "fixture_clearance" not in base.identity()  # files from before the option keep their identity
+    assert EvalConfig(task=TASK, methods=("opa",), budgets=(1.0,), fixture_clearance="lift").identity()["fixture_clearance"] == "lift"
+    with pytest.raises(ValueError, match="--fixture-clearance must be one of"):
+        EvalConfig(task=TASK, methods=("opa",), budgets=(1.0,), fixture_clearance="avoid")
+
+
 def test_position_loss_is_the_closest_approach_not_the_best_shell_crossing(train, ik):
     inspector = train.gt_poses["inspector"]
     d_star = train.preference.distance

@@ -6,7 +6,7 @@ import argparse
 import json
 from pathlib import Path
 
-from opa.cli.framework import CLOCKS, MAX_SEED, Command, add_backend_arguments, add_checkpoint_argument, check_int, check_output_dir, check_output_file
+from opa.cli.framework import CLEARANCE_MODES, CLOCKS, MAX_SEED, Command, add_backend_arguments, add_checkpoint_argument, check_int, check_output_dir, check_output_file
 
 
 def _execution_args(p: argparse.ArgumentParser) -> None:
@@ -48,6 +48,10 @@ def _args(p: argparse.ArgumentParser) -> None:
                    help="'auto' (shipped dataset if it matches the preference, else kinematic), 'kinematic', or a dataset PATH.h5")
     p.add_argument("--clock", default="work", choices=CLOCKS,
                    help="budget clock: 'work' (deterministic, calibrated seconds; default) or 'wall' (wall-clock time)")
+    p.add_argument("--fixture-clearance", default="none", choices=CLEARANCE_MODES,
+                   help="'lift': every method's plan is lifted clear of the objects the preference is not about "
+                        "(fixtures, distractors) before it is scored, the same rule for all; 'none': scored as "
+                        "planned (default)")
     _execution_args(p)
     p.add_argument("--json", required=True, help="results file (resumed if it exists with the same configuration)")
     p.add_argument("--plots", default=None, help="folder for generalization.png and loss_vs_time.png")
@@ -101,7 +105,8 @@ def _config(args: argparse.Namespace, task: str):
                       preference=pref.to_dict() if pref is not None else None, clock=args.clock,
                       perturbations=args.perturbations, steps=args.steps, checkpoint=args.checkpoint,
                       workers=args.workers, scene_set=check_scene_set(task, args.scene_set),
-                      adapt_objects=parse_adapt_objects(args.adapt_objects, task, pref))
+                      adapt_objects=parse_adapt_objects(args.adapt_objects, task, pref),
+                      fixture_clearance=args.fixture_clearance)
 
 
 def task_results_path(json_path: Path, task: str) -> Path:

@@ -14,6 +14,7 @@ POSES = ("gt", "perception")
 # metrics on every method's executed-feasible plan, no warm start from the training correction.
 PROTOCOL = 2
 NOISE_KEYS = ("noise_pos_mm", "noise_rot_deg", "drop_rate")  # of EvalConfig.pose_noise
+CLEARANCE_MODES = ("none", "lift")  # EvalConfig.fixture_clearance (opa.evaluation.clearance)
 
 
 def budget_key(b: float) -> str:
@@ -92,6 +93,9 @@ class EvalConfig:
     # `opa eval robustness`: (position mm, rotation deg, drop rate) of the noise put on the gt scene
     # graphs (opa.evaluation.robustness); None: none (zero noise is None, the plain gt run)
     pose_noise: Optional[Tuple[float, float, float]] = None
+    # "lift": every method's plan is lifted clear of the objects the preference is not about before
+    # it is scored (opa.evaluation.clearance); "none": plans are scored as they are (the default)
+    fixture_clearance: str = "none"
 
     def __post_init__(self) -> None:
         # "gt", "perception" or an outside estimator (checked when loaded: opa.evaluation.plugins)
@@ -104,6 +108,8 @@ class EvalConfig:
                              f"(poses {self.poses!r})")
         if self.clock not in CLOCKS:
             raise ValueError(f"--clock must be one of {list(CLOCKS)}, got {self.clock!r}")
+        if self.fixture_clearance not in CLEARANCE_MODES:
+            raise ValueError(f"--fixture-clearance must be one of {list(CLEARANCE_MODES)}, got {self.fixture_clearance!r}")
         for name, v, lo in (("--scenes", self.scenes, 0), ("--trials", self.trials, 1), ("--workers", self.workers, 1),
                             ("--steps", self.steps, 3)):
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo:
@@ -119,7 +125,9 @@ class EvalConfig:
                 "perturbations": self.perturbations, "steps": int(self.steps), "checkpoint": self.checkpoint,
                 "scene_set": self.scene_set,
                 "adapt_objects": list(self.adapt_objects) if self.adapt_objects is not None else None,
-                **({} if self.pose_noise is None else {"pose_noise": dict(zip(NOISE_KEYS, map(float, self.pose_noise)))})}
+                **({} if self.pose_noise is None else {"pose_noise": dict(zip(NOISE_KEYS, map(float, self.pose_noise)))}),
+                # only when on: files written before the option existed keep their identity
+                **({} if self.fixture_clearance == "none" else {"fixture_clearance": self.fixture_clearance})}
 
     def to_dict(self) -> dict:
         d = asdict(self)

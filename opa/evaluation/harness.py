@@ -109,10 +109,14 @@ def _scoring(work: Workload):
 
 
 def score_plan(traj, sc, work: Workload) -> dict:
-    """One plan made executable (same waypoint count and IK projection for every method), then scored."""
+    """One plan made executable (same waypoint count and IK projection for every method), then scored;
+    with `fixture_clearance` "lift" first lifted clear of the obstacles (`opa.evaluation.clearance`)."""
+    from opa.evaluation.clearance import lift_clear
     from opa.evaluation.metrics import score_executed
 
     ik, catalogue, tol, probe = _scoring(work)
+    if work.config.fixture_clearance == "lift":
+        traj = lift_clear(traj, sc, catalogue, probe)
     return score_executed(traj, sc, ik, catalogue, tol, probe).to_dict()
 
 

@@ -1,0 +1,71 @@
+"""Opt-in execution layer of the protocol (`opa eval adaptation --fixture-clearance lift`).
+
+No method here plans around the objects a preference is not about (ScanItem's printer and bin,
+CanInspection's zones and distractors): those collisions decide many new-scene misses, for every
+method, and say nothing about whether the method understood the correction. With "lift", every
+method's plan is lifted clear of them before it is scored, by the same rule for all:
+
+- the obstacles are the catalogue objects whose role is in `OBSTACLE_ROLES`, at the poses the
+  method saw (`PlanningScene.graph`: ground truth or perception); the preference's candidates
+  (its target among them) are never obstacles, so a plan through the target still collides;
+- the plan is resampled to the protocol's waypoints and densified as the metrics are; every pose
+  whose carried object or hand (`opa_tasks.collision`) is inside an obstacle is raised by the least
+  multiple of LIFT_STEP_M that clears it (at most MAX_LIFT_M); each raise is held over HOLD poses
+  either side, so the path goes up before the obstacle and down after it; start and goal stay.
+
+The lifted plan then goes through the same executability projection and metrics as any plan. The
+scene sets do not change (feasibility is checked without the layer), so a run with and without it
+compare scene by scene. "none" (the default) leaves every plan as it is (`config.CLEARANCE_MODES`).
+"""
+from __future__ import annotations
+
+from typing import Optional
+
+import numpy as np
+
+from opa_tasks.catalogue import TaskCatalogue
+from opa_tasks.collision import CollisionProbe, check_path
+from policies.planning.trajopt import Trajectory
+
+OBSTACLE_ROLES = ("fixture", "distractor")
+LIFT_STEP_M = 0.01
+MAX_LIFT_M = 0.30
+HOLD = 4  # dense poses either side that keep a lift (with DENSIFY 4: one protocol waypoint)
+
+
+def obstacle_poses(scene, catalogue: TaskCatalogue) -> dict:
+    """{name: pose} of the obstacles in the graph the method saw (roles in OBSTACLE_ROLES)."""
+    roles = {o.name: o.role for o in catalogue.objects}
+    return {n.name: n.pose for n in scene.planning.graph.nodes if roles.get(n.name) in OBSTACLE_ROLES}
+
+
+def lift_clear(tcp: Trajectory, scene, catalogue: TaskCatalogue, probe: Optional[CollisionProbe] = None,
+               tolerance_m: float = 0.0) -> Trajectory:
+    """`tcp` (a method's TCP plan in an `opa.evaluation.scenes.EvalScene`) lifted clear of the
+    scene's obstacles (see the module docstring); a plan that touches none comes back as the same
+    dense path, unlifted. tolerance_m: the depth a lifted pose may still have; 0 (touching nothing)
+    leaves the metrics' TOLERANCE_M as the margin for the executability projection's resampling,
+    which puts the scored waypoints a little off the lifted ones (lifted only to that tolerance,
+    5-9 mm grazes were left)."""
+    from opa.evaluation.metrics import densify
+    from policies.baselines.base import resample
+
+    probe = probe or CollisionProbe.for_task(catalogue)
+    dense = densify(resample(list(tcp.poses()), scene.planning.steps))
+    P, R = dense.positions, dense.rotations
+    obstacles = obstacle_poses(scene, catalogue)
+    offset = scene.planning.carried_offset
+    lift = np.zeros(len(P))
+    if obstacles:
+        hit = check_path(P, R, offset, catalogue, obstacles, probe, tolerance_m).collided
+        hit[0] = hit[-1] = False  # start and goal are where the task puts them
+        raises = np.arange(1, int(round(MAX_LIFT_M / LIFT_STEP_M)) + 1) * LIFT_STEP_M
+        for i in np.flatnonzero(hit):
+            up = P[i] + raises[:, None] * np.array([0.0, 0.0, 1.0])
+            clear = ~check_path(up, np.repeat(R[i][None], len(raises), 0), offset, catalogue, obstacles, probe,
+                                tolerance_m).collided
+            lift[i] = raises[int(np.argmax(clear))] if clear.any() else raises[-1]
+    held = np.array([lift[max(0, i - HOLD): i + HOLD + 1].max() for i in range(len(lift))])
+    held[0] = held[-1] = 0.0
+    return Trajectory(P + held[:, None] * np.array([0.0, 0.0, 1.0]), R)
+
