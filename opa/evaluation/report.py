@@ -51,7 +51,7 @@ def markdown_table(doc: dict, title: str = "") -> str:
                          f"{'–' if comb is None else f'{comb[0]:.3f}'} | {_pair(r, 'collision_rate', True)} | "
                          f"{_pair(r, 'goal_reached_rate', True)} |")
     causes = [(m, b, miss_causes(doc, m, b)) for m in _ordered(res) for b in res[m]]
-    if any(n for _, _, (n, _) in causes):
+    if any(by for _, _, (_, by) in causes):  # only when some plan missed
         lines += ["", "New-scene misses by cause (the first that applies: collision, with the object hit first and "
                   "the part that hit it; goal not reached; preference not met):", "",
                   "| method | budget (s) | misses / plans | causes |", "|---|---|---|---|"]
@@ -113,10 +113,15 @@ def miss_cause(record: dict) -> Optional[str]:
     return "goal not reached" if not record["goal_reached"] else "preference not met"
 
 
+def _records(doc: dict, method: str, budget: str, kind: str) -> List[dict]:
+    """The scene records of a results document's cells of one method, budget and kind, up to its run's trials."""
+    trials = doc.get("run", {}).get("trials", 10 ** 9)
+    return scene_records(doc["cells"].values(), method, float(budget), trials, kind)
+
+
 def miss_causes(doc: dict, method: str, budget: str) -> Tuple[int, Counter]:
     """(new-scene plans, their misses counted by `miss_cause`) of one method and budget."""
-    trials = doc.get("run", {}).get("trials", 10 ** 9)
-    records = scene_records(doc["cells"].values(), method, float(budget), trials, "new")
+    records = _records(doc, method, budget, "new")
     return len(records), Counter(c for c in map(miss_cause, records) if c is not None)
 
 
@@ -124,9 +129,7 @@ def combined_loss(doc: dict, method: str, budget: str, kinds=("original", "new")
     """Mean and std over the scenes of `kinds` of position + rotation loss (`metrics.combined`)."""
     from opa.evaluation.metrics import combined
 
-    cells = doc["cells"].values()
-    trials = doc.get("run", {}).get("trials", 10 ** 9)
-    vals = [combined(r) for kind in kinds for r in scene_records(cells, method, float(budget), trials, kind)]
+    vals = [combined(r) for kind in kinds for r in _records(doc, method, budget, kind)]
     return (float(np.mean(vals)), float(np.std(vals))) if vals else None
 
 
