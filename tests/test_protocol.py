@@ -70,18 +70,32 @@ def test_a_plan_through_the_preference_object_collides_and_fails(train, ik):
 
 def test_fixture_clearance_lifts_plans_clear_of_obstacles_but_never_of_the_target(train, ik):
     """`--fixture-clearance lift`: a plan through a distractor is lifted clear of it, one through the
-    preference object still collides, and a plan that touches nothing keeps its scores."""
+    preference object still collides, and a plan the metrics call collision-free (touching nothing,
+    or grazing within their tolerance) is scored exactly as without the layer."""
     from opa.evaluation.clearance import MAX_LIFT_M, lift_clear, obstacle_poses
+    from opa.evaluation.metrics import densify
+    from opa_tasks.collision import TOLERANCE_M, check_path
 
     cat = CLS.CATALOGUE
     obstacles = obstacle_poses(train, cat)
     assert "gauge_block" in obstacles and "inspector" not in obstacles  # a distractor; the target is none
-    line = straight_line(train.planning.start, train.planning.goal, train.planning.steps)
-    m, _ = _score(train, ik, line)
-    m_lift, _ = _score(train, ik, lift_clear(line, train, cat))
-    for k, v in m.to_dict().items():
-        assert m_lift.to_dict()[k] == pytest.approx(v, abs=1e-9), k
-    through = _via(train, obstacles["gauge_block"].p + np.array([0.0, 0.0, 0.02]))
+    # a control-step plan (not the protocol's waypoint count): resampling it alone would move its waypoints
+    line = straight_line(train.planning.start, train.planning.goal, 4 * train.planning.steps + 7)
+    assert lift_clear(line, train, cat) is line
+    block = obstacles["gauge_block"].p
+
+    def gauge_depth(plan):
+        d = densify(resample(list(plan.poses()), train.planning.steps))
+        return check_path(d.positions, d.rotations, train.planning.carried_offset, cat,
+                          {"gauge_block": obstacles["gauge_block"]}, tolerance_m=0.0).max_depth_m
+
+    # over the block, lower and lower: the first plan that touches it does so within the tolerance
+    grazes = [_via(train, block + np.array([0.0, 0.0, dz])) for dz in np.arange(0.20, 0.0, -0.002)]
+    graze = next(g for g in grazes if gauge_depth(g) > 0.0)
+    assert 0.0 < gauge_depth(graze) <= TOLERANCE_M
+    assert lift_clear(graze, train, cat) is graze
+    through = _via(train, block + np.array([0.0, 0.0, 0.02]))
+    assert gauge_depth(through) > TOLERANCE_M
     m, _ = _score(train, ik, through, project=False)
     assert m.collided and m.collision_object == "gauge_block", m.to_dict()
     lifted = lift_clear(through, train, cat)

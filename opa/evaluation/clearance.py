@@ -9,9 +9,13 @@ method's plan is lifted clear of them before it is scored, by the same rule for 
   method saw (`PlanningScene.graph`: ground truth or perception); the preference's candidates
   (its target among them) are never obstacles, so a plan through the target still collides;
 - the plan is resampled to the protocol's waypoints and densified as the metrics are; every pose
-  whose carried object or hand (`opa_tasks.collision`) is inside an obstacle is raised by the least
-  multiple of LIFT_STEP_M that clears it (at most MAX_LIFT_M); each raise is held over HOLD poses
-  either side, so the path goes up before the obstacle and down after it; start and goal stay.
+  whose carried object or hand (`opa_tasks.collision`) is inside an obstacle by more than the
+  metrics' TOLERANCE_M (what they count as a collision) is raised by the least multiple of
+  LIFT_STEP_M that leaves it touching nothing (at most MAX_LIFT_M); each raise is held over HOLD
+  poses either side, so the path goes up before the obstacle and down after it; start and goal stay;
+- a plan with no such pose is scored exactly as without the layer: a graze the metrics accept is
+  not a reason to move a plan (and resampling alone moved a reach-limited CanInspection plan's
+  closest approach by 1.4 cm, new-1002: success to failure with nothing lifted).
 
 The lifted plan then goes through the same executability projection and metrics as any plan. The
 scene sets do not change (feasibility is checked without the layer), so a run with and without it
@@ -24,7 +28,7 @@ from typing import Optional
 import numpy as np
 
 from opa_tasks.catalogue import TaskCatalogue
-from opa_tasks.collision import CollisionProbe, check_path
+from opa_tasks.collision import TOLERANCE_M, CollisionProbe, check_path
 from policies.planning.trajopt import Trajectory
 
 OBSTACLE_ROLES = ("fixture", "distractor")
@@ -40,31 +44,34 @@ def obstacle_poses(scene, catalogue: TaskCatalogue) -> dict:
 
 
 def lift_clear(tcp: Trajectory, scene, catalogue: TaskCatalogue, probe: Optional[CollisionProbe] = None,
-               tolerance_m: float = 0.0) -> Trajectory:
+               trigger_m: float = TOLERANCE_M, tolerance_m: float = 0.0) -> Trajectory:
     """`tcp` (a method's TCP plan in an `opa.evaluation.scenes.EvalScene`) lifted clear of the
-    scene's obstacles (see the module docstring); a plan that touches none comes back as the same
-    dense path, unlifted. tolerance_m: the depth a lifted pose may still have; 0 (touching nothing)
-    leaves the metrics' TOLERANCE_M as the margin for the executability projection's resampling,
-    which puts the scored waypoints a little off the lifted ones (lifted only to that tolerance,
-    5-9 mm grazes were left)."""
+    scene's obstacles (see the module docstring); a plan no pose of which is inside an obstacle by
+    more than trigger_m comes back as it is (the same object). tolerance_m: the depth a lifted pose
+    may still have; 0 (touching nothing) leaves the metrics' TOLERANCE_M as the margin for the
+    executability projection's resampling, which puts the scored waypoints a little off the lifted
+    ones (lifted only to that tolerance, 5-9 mm grazes were left)."""
     from opa.evaluation.metrics import densify
     from policies.baselines.base import resample
 
+    obstacles = obstacle_poses(scene, catalogue)
+    if not obstacles:
+        return tcp
     probe = probe or CollisionProbe.for_task(catalogue)
     dense = densify(resample(list(tcp.poses()), scene.planning.steps))
     P, R = dense.positions, dense.rotations
-    obstacles = obstacle_poses(scene, catalogue)
     offset = scene.planning.carried_offset
+    hit = check_path(P, R, offset, catalogue, obstacles, probe, trigger_m).collided
+    hit[0] = hit[-1] = False  # start and goal are where the task puts them
+    if not hit.any():
+        return tcp
     lift = np.zeros(len(P))
-    if obstacles:
-        hit = check_path(P, R, offset, catalogue, obstacles, probe, tolerance_m).collided
-        hit[0] = hit[-1] = False  # start and goal are where the task puts them
-        raises = np.arange(1, int(round(MAX_LIFT_M / LIFT_STEP_M)) + 1) * LIFT_STEP_M
-        for i in np.flatnonzero(hit):
-            up = P[i] + raises[:, None] * np.array([0.0, 0.0, 1.0])
-            clear = ~check_path(up, np.repeat(R[i][None], len(raises), 0), offset, catalogue, obstacles, probe,
-                                tolerance_m).collided
-            lift[i] = raises[int(np.argmax(clear))] if clear.any() else raises[-1]
+    raises = np.arange(1, int(round(MAX_LIFT_M / LIFT_STEP_M)) + 1) * LIFT_STEP_M
+    for i in np.flatnonzero(hit):
+        up = P[i] + raises[:, None] * np.array([0.0, 0.0, 1.0])
+        clear = ~check_path(up, np.repeat(R[i][None], len(raises), 0), offset, catalogue, obstacles, probe,
+                            tolerance_m).collided
+        lift[i] = raises[int(np.argmax(clear))] if clear.any() else raises[-1]
     held = np.array([lift[max(0, i - HOLD): i + HOLD + 1].max() for i in range(len(lift))])
     held[0] = held[-1] = 0.0
     return Trajectory(P + held[:, None] * np.array([0.0, 0.0, 1.0]), R)
