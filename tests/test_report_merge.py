@@ -25,6 +25,7 @@ def files(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("merge")
     return {"star": _run(tmp, "star"), "unified": _run(tmp, "unified", methods=("unified",)),
             "seed1": _run(tmp, "seed1", seed=1),
+            "lift": _run(tmp, "lift", methods=("unified",), fixture_clearance="lift"),
             "scan": _run(tmp, "scan", task="OPA-ScanItem-v1")}
 
 
@@ -46,6 +47,7 @@ def test_runs_of_one_protocol_merge_into_one_table_per_task(files, tmp_path, cap
 
 @pytest.mark.parametrize("which, message", [
     (("star", "seed1"), "are results of different protocols of OPA-CanInspection-v1 (differ in ['seed']"),
+    (("star", "lift"), "differ in ['fixture_clearance']: {'fixture_clearance': 'lift'} vs {'fixture_clearance': 'none'}"),
     (("star", "star"), "is in both"),
 ])
 def test_other_protocols_and_the_same_cells_twice_are_refused(files, which, message, tmp_path, capsys):
@@ -53,6 +55,14 @@ def test_other_protocols_and_the_same_cells_twice_are_refused(files, which, mess
     assert main(["eval", "report", *(str(files[w]) for w in which), "--markdown", str(md)]) == 2
     assert message in capsys.readouterr().err
     assert not (tmp_path / "out").exists()
+
+
+def test_a_merged_table_says_which_fixture_clearance_scored_it(files, tmp_path):
+    md = tmp_path / "lift.md"
+    assert main(["eval", "report", str(files["lift"]), "--markdown", str(md)]) == 0
+    assert "fixture clearance `lift`" in md.read_text()
+    assert main(["eval", "report", str(files["star"]), "--markdown", str(md)]) == 0
+    assert "fixture clearance" not in md.read_text()
 
 
 def test_a_file_that_is_not_a_results_file_is_refused(tmp_path, capsys):

@@ -18,7 +18,10 @@ from typing import Dict, List, Optional, Sequence, Tuple
 
 from opa.evaluation.config import canonical_json, cell_key
 
-PROTOCOL_KEYS = ("protocol", "task", "scenes", "seed", "preference", "clock", "perturbations", "steps", "scene_set")
+PROTOCOL_KEYS = ("protocol", "task", "scenes", "seed", "preference", "clock", "perturbations", "steps", "scene_set",
+                 "fixture_clearance")
+# keys a run's identity leaves out at their default (files from before the option keep their identity)
+PROTOCOL_DEFAULTS = {"fixture_clearance": "none"}
 
 
 @dataclass
@@ -75,6 +78,11 @@ def row_label(method: str, identity: dict, run: dict) -> str:
     return method + suffix
 
 
+def _protocol(doc: dict) -> dict:
+    """The protocol part of a results file's stored identity (`PROTOCOL_KEYS`, defaults filled in)."""
+    return {k: doc["config"].get(k, PROTOCOL_DEFAULTS.get(k)) for k in PROTOCOL_KEYS}
+
+
 def merge(files: List[Tuple[str, dict]]) -> List[Merged]:
     """One `Merged` per task, in the order first met (ValueError: another protocol, a duplicate cell)."""
     from opa.evaluation.results import aggregate, failed_cells
@@ -85,13 +93,13 @@ def merge(files: List[Tuple[str, dict]]) -> List[Merged]:
     out = []
     for task, group in by_task.items():
         ref_path, ref = group[0]
-        proto = {k: ref["config"].get(k) for k in PROTOCOL_KEYS}
+        proto = _protocol(ref)
         cells: Dict[str, dict] = {}
         origin: Dict[str, str] = {}
         sources: Dict[str, List[str]] = {}
         budgets, trials = set(), 1
         for path, doc in group:
-            mine = {k: doc["config"].get(k) for k in PROTOCOL_KEYS}
+            mine = _protocol(doc)
             diff = [k for k in PROTOCOL_KEYS if canonical_json(mine[k]) != canonical_json(proto[k])]
             if diff:
                 raise ValueError(f"opa eval report: {path} and {ref_path} are results of different protocols of {task} "
@@ -123,6 +131,7 @@ def merge(files: List[Tuple[str, dict]]) -> List[Merged]:
                "run": {"task": task, "poses": "per row", "scene_set": proto.get("scene_set", "random"),
                        "scenes": proto.get("scenes"), "trials": trials, "seed": proto.get("seed"),
                        "clock": proto.get("clock"), "steps": proto.get("steps"),
+                       "fixture_clearance": proto.get("fixture_clearance"),
                        "checkpoint": ref_run.get("checkpoint")},
                "results": aggregate(cells.values(), labels, sorted(budgets), trials), "sources": sources}
         out.append(Merged(task, doc, sources))
