@@ -69,9 +69,9 @@ def test_a_plan_through_the_preference_object_collides_and_fails(train, ik):
 
 
 def test_fixture_clearance_lifts_plans_clear_of_obstacles_but_never_of_the_target(train, ik):
-    """`--fixture-clearance lift`: a plan through a distractor is lifted clear of it, one through the
-    preference object still collides, and a plan the metrics call collision-free (touching nothing,
-    or grazing within their tolerance) is scored exactly as without the layer."""
+    """`--fixture-clearance lift`: a plan through a distractor is lifted clear of it (a graze within
+    the metrics' tolerance too), one through the preference object still collides, and a plan that
+    touches nothing is scored exactly as without the layer."""
     from opa.evaluation.clearance import MAX_LIFT_M, lift_clear, obstacle_poses
     from opa.evaluation.metrics import densify
     from opa_tasks.collision import TOLERANCE_M, check_path
@@ -93,7 +93,7 @@ def test_fixture_clearance_lifts_plans_clear_of_obstacles_but_never_of_the_targe
     grazes = [_via(train, block + np.array([0.0, 0.0, dz])) for dz in np.arange(0.20, 0.0, -0.002)]
     graze = next(g for g in grazes if gauge_depth(g) > 0.0)
     assert 0.0 < gauge_depth(graze) <= TOLERANCE_M
-    assert lift_clear(graze, train, cat) is graze
+    assert gauge_depth(lift_clear(graze, train, cat)) == 0.0
     through = _via(train, block + np.array([0.0, 0.0, 0.02]))
     assert gauge_depth(through) > TOLERANCE_M
     m, _ = _score(train, ik, through, project=False)

@@ -9,13 +9,19 @@ method's plan is lifted clear of them before it is scored, by the same rule for 
   method saw (`PlanningScene.graph`: ground truth or perception); the preference's candidates
   (its target among them) are never obstacles, so a plan through the target still collides;
 - the plan is resampled to the protocol's waypoints and densified as the metrics are; every pose
-  whose carried object or hand (`opa_tasks.collision`) is inside an obstacle by more than the
-  metrics' TOLERANCE_M (what they count as a collision) is raised by the least multiple of
-  LIFT_STEP_M that leaves it touching nothing (at most MAX_LIFT_M); each raise is held over HOLD
-  poses either side, so the path goes up before the obstacle and down after it; start and goal stay;
-- a plan with no such pose is scored exactly as without the layer: a graze the metrics accept is
-  not a reason to move a plan (and resampling alone moved a reach-limited CanInspection plan's
-  closest approach by 1.4 cm, new-1002: success to failure with nothing lifted).
+  whose carried object or hand (`opa_tasks.collision`) touches an obstacle is raised by the least
+  multiple of LIFT_STEP_M that leaves it touching nothing (at most MAX_LIFT_M); each raise is held
+  over HOLD poses either side, so the path goes up before the obstacle and down after it; start
+  and goal stay;
+- a plan that touches no obstacle is scored exactly as without the layer (resampling alone moved a
+  reach-limited CanInspection plan's closest approach by 1.4 cm, new-1002: success to failure with
+  nothing lifted). A graze within the metrics' TOLERANCE_M is lifted too: the layer sees the plan
+  before the executability projection, which moves the waypoints the arm cannot reach, so a graze
+  is lifted while the layer can see it.
+
+What the projection itself puts into an obstacle is out of the layer's reach: ScanItem new-42006
+(run seed 41, `randomize_preference` draw 305) touches nothing as planned, and the 8 waypoints the
+projection moves take the hand 1 cm into the printer in two of three trials, with or without it.
 
 The lifted plan then goes through the same executability projection and metrics as any plan. The
 scene sets do not change (feasibility is checked without the layer), so a run with and without it
@@ -28,7 +34,7 @@ from typing import Optional
 import numpy as np
 
 from opa_tasks.catalogue import TaskCatalogue
-from opa_tasks.collision import TOLERANCE_M, CollisionProbe, check_path
+from opa_tasks.collision import CollisionProbe, check_path
 from policies.planning.trajopt import Trajectory
 
 OBSTACLE_ROLES = ("fixture", "distractor")
@@ -44,13 +50,13 @@ def obstacle_poses(scene, catalogue: TaskCatalogue) -> dict:
 
 
 def lift_clear(tcp: Trajectory, scene, catalogue: TaskCatalogue, probe: Optional[CollisionProbe] = None,
-               trigger_m: float = TOLERANCE_M, tolerance_m: float = 0.0) -> Trajectory:
+               tolerance_m: float = 0.0) -> Trajectory:
     """`tcp` (a method's TCP plan in an `opa.evaluation.scenes.EvalScene`) lifted clear of the
-    scene's obstacles (see the module docstring); a plan no pose of which is inside an obstacle by
-    more than trigger_m comes back as it is (the same object). tolerance_m: the depth a lifted pose
-    may still have; 0 (touching nothing) leaves the metrics' TOLERANCE_M as the margin for the
-    executability projection's resampling, which puts the scored waypoints a little off the lifted
-    ones (lifted only to that tolerance, 5-9 mm grazes were left)."""
+    scene's obstacles (see the module docstring); a plan that touches none comes back as it is (the
+    same object). tolerance_m: the depth a pose may have without being lifted, and a lifted pose
+    still; 0 (touching nothing) leaves the metrics' TOLERANCE_M as the margin for the executability
+    projection's resampling, which puts the scored waypoints a little off the lifted ones (lifted
+    only to that tolerance, 5-9 mm grazes were left)."""
     from opa.evaluation.metrics import densify
     from policies.baselines.base import resample
 
@@ -61,7 +67,7 @@ def lift_clear(tcp: Trajectory, scene, catalogue: TaskCatalogue, probe: Optional
     dense = densify(resample(list(tcp.poses()), scene.planning.steps))
     P, R = dense.positions, dense.rotations
     offset = scene.planning.carried_offset
-    hit = check_path(P, R, offset, catalogue, obstacles, probe, trigger_m).collided
+    hit = check_path(P, R, offset, catalogue, obstacles, probe, tolerance_m).collided
     hit[0] = hit[-1] = False  # start and goal are where the task puts them
     if not hit.any():
         return tcp
