@@ -34,7 +34,7 @@ def markdown_table(doc: dict, title: str = "") -> str:
     lines.append(f"task `{run.get('task')}`, poses `{run.get('poses')}`, scene set `{run.get('scene_set', 'random')}` "
                  f"({run.get('scenes')} new scenes; {len(sc.get('rejected', []))} infeasible ones replaced), "
                  f"{run.get('trials')} trial(s), seed {run.get('seed')}, clock `{run.get('clock')}`"
-                 + (f", fixture clearance `{run['fixture_clearance']}` (plans that would hit a fixture or distractor lifted clear of it)"
+                 + (f", fixture clearance `{run['fixture_clearance']}` (plans that touch a fixture or distractor lifted clear of it)"
                     if run.get("fixture_clearance", "none") != "none" else "") + "; "
                  "original / new scenes, mean ± std over trials x scenes (n in the JSON); metrics on each "
                  "method's executed-feasible plan.")
