@@ -49,9 +49,9 @@ def _args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--clock", default="work", choices=CLOCKS,
                    help="budget clock: 'work' (deterministic, calibrated seconds; default) or 'wall' (wall-clock time)")
     p.add_argument("--fixture-clearance", default="none", choices=CLEARANCE_MODES,
-                   help="'lift': every method's plan is lifted clear of the objects the preference is not about "
-                        "(fixtures, distractors) before it is scored, the same rule for all; 'none': scored as "
-                        "planned (default)")
+                   help="'lift': every method's plan that touches an object the preference is not about "
+                        "(a fixture or distractor) is lifted clear of it before it is scored, the same rule for "
+                        "all, and a plan that touches none is scored as planned; 'none': scored as planned (default)")
     _execution_args(p)
     p.add_argument("--json", required=True, help="results file (resumed if it exists with the same configuration)")
     p.add_argument("--plots", default=None, help="folder for generalization.png and loss_vs_time.png")

@@ -41,6 +41,7 @@ OBSTACLE_ROLES = ("fixture", "distractor")
 LIFT_STEP_M = 0.01
 MAX_LIFT_M = 0.30
 HOLD = 4  # dense poses either side that keep a lift (with DENSIFY 4: one protocol waypoint)
+_UP = np.array([0.0, 0.0, 1.0])
 
 
 def obstacle_poses(scene, catalogue: TaskCatalogue) -> dict:
@@ -71,14 +72,15 @@ def lift_clear(tcp: Trajectory, scene, catalogue: TaskCatalogue, probe: Optional
     hit[0] = hit[-1] = False  # start and goal are where the task puts them
     if not hit.any():
         return tcp
-    lift = np.zeros(len(P))
+    # every touching pose at every candidate height, in one collision check: (hits, raises)
+    idx = np.flatnonzero(hit)
     raises = np.arange(1, int(round(MAX_LIFT_M / LIFT_STEP_M)) + 1) * LIFT_STEP_M
-    for i in np.flatnonzero(hit):
-        up = P[i] + raises[:, None] * np.array([0.0, 0.0, 1.0])
-        clear = ~check_path(up, np.repeat(R[i][None], len(raises), 0), offset, catalogue, obstacles, probe,
-                            tolerance_m).collided
-        lift[i] = raises[int(np.argmax(clear))] if clear.any() else raises[-1]
+    up = (P[idx, None] + raises[None, :, None] * _UP).reshape(-1, 3)
+    clear = ~check_path(up, np.repeat(R[idx], len(raises), axis=0), offset, catalogue, obstacles, probe,
+                        tolerance_m).collided.reshape(len(idx), len(raises))
+    lift = np.zeros(len(P))
+    lift[idx] = np.where(clear.any(axis=1), raises[clear.argmax(axis=1)], raises[-1])
     held = np.array([lift[max(0, i - HOLD): i + HOLD + 1].max() for i in range(len(lift))])
     held[0] = held[-1] = 0.0
-    return Trajectory(P + held[:, None] * np.array([0.0, 0.0, 1.0]), R)
+    return Trajectory(P + held[:, None] * _UP, R)
 

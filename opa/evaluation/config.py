@@ -93,8 +93,8 @@ class EvalConfig:
     # `opa eval robustness`: (position mm, rotation deg, drop rate) of the noise put on the gt scene
     # graphs (opa.evaluation.robustness); None: none (zero noise is None, the plain gt run)
     pose_noise: Optional[Tuple[float, float, float]] = None
-    # "lift": every method's plan is lifted clear of the objects the preference is not about before
-    # it is scored (opa.evaluation.clearance); "none": plans are scored as they are (the default)
+    # "lift": a plan that touches an object the preference is not about is lifted clear of it before
+    # it is scored, whatever the method (opa.evaluation.clearance); "none": plans are scored as they are (the default)
     fixture_clearance: str = "none"
 
     def __post_init__(self) -> None:
