@@ -569,3 +569,32 @@ def test_the_whole_pass_search_scores_every_restart_where_it_ends(policy):
     with torch.no_grad():
         obj, side = pb.position_losses(res.best[0], whole_pass=True)
     assert torch.equal(obj, res.loss) and torch.equal(side, res.side)
+
+
+def test_a_restart_that_goes_non_finite_returns_to_its_best_state_and_the_others_descend():
+    """`_descend` on a loss of its own: restart 1's step lands on inf at the third iteration; it goes
+    back to its best finite state (with fresh Adam moments) while restart 0 descends to its
+    minimum, and its best stays finite. A non-finite loss is neither "best" nor a reason that
+    convergence is not reached."""
+    from policies.opa.adapt import _all_converged, _descend, _PhaseLimit
+
+    assert _all_converged(torch.tensor([[1.0, float("nan")]]), torch.tensor([[1.0, 0.5]]), tol=0.0, atol=0.0)
+    assert not _all_converged(torch.tensor([[1.0, float("nan")]]), torch.tensor([[0.5, 0.5]]), tol=0.0, atol=0.0)
+    p = torch.tensor([[[[3.0]], [[2.0]]]], requires_grad=True)  # (G, R, N, F) = (1, 2, 1, 1)
+    calls = {"n": 0}
+
+    def losses():
+        obj = ((p - 1.0) ** 2).sum((-1, -2))
+        return obj, obj
+
+    def project():
+        calls["n"] += 1
+        if calls["n"] == 3:
+            p[0, 1] = float("inf")
+
+    res = _descend([p], [0.2], losses, project, _PhaseLimit(float("inf"), 400, "max_iters"), AdaptConfig(), 1e-8)
+    best = res.best[0]
+    assert torch.isfinite(best).all() and torch.isfinite(res.loss).all()
+    assert abs(float(best[0, 0]) - 1.0) < 0.05 and float(res.loss[0, 0]) < 2.5e-3
+    assert torch.isfinite(p).all()  # the inf went back to restart 1's best state and descended from there
+    assert abs(float(best[0, 1]) - 1.0) < 0.05

@@ -466,16 +466,19 @@ def _all_converged(old: torch.Tensor, new: torch.Tensor, tol: float, atol: float
     Judged per restart: a sum over restarts is dominated by those stuck on a plateau (the rotation
     restarts that start where the object is ignored sit at ~2 and never move), and declared
     convergence while the restarts that were still descending 10x had not reached their minimum."""
-    fin = torch.isfinite(old) & torch.isfinite(new)
-    return bool(((old - new)[fin] <= tol * old[fin].abs() + atol).all())
+    ok = (old - new <= tol * old.abs() + atol) | ~(torch.isfinite(old) & torch.isfinite(new))
+    return bool(ok.all())
 
 
 def _descend(params: List[torch.Tensor], lrs: List[float], loss_fn, project, limit: _PhaseLimit, cfg: AdaptConfig,
              atol: float) -> _Descent:
     """Batched Adam over restarts. loss_fn() -> (objective (G, R), side (G, R)); project() after each
     step; atol: the phase's absolute convergence tolerance (see `_all_converged`). Returns the `_Descent`."""
+    # The bookkeeping below runs at every iteration beside a forward and backward of ~1 ms: it uses
+    # torch.where rather than boolean-mask indexing (a nonzero and a scatter each), the same values.
     opt = _adam(params, lrs)
     best = [p.detach().clone() for p in params]
+    rows = lambda m, p: m.reshape(m.shape + (1,) * (p.dim() - m.dim()))  # a (G, R) mask against p
     best_l = best_side = None
     history: List[float] = []
     bests: List[torch.Tensor] = []  # every restart's best objective after each iteration
@@ -488,20 +491,21 @@ def _descend(params: List[torch.Tensor], lrs: List[float], loss_fn, project, lim
             if best_l is None:
                 best_l, best_side = torch.full_like(obj, float("inf")), side.detach().clone()
             imp = fin & (obj < best_l)
-            best_l = torch.where(imp, obj.detach(), best_l)
+            best_l = torch.where(imp, obj.detach(), best_l)  # a new tensor: `bests` keeps it as it is
             best_side = torch.where(imp, side.detach(), best_side)
             for b, p in zip(best, params):
-                b[imp] = p.detach()[imp]
+                b.copy_(torch.where(rows(imp, p), p.detach(), b))
         history.append(float(best_l.min()))
-        bests.append(best_l.clone())
+        bests.append(best_l)
         if time.perf_counter() >= limit.deadline:
             return _Descent(best, best_l, best_side, history, it, "budget")
         if len(bests) > cfg.patience and _all_converged(bests[-1 - cfg.patience], best_l, cfg.tol, atol):
             return _Descent(best, best_l, best_side, history, it, "converged")
         if limit.iters is not None and it >= limit.iters:
             return _Descent(best, best_l, best_side, history, it, limit.iters_reason)
-        opt.zero_grad(set_to_none=True)
-        obj[fin].sum().backward()
+        for p in params:
+            p.grad = None
+        torch.where(fin, obj, 0.0).sum().backward()  # a non-finite restart gets no gradient from its loss
         with torch.no_grad():
             for p in params:  # one bad restart must not poison the rest
                 if p.grad is not None:
@@ -509,10 +513,13 @@ def _descend(params: List[torch.Tensor], lrs: List[float], loss_fn, project, lim
         opt.step()
         with torch.no_grad():
             project()
-            bad = ~torch.stack([torch.isfinite(p).flatten(2).all(-1) for p in params]).all(0)
-            if bad.any():  # back to the restart's best finite state, with fresh Adam moments
+            bad = None
+            for p in params:
+                b_p = ~torch.isfinite(p).flatten(2).all(-1)
+                bad = b_p if bad is None else bad | b_p
+            if bool(bad.any()):  # back to the restart's best finite state, with fresh Adam moments
                 for b, p in zip(best, params):
-                    p[bad] = b[bad]
+                    p.copy_(torch.where(rows(bad, p), b, p))
                 _reset_moments(opt, bad)
 
 
