@@ -513,10 +513,7 @@ def _descend(params: List[torch.Tensor], lrs: List[float], loss_fn, project, lim
         opt.step()
         with torch.no_grad():
             project()
-            bad = None
-            for p in params:
-                b_p = ~torch.isfinite(p).flatten(2).all(-1)
-                bad = b_p if bad is None else bad | b_p
+            bad = ~torch.stack([torch.isfinite(p).flatten(2).all(-1) for p in params]).all(0)
             if bool(bad.any()):  # back to the restart's best finite state, with fresh Adam moments
                 for b, p in zip(best, params):
                     p.copy_(torch.where(rows(bad, p), b, p))
