@@ -288,16 +288,49 @@ class OPATaskEnv(BaseEnv):
                 for name, view in self._camera_poses().items()]
 
     def _preference_objects_in_view(self, layout: SceneLayout) -> bool:
-        """Every preference object of `layout` shows a marker to some camera, nothing in the way
-        (`opa_tasks.visibility.in_view_markers`): a scene whose preference object stands outside every
-        camera's view tests no perception (ScanItem drew its scanner past the bench's end, 0.5 m from
-        where the cameras look, and perception could not report it)."""
-        from opa_tasks.visibility import in_view_markers
+        """Every preference object of `layout` shows a whole marker to some camera, with nothing in the
+        way: in view (`opa_tasks.visibility.in_view_markers`), and no probe of it hidden by the arm
+        at its start pose or by an object (`_start_blockers`). A scene whose preference object no
+        camera shows tests no perception: ScanItem drew its scanner past the bench's end, 0.5 m
+        from where the cameras look, and, with the placement alone checked, put its one tag in view
+        behind the arm's upper link (scene 72003: perception reported the scanner missing)."""
+        from opa_tasks.visibility import in_view_markers, unblocked
 
         names = [o.name for o in self.catalogue.by_role("preference")]
         poses = {n: layout.object_poses[n] for n in names if n in layout.object_poses}
-        seen = {m.object_name for m in in_view_markers(self.catalogue, poses, self.camera_matrices(), self.CAMERA_RESOLUTION)}
-        return all(n in seen for n in poses)
+        cameras = self.camera_matrices()
+        markers = in_view_markers(self.catalogue, poses, cameras, self.CAMERA_RESOLUTION)
+        if not all(n in {m.object_name for m in markers} for n in poses):
+            return False  # the placement alone rules it out: no need to pose the arm
+        blockers = self._start_blockers(layout)
+        largest_first = sorted(markers, key=lambda m: -m.min_side_px)  # one unblocked tag per object is enough
+        return all(any(unblocked(m, cameras, blockers) for m in largest_first if m.object_name == n) for n in poses)
+
+    def _start_blockers(self, layout: SceneLayout) -> list:
+        """What can hide a marker in `layout` at reset, as `opa_tasks.visibility` blockers: the arm's
+        links (their collision hulls) at the start pose's joints (`_ik`, forward kinematics; the
+        scene is not touched) and every object, the carried one in the hand."""
+        from opa_tasks.visibility import convex_blocker, convex_halfspaces, sdf_blocker
+
+        if not hasattr(self, "_link_hulls"):  # (link index, normals, offsets) in the link frame, once
+            self._link_hulls = []
+            for i, link in enumerate(self.agent.robot.get_links()):
+                for shape in link._objs[0].get_collision_shapes():
+                    if hasattr(shape, "get_vertices"):  # convex meshes (the fingers' small boxes are left out)
+                        local = Pose.from_sapien(shape.get_local_pose())
+                        n, c = convex_halfspaces(local.transform_points(shape.get_vertices() * shape.get_scale()),
+                                                 shape.get_triangles())
+                        self._link_hulls.append((i, n, c))
+        q = self._ik(layout.start_tcp)
+        self._pinocchio.compute_forward_kinematics(q)
+        bodies = []
+        for i, n, c in self._link_hulls:
+            T = ROBOT_BASE * Pose.from_sapien(self._pinocchio.get_link_pose(i))
+            nw = n @ T.R.T
+            bodies.append((nw, c + nw @ T.p))
+        objects = dict(layout.object_poses)
+        objects[self.carried_name] = layout.start_tcp * self.CARRIED_OFFSET
+        return [convex_blocker(bodies), sdf_blocker(self.catalogue, objects)]
 
     def _build_scenery(self) -> None:
         """Static decoration that is not a catalogue object (floor, tables, walls)."""

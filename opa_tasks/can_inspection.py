@@ -253,7 +253,8 @@ class CanInspectionEnv(OPATaskEnv):
       ``layout_tries`` = draws used) if the start, the goal or the default preference's preferred
       TCP pose is out of IK reach, if the can on any of those straight lines comes within 8.5 cm of
       the inspector's body (its centre to a part), or the hand at the preferred pose within 5 cm
-      of it, or if no camera could find a tag of the inspector (``OPATaskEnv._preference_objects_in_view``)
+      of it, or if no camera could find a tag of the inspector, the arm at its start pose and every
+      object in the way (``OPATaskEnv._preference_objects_in_view``)
     - ``randomize_preference``: distance in [0.28, 0.45] m, label yaw pi +- 0.6 in the inspector frame
     - ``scene_set("paper")``: the authors' five exp1 test scenes mapped onto this bench (see
       ``PAPER_SCENES``)

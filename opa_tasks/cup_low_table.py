@@ -130,7 +130,8 @@ class CupLowTableEnv(OPATaskEnv):
       ``layout_tries`` = draws used) if the start, the goal or the default preference's preferred
       TCP pose is out of IK reach, if the cup on a straight line start -> goal, start -> preferred
       pose -> goal comes within 6.5 cm (its centre) of a table or within 0.25 m (xy) of the robot's
-      base axis, or if no camera could find a tag of each table (``OPATaskEnv._preference_objects_in_view``)
+      base axis, or if no camera could find a tag of each table, the arm at its start pose and every
+      object in the way (``OPATaskEnv._preference_objects_in_view``)
     - ``randomize_preference``: target one of the three tables, distance in [0.08, 0.2] m
 
     **Success Conditions:**

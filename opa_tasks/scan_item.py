@@ -223,7 +223,8 @@ class ScanItemEnv(OPATaskEnv):
       pose -> goal comes within 3.5 cm of the gantry, at the start / goal / preferred pose within
       3.5 cm of the printer or bin, or the hand at the preferred pose within 5 cm of the gantry or
       (the collision check's hand spheres, ``gripper_clearance``) within 5 mm of the printer or bin,
-      or if no camera could find a tag of the scanner (``OPATaskEnv._preference_objects_in_view``)
+      or if no camera could find a tag of the scanner, the arm at its start pose and every object in
+      the way (``OPATaskEnv._preference_objects_in_view``)
     - ``randomize_preference``: distance in [0.2, 0.32] m, upright with a yaw in [-pi/2, pi/2] about the scanner's z
 
     **Success Conditions:**

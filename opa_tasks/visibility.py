@@ -8,11 +8,15 @@ between its normal and the line of sight at most `max_angle_deg`), spans at leas
 pixels on its shortest side, and is not occluded: the rendered depth at 5 x 5 probes spread over
 the tag (out to `probe_extent` x its side from the centre, the white border when > 0.5) matches the
 probes' own depth within `depth_tol_m` (a hole, NaN, never matches).
+
+Without a render (the new scenes' placement rule), the occlusion half is geometry: no segment from
+the camera to a probe may pass through a blocker before its last `CLEAR_M` (the depth tolerance):
+convex hulls (the arm's links, `convex_blocker`) or the catalogue objects' primitives (`sdf_blocker`).
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Dict, List, Tuple
+from typing import Callable, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -31,6 +35,7 @@ class ExpectedMarker:
     corners_px: np.ndarray  # (4,2) TL, TR, BR, BL; pixel centres at integer coordinates
     min_side_px: float
     view_angle_deg: float
+    probes_world: Optional[np.ndarray] = None  # (25, 3) the 5 x 5 probes over the tag (world), as the depth test uses
 
 
 @dataclass(frozen=True)
@@ -94,8 +99,8 @@ def _seen_markers(catalogue, poses: Dict[str, Pose], camera: str, K: np.ndarray,
             continue
         for m in spec.markers:
             T = poses[spec.name] * m.pose_in_object
-            probes = np.array([[a, b, 0.0] for a in g for b in g]) * m.size_m
-            uv, z = project(T.transform_points(np.vstack([tag_corners_in_marker_frame(m.size_m), probes])), T_cam_world, K)
+            probes = T.transform_points(np.array([[a, b, 0.0] for a in g for b in g]) * m.size_m)
+            uv, z = project(np.vstack([T.transform_points(tag_corners_in_marker_frame(m.size_m)), probes]), T_cam_world, K)
             corners = uv[:4]
             if (z <= MIN_Z_M).any() or (corners < th.margin_px).any() or (corners[:, 0] > w - 1 - th.margin_px).any() \
                     or (corners[:, 1] > h - 1 - th.margin_px).any():
@@ -109,7 +114,7 @@ def _seen_markers(catalogue, poses: Dict[str, Pose], camera: str, K: np.ndarray,
                 px = np.clip(np.rint(uv[4:]).astype(int), [0, 0], [w - 1, h - 1])
                 if not np.all(np.abs(depth_m[px[:, 1], px[:, 0]] - z[4:]) <= th.depth_tol_m):
                     continue  # something is in front of (part of) the tag
-            out.append(ExpectedMarker(m.tag_id, spec.name, camera, corners, float(sides.min()), angle))
+            out.append(ExpectedMarker(m.tag_id, spec.name, camera, corners, float(sides.min()), angle, probes))
     return out
 
 
@@ -131,6 +136,70 @@ def in_view_markers(catalogue, poses: Dict[str, Pose], cameras: Dict[str, Tuple[
     for cam, (K, T) in cameras.items():
         out += _seen_markers(catalogue, poses, cam, K, T, image_size, th)
     return out
+
+
+# --- what is in the way, without a render (the new scenes' placement rule) ------------------------
+# A segment is blocked when it enters a body farther than this from its end (the depth test's tolerance)
+CLEAR_M = FINDABLE.depth_tol_m
+Blocker = Callable[[np.ndarray, np.ndarray], np.ndarray]  # (eye (3,), ends (n, 3)) -> blocked (n,) bool
+
+
+def convex_halfspaces(vertices: np.ndarray, triangles: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+    """(normals (F, 3), offsets (F,)) of a convex mesh, outward: x is inside when normals @ x <= offsets."""
+    v = np.asarray(vertices, dtype=float)
+    a, b, c = (v[np.asarray(triangles)[:, i]] for i in range(3))
+    n = np.cross(b - a, c - a)
+    keep = np.linalg.norm(n, axis=1) > 1e-12  # degenerate triangles carry no face
+    n, a = n[keep] / np.linalg.norm(n[keep], axis=1, keepdims=True), a[keep]
+    n *= np.where(((v.mean(0) - a) * n).sum(1) > 0, -1.0, 1.0)[:, None]  # away from the centroid
+    return n, (n * a).sum(1)
+
+
+def convex_blocker(bodies: Sequence[Tuple[np.ndarray, np.ndarray]], clear_m: float = CLEAR_M) -> Blocker:
+    """Segments blocked by convex bodies ((normals, offsets) in world, `convex_halfspaces`): a segment
+    eye -> end is blocked if it is inside some body anywhere before its last `clear_m` metres."""
+    def blocked(eye: np.ndarray, ends: np.ndarray) -> np.ndarray:
+        d = np.asarray(ends, dtype=float) - eye  # (n, 3); the segment is eye + t d, t in [0, 1]
+        t_max = np.clip(1.0 - clear_m / np.maximum(np.linalg.norm(d, axis=1), 1e-12), 0.0, 1.0)
+        out = np.zeros(len(d), dtype=bool)
+        for normals, offsets in bodies:
+            num = offsets - normals @ eye  # (F,): >= 0 where the eye is inside that face's half-space
+            den = d @ normals.T  # (n, F)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                t = num[None] / den
+            enter = np.where(den < 0, t, -np.inf).max(1)
+            leave = np.where(den > 0, t, np.inf).min(1)
+            parallel_out = ((den == 0) & (num[None] < 0)).any(1)
+            out |= ~parallel_out & (np.maximum(enter, 0.0) <= np.minimum(leave, t_max))
+        return out
+    return blocked
+
+
+def sdf_blocker(catalogue, poses: Dict[str, Pose], clear_m: float = CLEAR_M, step_m: float = 0.004) -> Blocker:
+    """Segments blocked by the catalogue objects in `poses` (their primitives,
+    `opa_tasks.collision.signed_distance`): sampled every `step_m`, inside an object before the last
+    `clear_m` metres."""
+    from opa_tasks.collision import signed_distance
+
+    specs = [(catalogue.get(n), p) for n, p in poses.items()]
+
+    def blocked(eye: np.ndarray, ends: np.ndarray) -> np.ndarray:
+        d = np.asarray(ends, dtype=float) - eye
+        length = np.linalg.norm(d, axis=1)
+        k = int(np.ceil(length.max() / step_m)) + 1
+        t = np.linspace(0.0, 1.0, k)[None] * np.clip(1.0 - clear_m / np.maximum(length, 1e-12), 0.0, 1.0)[:, None]
+        pts = eye + t[..., None] * d[:, None]  # (n, k, 3)
+        return np.any([(signed_distance(pts, spec, pose) < 0).any(1) for spec, pose in specs], axis=0)
+    return blocked
+
+
+def unblocked(marker: ExpectedMarker, cameras: Dict[str, Tuple[np.ndarray, np.ndarray]],
+              blockers: Sequence[Blocker]) -> bool:
+    """Whether the camera of `marker` (`in_view_markers`) sees each of its probes along a segment that
+    no blocker blocks (tried in order): the occlusion half of `visible_markers`, from geometry
+    instead of a render."""
+    eye = np.linalg.inv(np.asarray(cameras[marker.camera][1], dtype=float))[:3, 3]
+    return not any(b(eye, marker.probes_world).any() for b in blockers)
 
 
 def expected_visible(env, obs, th: VisibilityThresholds = CLEARLY_VISIBLE) -> List[ExpectedMarker]:

@@ -132,6 +132,53 @@ def test_a_new_scene_never_puts_the_preference_object_out_of_every_cameras_view(
         assert u._preference_objects_in_view(u._layout), s
 
 
+
+def test_a_new_scene_never_hides_every_tag_of_the_preference_object_behind_the_arm(scan_env_default_cameras):
+    """ScanItem's scene 72003 (run seed 71) first drew its scanner with one tag in cam_left's view, the
+    arm's upper link in front of a corner of it at the start pose: the placement rule alone accepted
+    it, and perception reported the scanner missing (no method can meet a preference there). The rule
+    now also asks that nothing, the arm at its start pose or an object, hides the tag: the sampler
+    redraws, and perception finds the scanner."""
+    from opa_tasks.visibility import in_view_markers
+    from perception.contract import MarkerIcpEstimator, observation_for
+
+    env = scan_env_default_cameras
+    u = env.unwrapped
+    obs, _ = env.reset(seed=71, options={"scene": "new", "scene_seed": 72003})
+    rng = np.random.default_rng(72003)  # the sampler's stream for this seed: its first admissible draw
+    first = None
+    while first is None:
+        first = u._draw_layout(rng)
+    placed = in_view_markers(u.catalogue, {"scanner": first.object_poses["scanner"]}, u.camera_matrices(),
+                             u.CAMERA_RESOLUTION)
+    assert [(m.camera, m.tag_id) for m in placed] == [("cam_left", 46)]  # in view, where nothing in the way
+    assert not u._preference_objects_in_view(first)
+    assert u._preference_objects_in_view(u._layout) and u.layout_tries > 1
+    graph = MarkerIcpEstimator().estimate(observation_for(env, obs, "new-72003", 71, True), u.catalogue)
+    assert "scanner" not in graph.missing and "scanner" in {n.name for n in graph.nodes}
+
+
+def test_a_segment_is_blocked_only_by_what_lies_before_its_end():
+    """The occlusion geometry of the placement rule: a convex body or an object's primitive between
+    the eye and a tag blocks the segment; one the segment ends on (within CLEAR_M) or misses does not."""
+    from opa_tasks.poses import Pose
+    from opa_tasks.visibility import CLEAR_M, convex_blocker, convex_halfspaces, sdf_blocker
+
+    corners = np.array([[x, y, z] for x in (-0.1, 0.1) for y in (-0.1, 0.1) for z in (-0.1, 0.1)])
+    faces = np.array([[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1],
+                      [2, 3, 7], [2, 7, 6], [0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3]])
+    cube = convex_blocker([convex_halfspaces(corners + [1.0, 0.0, 0.0], faces)])
+    eye = np.zeros(3)
+    ends = np.array([[2.0, 0.0, 0.0], [0.9 + 0.5 * CLEAR_M, 0.0, 0.0], [0.8, 0.0, 0.0], [2.0, 0.5, 0.0], [2.0, 0.09, 0.09]])
+    assert cube(eye, ends).tolist() == [True, False, False, False, True]
+    from opa_tasks import task_class
+
+    catalogue = task_class("OPA-ScanItem-v1").CATALOGUE  # its bin: walls 0-0.16 m high, put on the x axis
+    bin_at = {"bin": Pose(np.array([1.0, 0.0, 0.0]), np.array([1.0, 0.0, 0.0, 0.0]))}
+    walls = sdf_blocker(catalogue, bin_at)
+    assert walls(eye, np.array([[2.0, 0.0, 0.09], [2.0, 0.0, 0.5], [0.5, 0.0, 0.09]])).tolist() == [True, False, False]
+
+
 def test_gripper_clearance_is_where_the_collision_check_puts_the_hand():
     """The samplers' gripper rule and the metrics' collision check agree: a TCP pose collides with
     the printer exactly when the hand (its spheres) or the carried item is deeper than the tolerance,
