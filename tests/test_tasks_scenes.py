@@ -114,23 +114,30 @@ def test_a_new_scene_never_puts_the_preference_object_out_of_every_cameras_view(
     """ScanItem's scene 1001 first drew the scanner past the bench's end, where no camera finds a
     tag of it (perception reported it missing, so the perception run could not use the preference
     there); the sampler now redraws such a layout, and perception finds the scanner in the scene."""
-    from perception.contract import MarkerIcpEstimator, observation_for
-
     env = scan_env_default_cameras
     u = env.unwrapped
-    obs, _ = env.reset(seed=0, options={"scene": "new", "scene_seed": 1001})
-    rng = np.random.default_rng(1001)  # the sampler's stream for this seed: its first admissible draw
+    _refused_first_draw_and_perceived_scanner(env, 1001, run_seed=0)
+    for s in range(1000, 1010):  # the evaluation's scenes: every one shows its preference object
+        env.reset(seed=0, options={"scene": "new", "scene_seed": s})
+        assert u._preference_objects_in_view(u._layout), s
+
+
+def _refused_first_draw_and_perceived_scanner(env, scene_seed: int, run_seed: int):
+    """Reset ScanItem to `scene_seed`; check that the sampler refused its first admissible draw and
+    that perception finds the scanner in the scene it kept. Returns the refused draw."""
+    from perception.contract import MarkerIcpEstimator, observation_for
+
+    u = env.unwrapped
+    obs, _ = env.reset(seed=run_seed, options={"scene": "new", "scene_seed": scene_seed})
+    rng = np.random.default_rng(scene_seed)  # the sampler's stream for this seed: its first admissible draw
     first = None
     while first is None:
         first = u._draw_layout(rng)
     assert not u._preference_objects_in_view(first)
     assert u._preference_objects_in_view(u._layout) and u.layout_tries > 1
-    graph = MarkerIcpEstimator().estimate(observation_for(env, obs, "new-1001", 0, True), u.catalogue)
+    graph = MarkerIcpEstimator().estimate(observation_for(env, obs, f"new-{scene_seed}", run_seed, True), u.catalogue)
     assert "scanner" not in graph.missing and "scanner" in {n.name for n in graph.nodes}
-    for s in range(1000, 1010):  # the evaluation's scenes: every one shows its preference object
-        env.reset(seed=0, options={"scene": "new", "scene_seed": s})
-        assert u._preference_objects_in_view(u._layout), s
-
+    return first
 
 
 def test_a_new_scene_never_hides_every_tag_of_the_preference_object_behind_the_arm(scan_env_default_cameras):
@@ -140,22 +147,12 @@ def test_a_new_scene_never_hides_every_tag_of_the_preference_object_behind_the_a
     now also asks that nothing, the arm at its start pose or an object, hides the tag: the sampler
     redraws, and perception finds the scanner."""
     from opa_tasks.visibility import in_view_markers
-    from perception.contract import MarkerIcpEstimator, observation_for
 
-    env = scan_env_default_cameras
-    u = env.unwrapped
-    obs, _ = env.reset(seed=71, options={"scene": "new", "scene_seed": 72003})
-    rng = np.random.default_rng(72003)  # the sampler's stream for this seed: its first admissible draw
-    first = None
-    while first is None:
-        first = u._draw_layout(rng)
+    u = scan_env_default_cameras.unwrapped
+    first = _refused_first_draw_and_perceived_scanner(scan_env_default_cameras, 72003, run_seed=71)
     placed = in_view_markers(u.catalogue, {"scanner": first.object_poses["scanner"]}, u.camera_matrices(),
                              u.CAMERA_RESOLUTION)
     assert [(m.camera, m.tag_id) for m in placed] == [("cam_left", 46)]  # in view, where nothing in the way
-    assert not u._preference_objects_in_view(first)
-    assert u._preference_objects_in_view(u._layout) and u.layout_tries > 1
-    graph = MarkerIcpEstimator().estimate(observation_for(env, obs, "new-72003", 71, True), u.catalogue)
-    assert "scanner" not in graph.missing and "scanner" in {n.name for n in graph.nodes}
 
 
 def test_a_segment_is_blocked_only_by_what_lies_before_its_end():
