@@ -86,12 +86,17 @@ def look_at_camera(eye, target, fov_rad: float, resolution: Tuple[int, int]) -> 
     return K, T
 
 
+def camera_centre(T_cam_world: np.ndarray) -> np.ndarray:
+    """The camera's centre (world) of a world -> camera transform (4, 4) or (3, 4)."""
+    return np.linalg.inv(np.vstack([np.asarray(T_cam_world, float)[:3], [0, 0, 0, 1]]))[:3, 3]
+
+
 def _seen_markers(catalogue, poses: Dict[str, Pose], camera: str, K: np.ndarray, T_cam_world: np.ndarray,
                   image_size: Tuple[int, int], th: VisibilityThresholds, depth_m=None) -> List[ExpectedMarker]:
     """The markers of the objects in `poses` that lie in front of the camera, inside the image
     (width, height), face it and are large enough; with `depth_m`, also not occluded."""
     w, h = image_size
-    cam_centre = np.linalg.inv(np.vstack([np.asarray(T_cam_world, float)[:3], [0, 0, 0, 1]]))[:3, 3]
+    cam_centre = camera_centre(T_cam_world)
     g = np.linspace(-th.probe_extent, th.probe_extent, 5)
     out: List[ExpectedMarker] = []
     for spec in catalogue.objects:
@@ -198,7 +203,7 @@ def unblocked(marker: ExpectedMarker, cameras: Dict[str, Tuple[np.ndarray, np.nd
     """Whether the camera of `marker` (`in_view_markers`) sees each of its probes along a segment that
     no blocker blocks (tried in order): the occlusion half of `visible_markers`, from geometry
     instead of a render."""
-    eye = np.linalg.inv(np.asarray(cameras[marker.camera][1], dtype=float))[:3, 3]
+    eye = camera_centre(cameras[marker.camera][1])
     return not any(b(eye, marker.probes_world).any() for b in blockers)
 
 
