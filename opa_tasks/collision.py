@@ -7,6 +7,11 @@ set of points on its surface plus a short chain of spheres along the gripper (TC
 A waypoint collides when any point is deeper than `tolerance_m` inside any primitive. The scenery
 that is not a catalogue object (workbench top, floor, walls) is not checked.
 
+The spheres cover the hand's middle (±5 cm), not its ends: the Panda hand is 21 cm across the
+fingers' travel. `opa eval adaptation --hand-model hull` adds the simulator's collision hulls of
+the hand and link 7 as points (`opa.evaluation.hand_model`); the default stays the spheres, which
+every committed result was scored with.
+
 Signed distances are exact for boxes and cylinders (the usual closed forms) and spheres.
 """
 from __future__ import annotations

@@ -26,6 +26,7 @@ def files(tmp_path_factory):
     return {"star": _run(tmp, "star"), "unified": _run(tmp, "unified", methods=("unified",)),
             "seed1": _run(tmp, "seed1", seed=1),
             "lift": _run(tmp, "lift", methods=("unified",), fixture_clearance="lift"),
+            "hull": _run(tmp, "hull", methods=("unified",), hand_model="hull"),
             "scan": _run(tmp, "scan", task="OPA-ScanItem-v1")}
 
 
@@ -48,6 +49,7 @@ def test_runs_of_one_protocol_merge_into_one_table_per_task(files, tmp_path, cap
 @pytest.mark.parametrize("which, message", [
     (("star", "seed1"), "are results of different protocols of OPA-CanInspection-v1 (differ in ['seed']"),
     (("star", "lift"), "differ in ['fixture_clearance']: {'fixture_clearance': 'lift'} vs {'fixture_clearance': 'none'}"),
+    (("star", "hull"), "differ in ['hand_model']: {'hand_model': 'hull'} vs {'hand_model': 'spheres'}"),
     (("star", "star"), "is in both"),
 ])
 def test_other_protocols_and_the_same_cells_twice_are_refused(files, which, message, tmp_path, capsys):
@@ -63,6 +65,14 @@ def test_a_merged_table_says_which_fixture_clearance_scored_it(files, tmp_path):
     assert "fixture clearance `lift`" in md.read_text()
     assert main(["eval", "report", str(files["star"]), "--markdown", str(md)]) == 0
     assert "fixture clearance" not in md.read_text()
+
+
+def test_a_merged_table_says_which_hand_model_scored_it(files, tmp_path):
+    md = tmp_path / "hull.md"
+    assert main(["eval", "report", str(files["hull"]), "--markdown", str(md)]) == 0
+    assert "hand model `hull`" in md.read_text()
+    assert main(["eval", "report", str(files["star"]), "--markdown", str(md)]) == 0
+    assert "hand model" not in md.read_text()
 
 
 def test_a_file_that_is_not_a_results_file_is_refused(tmp_path, capsys):

@@ -6,7 +6,7 @@ import argparse
 import json
 from pathlib import Path
 
-from opa.cli.framework import CLEARANCE_MODES, CLOCKS, MAX_SEED, Command, add_backend_arguments, add_checkpoint_argument, check_int, check_output_dir, check_output_file
+from opa.cli.framework import CLEARANCE_MODES, CLOCKS, HAND_MODELS, MAX_SEED, Command, add_backend_arguments, add_checkpoint_argument, check_int, check_output_dir, check_output_file
 
 
 def _execution_args(p: argparse.ArgumentParser) -> None:
@@ -52,6 +52,10 @@ def _args(p: argparse.ArgumentParser) -> None:
                    help="'lift': every method's plan that touches an object the preference is not about "
                         "(a fixture or distractor) is lifted clear of it before it is scored, the same rule for "
                         "all, and a plan that touches none is scored as planned; 'none': scored as planned (default)")
+    p.add_argument("--hand-model", default="spheres", choices=HAND_MODELS,
+                   help="what the collision check takes the gripper to be: 'spheres' on the TCP's axis (default; "
+                        "the committed results) or 'hull', the hand's and link 7's collision hulls as well, which "
+                        "also sees the hand's ends (the same for every method and for the feasibility screen)")
     _execution_args(p)
     p.add_argument("--json", required=True, help="results file (resumed if it exists with the same configuration)")
     p.add_argument("--plots", default=None, help="folder for generalization.png and loss_vs_time.png")
@@ -106,7 +110,7 @@ def _config(args: argparse.Namespace, task: str):
                       perturbations=args.perturbations, steps=args.steps, checkpoint=args.checkpoint,
                       workers=args.workers, scene_set=check_scene_set(task, args.scene_set),
                       adapt_objects=parse_adapt_objects(args.adapt_objects, task, pref),
-                      fixture_clearance=args.fixture_clearance)
+                      fixture_clearance=args.fixture_clearance, hand_model=args.hand_model)
 
 
 def task_results_path(json_path: Path, task: str) -> Path:

@@ -102,6 +102,7 @@ def check_int(value, option: str, lo: Optional[int] = None, hi: Optional[int] = 
 MAX_SEED = 2**31 - 1  # numpy / torch / SAPIEN seeds
 CLOCKS = ("work", "wall")  # `policies.budget.CLOCKS`, spelt here so that parsers need not import numpy
 CLEARANCE_MODES = ("none", "lift")  # `opa.evaluation.config.CLEARANCE_MODES`, for the same reason
+HAND_MODELS = ("spheres", "hull")  # `opa.evaluation.config.HAND_MODELS`, for the same reason
 
 
 # --- interrupts ---------------------------------------------------------------------------------

@@ -15,6 +15,7 @@ POSES = ("gt", "perception")
 PROTOCOL = 2
 NOISE_KEYS = ("noise_pos_mm", "noise_rot_deg", "drop_rate")  # of EvalConfig.pose_noise
 CLEARANCE_MODES = ("none", "lift")  # EvalConfig.fixture_clearance (opa.evaluation.clearance)
+HAND_MODELS = ("spheres", "hull")  # EvalConfig.hand_model (opa.evaluation.hand_model)
 
 
 def budget_key(b: float) -> str:
@@ -96,6 +97,9 @@ class EvalConfig:
     # "lift": a plan that touches an object the preference is not about is lifted clear of it before
     # it is scored, whatever the method (opa.evaluation.clearance); "none": plans are scored as they are (the default)
     fixture_clearance: str = "none"
+    # what the collision check takes the gripper to be: "spheres" on the TCP's axis (the default, every
+    # committed result) or "hull", the hand's and link 7's collision hulls as well (opa.evaluation.hand_model)
+    hand_model: str = "spheres"
 
     def __post_init__(self) -> None:
         # "gt", "perception" or an outside estimator (checked when loaded: opa.evaluation.plugins)
@@ -110,6 +114,8 @@ class EvalConfig:
             raise ValueError(f"--clock must be one of {list(CLOCKS)}, got {self.clock!r}")
         if self.fixture_clearance not in CLEARANCE_MODES:
             raise ValueError(f"--fixture-clearance must be one of {list(CLEARANCE_MODES)}, got {self.fixture_clearance!r}")
+        if self.hand_model not in HAND_MODELS:
+            raise ValueError(f"--hand-model must be one of {list(HAND_MODELS)}, got {self.hand_model!r}")
         for name, v, lo in (("--scenes", self.scenes, 0), ("--trials", self.trials, 1), ("--workers", self.workers, 1),
                             ("--steps", self.steps, 3)):
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo:
@@ -127,7 +133,8 @@ class EvalConfig:
                 "adapt_objects": list(self.adapt_objects) if self.adapt_objects is not None else None,
                 **({} if self.pose_noise is None else {"pose_noise": dict(zip(NOISE_KEYS, map(float, self.pose_noise)))}),
                 # only when on: files written before the option existed keep their identity
-                **({} if self.fixture_clearance == "none" else {"fixture_clearance": self.fixture_clearance})}
+                **({} if self.fixture_clearance == "none" else {"fixture_clearance": self.fixture_clearance}),
+                **({} if self.hand_model == "spheres" else {"hand_model": self.hand_model})}
 
     def to_dict(self) -> dict:
         d = asdict(self)

@@ -94,17 +94,18 @@ _SCORING = None
 
 def _scoring(work: Workload):
     """What every plan is scored with, built once per process: the arm's IK (the executability
-    projection), the task's catalogue (collisions) and its success tolerances."""
+    projection), the task's catalogue (collisions), its success tolerances and the collision probe
+    of the run's hand model."""
     global _SCORING
     if _SCORING is None or _SCORING[0] is not work.config:
+        from opa.evaluation.hand_model import collision_probe
         from opa.evaluation.metrics import Tolerances
         from opa_tasks import task_class
-        from opa_tasks.collision import CollisionProbe
         from policies.planning.ik import PandaIK
 
         cls = task_class(work.config.task)
         _SCORING = (work.config, PandaIK(work.scenes[0].robot_base), cls.CATALOGUE, Tolerances.of_task(cls),
-                    CollisionProbe.for_task(cls.CATALOGUE))
+                    collision_probe(cls.CATALOGUE, work.config.hand_model))
     return _SCORING[1:]
 
 
@@ -194,13 +195,17 @@ def prepare(config: EvalConfig, perturbations_path: Optional[Path] = None, log=p
     checkpoint_path: the (verified, snapshotted) checkpoint file `opa` uses; default: the file
     `config.checkpoint` resolves to, used in place. check_scenes(scene report dict): called once the
     scenes are built, before anything is written (a resumed file refuses other scenes)."""
+    from opa.evaluation.hand_model import collision_probe
     from opa.evaluation.perturbations import dataset_trials, kinematic_trials, resolve_source, save_perturbations
     from opa.evaluation.scenes import build_scenes
+    from opa_tasks import task_class
 
     pref = config.hidden_preference()
     t0 = time.perf_counter()
+    # feasibility is judged with the hand the plans will be scored with
+    probe = collision_probe(task_class(config.task).CATALOGUE, config.hand_model)
     scenes, report = build_scenes(config.task, config.scenes, config.seed, config.poses, pref, config.steps,
-                                  config.scene_set)
+                                  config.scene_set, probe=probe)
     if config.pose_noise is not None:  # `opa eval robustness`: the gt graphs, noised
         from opa.evaluation.noise import noised_scenes
 

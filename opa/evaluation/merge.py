@@ -19,9 +19,9 @@ from typing import Dict, List, Optional, Sequence, Tuple
 from opa.evaluation.config import canonical_json, cell_key
 
 PROTOCOL_KEYS = ("protocol", "task", "scenes", "seed", "preference", "clock", "perturbations", "steps", "scene_set",
-                 "fixture_clearance")
+                 "fixture_clearance", "hand_model")
 # keys a run's identity leaves out at their default (files from before the option keep their identity)
-PROTOCOL_DEFAULTS = {"fixture_clearance": "none"}
+PROTOCOL_DEFAULTS = {"fixture_clearance": "none", "hand_model": "spheres"}
 
 
 @dataclass
@@ -131,7 +131,7 @@ def merge(files: List[Tuple[str, dict]]) -> List[Merged]:
                "run": {"task": task, "poses": "per row", "scene_set": proto.get("scene_set", "random"),
                        "scenes": proto.get("scenes"), "trials": trials, "seed": proto.get("seed"),
                        "clock": proto.get("clock"), "steps": proto.get("steps"),
-                       "fixture_clearance": proto.get("fixture_clearance"),
+                       "fixture_clearance": proto.get("fixture_clearance"), "hand_model": proto.get("hand_model"),
                        "checkpoint": ref_run.get("checkpoint")},
                "results": aggregate(cells.values(), labels, sorted(budgets), trials), "sources": sources}
         out.append(Merged(task, doc, sources))

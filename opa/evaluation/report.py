@@ -35,7 +35,9 @@ def markdown_table(doc: dict, title: str = "") -> str:
                  f"({run.get('scenes')} new scenes; {len(sc.get('rejected', []))} infeasible ones replaced), "
                  f"{run.get('trials')} trial(s), seed {run.get('seed')}, clock `{run.get('clock')}`"
                  + (f", fixture clearance `{run['fixture_clearance']}` (plans that touch a fixture or distractor lifted clear of it)"
-                    if run.get("fixture_clearance", "none") != "none" else "") + "; "
+                    if run.get("fixture_clearance", "none") != "none" else "")
+                 + (f", hand model `{run['hand_model']}` (the gripper's collision hulls, not only the spheres on its axis)"
+                    if (run.get("hand_model") or "spheres") != "spheres" else "") + "; "
                  "original / new scenes, mean ± std over trials x scenes (n in the JSON); metrics on each "
                  "method's executed-feasible plan.")
     lines.append("")

@@ -135,15 +135,15 @@ def oracle_plans(scene: EvalScene):
                               max_iter=80).trajectory
 
 
-def feasible(scene: EvalScene, ik, catalogue, tolerances) -> Tuple[bool, dict]:
+def feasible(scene: EvalScene, ik, catalogue, tolerances, probe=None) -> Tuple[bool, dict]:
     """Whether a plan meeting the preference exists in `scene` (see the module doc): the first of
     `oracle_plans` whose executable version reaches `preference_success`, and its metrics (else the
-    metrics of the last candidate)."""
+    metrics of the last candidate). probe: the collision check's (default: the hand as spheres)."""
     from opa.evaluation.metrics import score_executed
 
     met = None
     for plan in oracle_plans(scene):
-        met = score_executed(plan, scene, ik, catalogue, tolerances)
+        met = score_executed(plan, scene, ik, catalogue, tolerances, probe)
         if met.preference_success:
             break
     return met.preference_success, met.to_dict()
@@ -151,7 +151,7 @@ def feasible(scene: EvalScene, ik, catalogue, tolerances) -> Tuple[bool, dict]:
 
 def screen_new_scenes(env, candidates, n: int, ik, steps: int = 30, options: Optional[dict] = None, *,
                       estimator=None, poses: str = "gt", run_seed: int = 0, check: bool = True,
-                      progress=None) -> Tuple[List[EvalScene], SceneSetReport]:
+                      progress=None, probe=None) -> Tuple[List[EvalScene], SceneSetReport]:
     """The protocol's rule for new scenes, on an open env: of the candidate scene seeds, in order, the
     first `n` whose scene is `feasible` for the env's preference (`options`: extra reset options,
     e.g. {"preference": ...}); `check=False` keeps every one. Returns the kept scenes (what `poses` /
@@ -173,7 +173,7 @@ def screen_new_scenes(env, candidates, n: int, ik, steps: int = 30, options: Opt
         sc = _eval_scene(env, obs, "new", s, f"new-{s}", estimator, poses, steps, run_seed)
         if progress is not None:
             progress("new", sc.label)
-        ok = not check or feasible(sc, ik, u.catalogue, tol)[0]
+        ok = not check or feasible(sc, ik, u.catalogue, tol, probe)[0]
         (report.kept if ok else report.rejected).append(sc.label)
         if ok:
             kept.append(sc)
@@ -197,12 +197,13 @@ def _eval_scene(env, obs, kind: str, seed: Optional[int], label: str, estimator,
 
 def build_scenes(task: str, n_new: int, seed: int, poses: str, preference: Optional[Preference], steps: int,
                  scene_set: str = SCENE_SET_RANDOM, progress=None, check: bool = True,
-                 replace_infeasible: bool = True) -> Tuple[List[EvalScene], SceneSetReport]:
+                 replace_infeasible: bool = True, probe=None) -> Tuple[List[EvalScene], SceneSetReport]:
     """The training scene and `n_new` feasible new scenes (a fixed set: all of its scenes); with
     `replace_infeasible=False` exactly the first `n_new` candidate seeds, infeasible ones reported
     (and kept out of the list) instead of replaced (`opa tasks stats`). poses: "gt", "perception"
     or an outside estimator (`opa.evaluation.plugins`); an estimator that uses cameras gets one
-    RGB-D frame of the task's cameras at reset (the robot at its start pose)."""
+    RGB-D frame of the task's cameras at reset (the robot at its start pose). probe: the collision
+    check's (`opa.evaluation.hand_model.collision_probe`; default: the hand as spheres)."""
     from opa.evaluation.metrics import Tolerances
     from opa.evaluation.plugins import load_estimator
     from perception.contract import uses_cameras
@@ -227,13 +228,13 @@ def build_scenes(task: str, n_new: int, seed: int, poses: str, preference: Optio
 
         train = scene("original", {"scene": "train"}, None, "original")
         pref_txt = train.preference.to_dict()
-        if check and not feasible(train, ik, u.catalogue, tol)[0]:
+        if check and not feasible(train, ik, u.catalogue, tol, probe)[0]:
             raise ValueError(f"--preference {pref_txt} is infeasible for {task}: no plan meets it in the training scene")
         out = [train]
         if scene_set == SCENE_SET_RANDOM:
             candidates = new_scene_seeds(seed, (MAX_TRIES_PER_SCENE if replace_infeasible else 1) * max(n_new, 1))
             new, report = screen_new_scenes(env, candidates, n_new, ik, steps, base, estimator=estimator, poses=poses,
-                                            run_seed=seed, check=check, progress=progress)
+                                            run_seed=seed, check=check, progress=progress, probe=probe)
             out += new
             if replace_infeasible and len(out) - 1 < n_new:
                 raise ValueError(f"--preference {pref_txt} is infeasible for {task}: only {len(out) - 1} of "
@@ -242,7 +243,7 @@ def build_scenes(task: str, n_new: int, seed: int, poses: str, preference: Optio
         else:
             for i, layout in enumerate(u.scene_set(scene_set)):
                 sc = scene("new", {"scene": "new", "layout": layout}, i, f"{scene_set}-{i}")
-                if check and not feasible(sc, ik, u.catalogue, tol)[0]:
+                if check and not feasible(sc, ik, u.catalogue, tol, probe)[0]:
                     raise ValueError(f"--scene-set {scene_set}: scene {i} of {task} is infeasible for preference "
                                      f"{pref_txt} (no plan meets it); choose another preference or scene set")
                 report.kept.append(sc.label)
