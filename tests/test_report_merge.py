@@ -59,20 +59,13 @@ def test_other_protocols_and_the_same_cells_twice_are_refused(files, which, mess
     assert not (tmp_path / "out").exists()
 
 
-def test_a_merged_table_says_which_fixture_clearance_scored_it(files, tmp_path):
-    md = tmp_path / "lift.md"
-    assert main(["eval", "report", str(files["lift"]), "--markdown", str(md)]) == 0
-    assert "fixture clearance `lift`" in md.read_text()
-    assert main(["eval", "report", str(files["star"]), "--markdown", str(md)]) == 0
-    assert "fixture clearance" not in md.read_text()
-
-
-def test_a_merged_table_says_which_hand_model_scored_it(files, tmp_path):
-    md = tmp_path / "hull.md"
-    assert main(["eval", "report", str(files["hull"]), "--markdown", str(md)]) == 0
-    assert "hand model `hull`" in md.read_text()
-    assert main(["eval", "report", str(files["star"]), "--markdown", str(md)]) == 0
-    assert "hand model" not in md.read_text()
+@pytest.mark.parametrize("which, said", [("lift", "fixture clearance `lift`"), ("hull", "hand model `hull`")])
+def test_a_merged_table_says_which_opt_in_rule_scored_it(files, which, said, tmp_path):
+    md = tmp_path / f"{which}.md"
+    assert main(["eval", "report", str(files[which]), "--markdown", str(md)]) == 0
+    assert said in md.read_text()
+    assert main(["eval", "report", str(files["star"]), "--markdown", str(md)]) == 0  # the default says nothing
+    assert said.split(" `")[0] not in md.read_text()
 
 
 def test_a_file_that_is_not_a_results_file_is_refused(tmp_path, capsys):
