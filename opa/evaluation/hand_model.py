@@ -10,9 +10,10 @@
   and link 7.
 
 Why the option exists: `opa demo`'s scene 101 has the hand's end pressing the inspector's arm in
-the simulator, where the spheres see nothing, and on run seed 72 the hull flags one ScanItem scene
-whose plans the spheres call clear (docs/policy.md, twenty-first round). The default stays the
-spheres so that committed result files keep meaning what they say.
+the simulator, where the spheres see nothing; on the committed run seed 0 the hull lowers OPA's
+CanInspection success at 1 s from 1.00 to 0.87 and Online*'s ScanItem from 0.90 to 0.77
+(docs/policy.md, twenty-first round). The default stays the spheres so that the committed result
+files keep meaning what they say.
 """
 from __future__ import annotations
 
