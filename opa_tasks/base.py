@@ -306,6 +306,19 @@ class OPATaskEnv(BaseEnv):
         largest_first = sorted(markers, key=lambda m: -m.min_side_px)  # one unblocked tag per object is enough
         return all(any(unblocked(m, cameras, blockers) for m in largest_first if m.object_name == n) for n in poses)
 
+    def link_collision_hulls(self) -> List[Tuple[int, str, np.ndarray, np.ndarray]]:
+        """The robot's convex collision meshes as the simulator has them: (link index, link name,
+        vertices (V, 3) in the link frame, triangles (F, 3)) per shape; the fingers' small boxes are
+        not meshes and are left out."""
+        out = []
+        for i, link in enumerate(self.agent.robot.get_links()):
+            for shape in link._objs[0].get_collision_shapes():
+                if hasattr(shape, "get_vertices"):
+                    local = Pose.from_sapien(shape.get_local_pose())
+                    out.append((i, link.name, local.transform_points(shape.get_vertices() * shape.get_scale()),
+                                np.asarray(shape.get_triangles())))
+        return out
+
     def _start_blockers(self, layout: SceneLayout) -> list:
         """What can hide a marker in `layout` at reset, as `opa_tasks.visibility` blockers: the arm's
         links (their collision hulls) at the start pose's joints (`_ik`, forward kinematics; the
@@ -313,14 +326,7 @@ class OPATaskEnv(BaseEnv):
         from opa_tasks.visibility import convex_blocker, convex_halfspaces, sdf_blocker
 
         if not hasattr(self, "_link_hulls"):  # (link index, normals, offsets) in the link frame, once
-            self._link_hulls = []
-            for i, link in enumerate(self.agent.robot.get_links()):
-                for shape in link._objs[0].get_collision_shapes():
-                    if hasattr(shape, "get_vertices"):  # convex meshes (the fingers' small boxes are left out)
-                        local = Pose.from_sapien(shape.get_local_pose())
-                        n, c = convex_halfspaces(local.transform_points(shape.get_vertices() * shape.get_scale()),
-                                                 shape.get_triangles())
-                        self._link_hulls.append((i, n, c))
+            self._link_hulls = [(i, *convex_halfspaces(v, tri)) for i, _, v, tri in self.link_collision_hulls()]
         q = self._ik(layout.start_tcp)
         self._pinocchio.compute_forward_kinematics(q)
         bodies = []

@@ -19,14 +19,14 @@ def test_the_hull_is_the_simulators_collision_shape_of_the_hand_in_the_tcp_frame
     env = make(TASK)
     try:
         env.reset(seed=0)
-        links = {l.name: l for l in env.unwrapped.agent.robot.get_links()}
+        u = env.unwrapped
+        links = {l.name: l for l in u.agent.robot.get_links()}
         tcp = Pose.from_sapien(links["panda_hand_tcp"].pose)
         ours = hull_points_tcp()
+        hulls = u.link_collision_hulls()
         for name in HULL_LINKS:
-            link = links[name]
-            (shape,) = [s for s in link._objs[0].get_collision_shapes() if hasattr(s, "get_vertices")]
-            local = Pose.from_sapien(link.pose) * Pose.from_sapien(shape.get_local_pose())
-            sim = tcp.inv().transform_points(local.transform_points(shape.get_vertices() * shape.get_scale()))
+            (v,) = [v for _, link, v, _ in hulls if link == name]  # one convex mesh per link
+            sim = (tcp.inv() * Pose.from_sapien(links[name].pose)).transform_points(v)
             gap, _ = cKDTree(ours[name]).query(sim)
             assert gap.max() < 1e-5, (name, gap.max())  # every vertex PhysX collides with is one of ours
     finally:
