@@ -82,6 +82,11 @@ class CollisionProbe:
         radii = np.array([r for _, r in HAND_SPHERES])
         return CollisionProbe(pts, centres, radii)
 
+    def hand_bound(self) -> Tuple[np.ndarray, float]:
+        """(centre in the TCP frame, radius) of a sphere holding every hand sphere."""
+        centre = (self.hand_centres.min(axis=0) + self.hand_centres.max(axis=0)) / 2
+        return centre, float((np.linalg.norm(self.hand_centres - centre, axis=1) + self.hand_radii).max())
+
 
 PARTS = ("carried", "gripper")  # what a collision is of: the carried object's surface points, the hand spheres
 
@@ -130,6 +135,10 @@ def check_path(tcp_positions: np.ndarray, tcp_rotations: np.ndarray, carried_off
     c_p = P + R @ carried_offset.p
     carried_pts = c_p[:, None] + np.einsum("tij,pj->tpi", c_R, probe.carried_points)
     hand_pts = P[:, None] + np.einsum("tij,hj->thi", R, probe.hand_centres)
+    # broad phase: a sphere around the whole hand. The signed distances are exact, so 1-Lipschitz:
+    # where the bound's centre is farther than its radius from an object, no hand sphere touches it
+    bound_c, bound_r = probe.hand_bound()
+    bound_pts = P + R @ bound_c
     T = len(P)
     depth = np.zeros(T)
     which: List[Optional[str]] = [None] * T
@@ -139,7 +148,10 @@ def check_path(tcp_positions: np.ndarray, tcp_rotations: np.ndarray, carried_off
             continue
         spec = catalogue.get(name)
         pen_c = np.maximum(-signed_distance(carried_pts, spec, pose).min(axis=1), 0.0)
-        pen_h = np.maximum(probe.hand_radii[None] - signed_distance(hand_pts, spec, pose), 0.0).max(axis=1)
+        pen_h = np.zeros(T)
+        near = signed_distance(bound_pts, spec, pose) <= bound_r + 1e-9
+        if near.any():
+            pen_h[near] = np.maximum(probe.hand_radii[None] - signed_distance(hand_pts[near], spec, pose), 0.0).max(axis=1)
         pen = np.maximum(pen_c, pen_h)
         deeper = pen > depth
         depth = np.where(deeper, pen, depth)

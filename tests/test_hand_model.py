@@ -70,6 +70,29 @@ def test_the_hull_flags_whatever_the_spheres_flag():
     assert h.collided.sum() > s.collided.sum()
 
 
+def test_the_broad_phase_leaves_every_depth_as_the_brute_force_check_gives_it():
+    """check_path skips the hand's points at waypoints where a sphere around the whole hand is clear
+    of an object; over random poses among the scanner task's objects, every depth is still the
+    deepest of all the hand's points' (0 where none touches)."""
+    from opa_tasks.collision import CollisionProbe, signed_distance
+
+    cat = task_class("OPA-ScanItem-v1").CATALOGUE
+    rng = np.random.default_rng(1)
+    ident = np.array([1.0, 0.0, 0.0, 0.0])
+    poses = {o.name: Pose(rng.uniform(-0.4, 0.4, 3), ident) for o in cat.objects if o.name != cat.carried.name}
+    P = rng.uniform(-0.5, 0.5, (300, 3))
+    R = np.stack([Pose.from_list(list(p) + list(q / np.linalg.norm(q))).R for p, q in zip(P, rng.normal(size=(300, 4)))])
+    hull = collision_probe(cat, "hull")
+    hand_only = CollisionProbe(np.array([[0.0, 0.0, 50.0]]), hull.hand_centres, hull.hand_radii)  # carried far off
+    report = check_path(P, R, Pose(np.zeros(3), ident), cat, poses, hand_only)
+    pts = P[:, None] + np.einsum("tij,hj->thi", R, hull.hand_centres)
+    brute = np.zeros(len(P))
+    for name, pose in poses.items():
+        brute = np.maximum(brute, np.maximum(hull.hand_radii - signed_distance(pts, cat.get(name), pose), 0).max(1))
+    assert 0 < (brute > 0).sum() < len(P)  # some touch, some do not
+    np.testing.assert_array_equal(report.depth_m, brute)
+
+
 def test_the_hand_model_is_part_of_a_runs_identity_and_checked():
     from opa.cli.framework import HAND_MODELS as CLI_MODELS
     from opa.evaluation.config import HAND_MODELS
