@@ -95,8 +95,9 @@ def clearance(spec, pose: Pose, points) -> np.ndarray:
 
 def gripper_clearance(spec, pose: Pose, tcp: Pose) -> float:
     """Smallest gap (m, negative when inside) between `spec` posed at `pose` and the gripper at TCP pose
-    `tcp`: the metrics' collision check's hand spheres (`opa_tasks.collision.HAND_SPHERES`), so a scene
-    sampler and the check agree on where the hand is."""
+    `tcp`: the collision check's hand spheres (`opa_tasks.collision.HAND_SPHERES`). The samplers keep
+    the spheres though the protocol's check now adds the hand's hulls, so that every seed keeps its
+    layout; the protocol's feasibility screen, with the hulls, drops a scene the spheres let through."""
     from opa_tasks.collision import HAND_SPHERES, signed_distance
 
     z, r = np.array(HAND_SPHERES).T

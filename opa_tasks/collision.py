@@ -8,9 +8,9 @@ A waypoint collides when any point is deeper than `tolerance_m` inside any primi
 that is not a catalogue object (workbench top, floor, walls) is not checked.
 
 The spheres cover the hand's middle (±5 cm), not its ends: the Panda hand is 21 cm across the
-fingers' travel. `opa eval adaptation --hand-model hull` adds the simulator's collision hulls of
-the hand and link 7 as points (`opa.evaluation.hand_model`); the default stays the spheres, which
-every committed result was scored with.
+fingers' travel. The protocol (`opa.evaluation`) adds the simulator's collision hulls of the hand
+and link 7 as points (`opa.evaluation.hand_model`, `opa eval adaptation --hand-model hull`, its
+default); a probe of this module alone is the spheres, the protocol's hand before.
 
 Signed distances are exact for boxes and cylinders (the usual closed forms) and spheres.
 """

@@ -94,14 +94,33 @@ def test_the_broad_phase_leaves_every_depth_as_the_brute_force_check_gives_it():
 
 
 def test_the_hand_model_is_part_of_a_runs_identity_and_checked():
-    from opa.cli.framework import HAND_MODELS as CLI_MODELS
-    from opa.evaluation.config import HAND_MODELS
+    from opa.cli.framework import DEFAULT_HAND_MODEL as CLI_DEFAULT, HAND_MODELS as CLI_MODELS
+    from opa.evaluation.config import DEFAULT_HAND_MODEL, HAND_MODELS
 
-    assert CLI_MODELS == HAND_MODELS
-    base = EvalConfig(task=TASK, methods=("opa",), budgets=(1.0,))
-    assert "hand_model" not in base.identity()  # files from before the option keep their identity
-    assert EvalConfig(task=TASK, methods=("opa",), budgets=(1.0,), hand_model="hull").identity()["hand_model"] == "hull"
+    assert CLI_MODELS == HAND_MODELS and CLI_DEFAULT == DEFAULT_HAND_MODEL == "hull"
+    assert EvalConfig(task=TASK, methods=("opa",), budgets=(1.0,)).identity()["hand_model"] == "hull"
+    spheres = EvalConfig(task=TASK, methods=("opa",), budgets=(1.0,), hand_model="spheres")
+    assert "hand_model" not in spheres.identity()  # files from before the option keep their identity
     with pytest.raises(ValueError, match="--hand-model must be one of"):
         EvalConfig(task=TASK, methods=("opa",), budgets=(1.0,), hand_model="box")
     with pytest.raises(ValueError, match="--hand-model must be one of"):
         collision_probe(CATALOGUE, "mesh")
+
+
+def test_the_protocols_metrics_take_the_hull_unless_told_the_spheres():
+    """`trajectory_metrics` without a probe (the feasibility screen's `opa demo` and `opa tasks stats`
+    use) checks the protocol's hand: a plan whose hand's end is 1 cm inside the toolbox collides;
+    with the spheres it is clear."""
+    from opa.evaluation.metrics import trajectory_metrics
+    from opa_tasks.preference import Preference
+    from policies.planning.trajopt import Trajectory
+
+    P, R, poses = _hand_end_in_the_toolbox(0.01)
+    tcp = Trajectory(np.repeat(P, 2, axis=0), np.repeat(R, 2, axis=0))
+    offset = Pose(np.array([0.0, 0.0, 0.02]), np.array([1.0, 0.0, 0.0, 0.0]))
+    pref = Preference(target="toolbox", distance=0.3)
+    goal = Pose(P[0] + offset.p, np.array([1.0, 0.0, 0.0, 0.0]))
+    default = trajectory_metrics(tcp, offset, poses, pref, goal, CATALOGUE)
+    spheres = trajectory_metrics(tcp, offset, poses, pref, goal, CATALOGUE, probe=collision_probe(CATALOGUE, "spheres"))
+    assert default.collided and default.collision_object == "toolbox" and default.collision_part == "gripper"
+    assert not spheres.collided

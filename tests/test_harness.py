@@ -96,7 +96,7 @@ def test_results_file_of_another_configuration_is_refused_untouched(reference, t
     before = path.read_bytes()
     for other in (replace(CFG, seed=1), replace(CFG, poses="perception"), replace(CFG, clock="wall"),
                   replace(CFG, fixture_clearance="lift"),  # lifted plans are other numbers
-                  replace(CFG, hand_model="hull")):  # so are collisions of another hand
+                  replace(CFG, hand_model="spheres")):  # so are collisions of another hand (CFG's: the hull)
         with pytest.raises(ValueError, match="another configuration"):
             run(other, path, progress=False, log=lambda *_: None)
     assert path.read_bytes() == before

@@ -26,7 +26,7 @@ def files(tmp_path_factory):
     return {"star": _run(tmp, "star"), "unified": _run(tmp, "unified", methods=("unified",)),
             "seed1": _run(tmp, "seed1", seed=1),
             "lift": _run(tmp, "lift", methods=("unified",), fixture_clearance="lift"),
-            "hull": _run(tmp, "hull", methods=("unified",), hand_model="hull"),
+            "spheres": _run(tmp, "spheres", methods=("unified",), hand_model="spheres"),
             "scan": _run(tmp, "scan", task="OPA-ScanItem-v1")}
 
 
@@ -49,7 +49,7 @@ def test_runs_of_one_protocol_merge_into_one_table_per_task(files, tmp_path, cap
 @pytest.mark.parametrize("which, message", [
     (("star", "seed1"), "are results of different protocols of OPA-CanInspection-v1 (differ in ['seed']"),
     (("star", "lift"), "differ in ['fixture_clearance']: {'fixture_clearance': 'lift'} vs {'fixture_clearance': 'none'}"),
-    (("star", "hull"), "differ in ['hand_model']: {'hand_model': 'hull'} vs {'hand_model': 'spheres'}"),
+    (("star", "spheres"), "differ in ['hand_model']: {'hand_model': 'spheres'} vs {'hand_model': 'hull'}"),
     (("star", "star"), "is in both"),
 ])
 def test_other_protocols_and_the_same_cells_twice_are_refused(files, which, message, tmp_path, capsys):
@@ -59,13 +59,21 @@ def test_other_protocols_and_the_same_cells_twice_are_refused(files, which, mess
     assert not (tmp_path / "out").exists()
 
 
-@pytest.mark.parametrize("which, said", [("lift", "fixture clearance `lift`"), ("hull", "hand model `hull`")])
-def test_a_merged_table_says_which_opt_in_rule_scored_it(files, which, said, tmp_path):
+@pytest.mark.parametrize("which, said, by_default", [
+    ("lift", "fixture clearance `lift`", None),  # the default clearance goes unsaid
+    ("spheres", "hand model `spheres`", "hand model `hull`"),  # the hand is always named
+])
+def test_a_merged_table_says_which_rules_scored_it(files, which, said, by_default, tmp_path):
     md = tmp_path / f"{which}.md"
     assert main(["eval", "report", str(files[which]), "--markdown", str(md)]) == 0
     assert said in md.read_text()
-    assert main(["eval", "report", str(files["star"]), "--markdown", str(md)]) == 0  # the default says nothing
-    assert said.split(" `")[0] not in md.read_text()
+    assert main(["eval", "report", str(files["star"]), "--markdown", str(md)]) == 0
+    text = md.read_text()
+    assert said not in text
+    if by_default:
+        assert by_default in text
+    else:
+        assert said.split(" `")[0] not in text
 
 
 def test_a_file_that_is_not_a_results_file_is_refused(tmp_path, capsys):

@@ -6,7 +6,7 @@ import argparse
 import json
 from pathlib import Path
 
-from opa.cli.framework import CLEARANCE_MODES, CLOCKS, HAND_MODELS, MAX_SEED, Command, add_backend_arguments, add_checkpoint_argument, check_int, check_output_dir, check_output_file
+from opa.cli.framework import CLEARANCE_MODES, CLOCKS, DEFAULT_HAND_MODEL, HAND_MODELS, MAX_SEED, Command, add_backend_arguments, add_checkpoint_argument, check_int, check_output_dir, check_output_file
 
 
 def _execution_args(p: argparse.ArgumentParser) -> None:
@@ -52,10 +52,11 @@ def _args(p: argparse.ArgumentParser) -> None:
                    help="'lift': every method's plan that touches an object the preference is not about "
                         "(a fixture or distractor) is lifted clear of it before it is scored, the same rule for "
                         "all, and a plan that touches none is scored as planned; 'none': scored as planned (default)")
-    p.add_argument("--hand-model", default="spheres", choices=HAND_MODELS,
-                   help="what the collision check takes the gripper to be: 'spheres' on the TCP's axis (default; "
-                        "the committed results) or 'hull', the hand's and link 7's collision hulls as well, which "
-                        "also sees the hand's ends (the same for every method and for the feasibility screen)")
+    p.add_argument("--hand-model", default=DEFAULT_HAND_MODEL, choices=HAND_MODELS,
+                   help="what the collision check takes the gripper to be (the same for every method and for the "
+                        "feasibility screen): 'hull' (default), the simulator's collision hulls of the hand and "
+                        "link 7 as well as three spheres on the TCP's axis, so the hand's ends count; 'spheres', "
+                        "the spheres only, the protocol before (result files that name no hand)")
     _execution_args(p)
     p.add_argument("--json", required=True, help="results file (resumed if it exists with the same configuration)")
     p.add_argument("--plots", default=None, help="folder for generalization.png and loss_vs_time.png")

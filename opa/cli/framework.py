@@ -103,6 +103,7 @@ MAX_SEED = 2**31 - 1  # numpy / torch / SAPIEN seeds
 CLOCKS = ("work", "wall")  # `policies.budget.CLOCKS`, spelt here so that parsers need not import numpy
 CLEARANCE_MODES = ("none", "lift")  # `opa.evaluation.config.CLEARANCE_MODES`, for the same reason
 HAND_MODELS = ("spheres", "hull")  # `opa.evaluation.config.HAND_MODELS`, for the same reason
+DEFAULT_HAND_MODEL = "hull"  # `opa.evaluation.config.DEFAULT_HAND_MODEL`
 
 
 # --- interrupts ---------------------------------------------------------------------------------

@@ -33,6 +33,7 @@ from typing import Optional
 
 import numpy as np
 
+from opa.evaluation.hand_model import collision_probe
 from opa_tasks.catalogue import TaskCatalogue
 from opa_tasks.collision import CollisionProbe, check_path
 from policies.planning.trajopt import Trajectory
@@ -64,7 +65,7 @@ def lift_clear(tcp: Trajectory, scene, catalogue: TaskCatalogue, probe: Optional
     obstacles = obstacle_poses(scene, catalogue)
     if not obstacles:
         return tcp
-    probe = probe or CollisionProbe.for_task(catalogue)
+    probe = probe or collision_probe(catalogue)  # the protocol's hand
     dense = densify(resample(list(tcp.poses()), scene.planning.steps))
     P, R = dense.positions, dense.rotations
     offset = scene.planning.carried_offset

@@ -16,6 +16,9 @@ PROTOCOL = 2
 NOISE_KEYS = ("noise_pos_mm", "noise_rot_deg", "drop_rate")  # of EvalConfig.pose_noise
 CLEARANCE_MODES = ("none", "lift")  # EvalConfig.fixture_clearance (opa.evaluation.clearance)
 HAND_MODELS = ("spheres", "hull")  # EvalConfig.hand_model (opa.evaluation.hand_model)
+# The protocol's hand since issue 11's twenty-second round: the simulator's hulls (a file that names
+# no hand was scored with the spheres, the default before: `opa.evaluation.merge.PROTOCOL_DEFAULTS`)
+DEFAULT_HAND_MODEL = "hull"
 
 
 def budget_key(b: float) -> str:
@@ -97,9 +100,9 @@ class EvalConfig:
     # "lift": a plan that touches an object the preference is not about is lifted clear of it before
     # it is scored, whatever the method (opa.evaluation.clearance); "none": plans are scored as they are (the default)
     fixture_clearance: str = "none"
-    # what the collision check takes the gripper to be: "spheres" on the TCP's axis (the default, every
-    # committed result) or "hull", the hand's and link 7's collision hulls as well (opa.evaluation.hand_model)
-    hand_model: str = "spheres"
+    # what the collision check takes the gripper to be: "hull", the hand's and link 7's collision hulls
+    # as well as the spheres (the default), or "spheres" on the TCP's axis only (opa.evaluation.hand_model)
+    hand_model: str = DEFAULT_HAND_MODEL
 
     def __post_init__(self) -> None:
         # "gt", "perception" or an outside estimator (checked when loaded: opa.evaluation.plugins)
@@ -134,6 +137,7 @@ class EvalConfig:
                 **({} if self.pose_noise is None else {"pose_noise": dict(zip(NOISE_KEYS, map(float, self.pose_noise)))}),
                 # only when on: files written before the option existed keep their identity
                 **({} if self.fixture_clearance == "none" else {"fixture_clearance": self.fixture_clearance}),
+                # named unless "spheres", the hand of every file written before the option existed
                 **({} if self.hand_model == "spheres" else {"hand_model": self.hand_model})}
 
     def to_dict(self) -> dict:

@@ -1,19 +1,18 @@
 """What the protocol's collision check takes the gripper to be (`opa eval adaptation --hand-model`).
 
-* ``"spheres"`` (the default, what every committed result was scored with): three spheres on the
-  TCP's axis (`opa_tasks.collision.HAND_SPHERES`, radii 3.5-5 cm). They cover the hand's middle,
-  not its ends: the Panda hand is 21 cm long across the fingers' travel.
-* ``"hull"``: the spheres and, besides them, the collision hulls the simulator gives the hand and
-  link 7 (the convex hulls of their meshes in ManiSkill's ``panda_v2.urdf``; both are rigid with
-  the TCP), as points on their surface in the TCP frame, each a sphere of radius 0. So whatever
-  the spheres call a collision, the hull does too: the two models differ only by the hand's ends
-  and link 7.
+* ``"hull"`` (the default since issue 11's twenty-second round): three spheres on the TCP's axis
+  and, besides them, the collision hulls the simulator gives the hand and link 7 (the convex hulls
+  of their meshes in ManiSkill's ``panda_v2.urdf``; both are rigid with the TCP), as points on their
+  surface in the TCP frame, each a sphere of radius 0. So whatever the spheres call a collision,
+  the hull does too: the two models differ only by the hand's ends and link 7.
+* ``"spheres"``: the three spheres only (`opa_tasks.collision.HAND_SPHERES`, radii 3.5-5 cm), the
+  protocol's hand before, which every result file that names no hand was scored with. They cover
+  the hand's middle, not its ends: the Panda hand is 21 cm long across the fingers' travel.
 
-Why the option exists: `opa demo`'s scene 101 has the hand's end pressing the inspector's arm in
-the simulator, where the spheres see nothing; on the committed run seed 0 the hull lowers OPA's
-CanInspection success at 1 s from 1.00 to 0.87 and Online*'s ScanItem from 0.90 to 0.77
-(docs/policy.md, twenty-first round). The default stays the spheres so that the committed result
-files keep meaning what they say.
+Why the hull: `opa demo`'s scene 101 has the hand's end pressing the inspector's arm in the
+simulator, where the spheres see nothing; on run seed 0 the spheres scored OPA's CanInspection
+success at 1 s 1.00 where the hull gives 0.87, and Online*'s ScanItem 0.90 where it gives 0.77
+(docs/policy.md, twenty-first round).
 """
 from __future__ import annotations
 
@@ -24,7 +23,7 @@ from typing import Dict, Tuple
 
 import numpy as np
 
-from opa.evaluation.config import HAND_MODELS
+from opa.evaluation.config import DEFAULT_HAND_MODEL, HAND_MODELS
 from opa_tasks.catalogue import TaskCatalogue
 from opa_tasks.collision import CollisionProbe
 from opa_tasks.poses import Pose
@@ -82,7 +81,7 @@ def hull_points_tcp() -> Dict[str, np.ndarray]:
     return out
 
 
-def collision_probe(catalogue: TaskCatalogue, hand_model: str = "spheres") -> CollisionProbe:
+def collision_probe(catalogue: TaskCatalogue, hand_model: str = DEFAULT_HAND_MODEL) -> CollisionProbe:
     """The protocol's probe for `catalogue` with the gripper as `hand_model` (`HAND_MODELS`)."""
     if hand_model not in HAND_MODELS:
         raise ValueError(f"--hand-model must be one of {list(HAND_MODELS)}, got {hand_model!r}")

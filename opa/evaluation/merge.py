@@ -20,7 +20,8 @@ from opa.evaluation.config import canonical_json, cell_key
 
 PROTOCOL_KEYS = ("protocol", "task", "scenes", "seed", "preference", "clock", "perturbations", "steps", "scene_set",
                  "fixture_clearance", "hand_model")
-# keys a run's identity leaves out at their default (files from before the option keep their identity)
+# what a run's identity means when it leaves a key out (files from before the option keep their
+# identity): no clearance, and the spheres, the hand before `EvalConfig.hand_model`'s default became the hull
 PROTOCOL_DEFAULTS = {"fixture_clearance": "none", "hand_model": "spheres"}
 
 

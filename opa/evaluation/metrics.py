@@ -29,6 +29,7 @@ from typing import Dict, List, Optional, Sequence
 
 import numpy as np
 
+from opa.evaluation.hand_model import collision_probe
 from opa_tasks.catalogue import TaskCatalogue
 from opa_tasks.collision import CollisionProbe, check_path
 from opa_tasks.poses import Pose
@@ -99,6 +100,8 @@ def trajectory_metrics(tcp: Trajectory, carried_offset: Pose, gt_poses: Dict[str
     k = int(np.argmin(d))
     care = preference.care_orientation
     met = bool(preference.met(err, ang, tolerances.distance_m, tolerances.angle_rad).any())
+    if probe is None:  # the protocol's hand, not check_path's spheres
+        probe = collision_probe(catalogue)
     coll = check_path(dense.positions, dense.rotations, carried_offset, catalogue, gt_poses, probe)
     reached = float(np.linalg.norm(carried.positions[-1] - goal_carried.p)) < tolerances.goal_radius_m
     return TrajectoryMetrics(

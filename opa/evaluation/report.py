@@ -7,6 +7,7 @@ from typing import Dict, List, Optional, Tuple
 
 import numpy as np
 
+from opa.evaluation.merge import PROTOCOL_DEFAULTS
 from opa.evaluation.results import scene_records
 
 LABELS = {"online_star": "Online*", "online": "Online", "opa": "OPA (ours)", "unified": "Unified", "ferl": "FERL"}
@@ -26,6 +27,15 @@ def _pair(r: dict, metric: str, rate: bool = False) -> str:
     return f"{f(r['original'][metric])} / {f(r['new'][metric])}"
 
 
+HAND_TEXT = {"hull": "the gripper's collision hulls as well as the spheres on its axis",
+             "spheres": "three spheres on the gripper's axis only, the protocol's hand before issue 11's twenty-second round"}
+
+
+def _hand(run: dict) -> str:
+    """The hand a file was scored with: one that names none, the spheres (`merge.PROTOCOL_DEFAULTS`)."""
+    return run.get("hand_model") or PROTOCOL_DEFAULTS["hand_model"]
+
+
 def markdown_table(doc: dict, title: str = "") -> str:
     res = doc["results"]
     run = doc.get("run", {})
@@ -36,8 +46,7 @@ def markdown_table(doc: dict, title: str = "") -> str:
                  f"{run.get('trials')} trial(s), seed {run.get('seed')}, clock `{run.get('clock')}`"
                  + (f", fixture clearance `{run['fixture_clearance']}` (plans that touch a fixture or distractor lifted clear of it)"
                     if run.get("fixture_clearance", "none") != "none" else "")
-                 + (f", hand model `{run['hand_model']}` (the gripper's collision hulls, not only the spheres on its axis)"
-                    if (run.get("hand_model") or "spheres") != "spheres" else "") + "; "
+                 + f", hand model `{_hand(run)}` ({HAND_TEXT[_hand(run)]})" + "; "
                  "original / new scenes, mean ± std over trials x scenes (n in the JSON); metrics on each "
                  "method's executed-feasible plan.")
     lines.append("")

@@ -138,7 +138,8 @@ def oracle_plans(scene: EvalScene):
 def feasible(scene: EvalScene, ik, catalogue, tolerances, probe=None) -> Tuple[bool, dict]:
     """Whether a plan meeting the preference exists in `scene` (see the module doc): the first of
     `oracle_plans` whose executable version reaches `preference_success`, and its metrics (else the
-    metrics of the last candidate). probe: the collision check's (default: the hand as spheres)."""
+    metrics of the last candidate). probe: the collision check's (default: the protocol's hand,
+    `opa.evaluation.hand_model`)."""
     from opa.evaluation.metrics import score_executed
 
     met = None
@@ -203,7 +204,7 @@ def build_scenes(task: str, n_new: int, seed: int, poses: str, preference: Optio
     (and kept out of the list) instead of replaced (`opa tasks stats`). poses: "gt", "perception"
     or an outside estimator (`opa.evaluation.plugins`); an estimator that uses cameras gets one
     RGB-D frame of the task's cameras at reset (the robot at its start pose). probe: the collision
-    check's (`opa.evaluation.hand_model.collision_probe`; default: the hand as spheres)."""
+    check's (`opa.evaluation.hand_model.collision_probe`; default: the protocol's hand)."""
     from opa.evaluation.metrics import Tolerances
     from opa.evaluation.plugins import load_estimator
     from perception.contract import uses_cameras
