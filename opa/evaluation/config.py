@@ -16,9 +16,9 @@ PROTOCOL = 2
 NOISE_KEYS = ("noise_pos_mm", "noise_rot_deg", "drop_rate")  # of EvalConfig.pose_noise
 CLEARANCE_MODES = ("none", "lift")  # EvalConfig.fixture_clearance (opa.evaluation.clearance)
 HAND_MODELS = ("spheres", "hull")  # EvalConfig.hand_model (opa.evaluation.hand_model)
-# The protocol's hand since issue 11's twenty-second round: the simulator's hulls (a file that names
-# no hand was scored with the spheres, the default before: `opa.evaluation.merge.PROTOCOL_DEFAULTS`)
+# The protocol's hand since issue 11's twenty-second round: the simulator's hulls
 DEFAULT_HAND_MODEL = "hull"
+UNNAMED_HAND_MODEL = "spheres"  # the hand of a file that names none: the default before
 
 
 def budget_key(b: float) -> str:
@@ -138,7 +138,7 @@ class EvalConfig:
                 # only when on: files written before the option existed keep their identity
                 **({} if self.fixture_clearance == "none" else {"fixture_clearance": self.fixture_clearance}),
                 # named unless "spheres", the hand of every file written before the option existed
-                **({} if self.hand_model == "spheres" else {"hand_model": self.hand_model})}
+                **({} if self.hand_model == UNNAMED_HAND_MODEL else {"hand_model": self.hand_model})}
 
     def to_dict(self) -> dict:
         d = asdict(self)

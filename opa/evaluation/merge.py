@@ -16,13 +16,13 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Dict, List, Optional, Sequence, Tuple
 
-from opa.evaluation.config import canonical_json, cell_key
+from opa.evaluation.config import UNNAMED_HAND_MODEL, canonical_json, cell_key
 
 PROTOCOL_KEYS = ("protocol", "task", "scenes", "seed", "preference", "clock", "perturbations", "steps", "scene_set",
                  "fixture_clearance", "hand_model")
 # what a run's identity means when it leaves a key out (files from before the option keep their
 # identity): no clearance, and the spheres, the hand before `EvalConfig.hand_model`'s default became the hull
-PROTOCOL_DEFAULTS = {"fixture_clearance": "none", "hand_model": "spheres"}
+PROTOCOL_DEFAULTS = {"fixture_clearance": "none", "hand_model": UNNAMED_HAND_MODEL}
 
 
 @dataclass

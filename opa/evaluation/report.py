@@ -7,7 +7,7 @@ from typing import Dict, List, Optional, Tuple
 
 import numpy as np
 
-from opa.evaluation.merge import PROTOCOL_DEFAULTS
+from opa.evaluation.config import UNNAMED_HAND_MODEL
 from opa.evaluation.results import scene_records
 
 LABELS = {"online_star": "Online*", "online": "Online", "opa": "OPA (ours)", "unified": "Unified", "ferl": "FERL"}
@@ -32,8 +32,8 @@ HAND_TEXT = {"hull": "the gripper's collision hulls as well as the spheres on it
 
 
 def _hand(run: dict) -> str:
-    """The hand a file was scored with: one that names none, the spheres (`merge.PROTOCOL_DEFAULTS`)."""
-    return run.get("hand_model") or PROTOCOL_DEFAULTS["hand_model"]
+    """The hand a file was scored with (one that names none: the spheres)."""
+    return run.get("hand_model") or UNNAMED_HAND_MODEL
 
 
 def markdown_table(doc: dict, title: str = "") -> str:
