@@ -46,7 +46,7 @@ def markdown_table(doc: dict, title: str = "") -> str:
                  f"{run.get('trials')} trial(s), seed {run.get('seed')}, clock `{run.get('clock')}`"
                  + (f", fixture clearance `{run['fixture_clearance']}` (plans that touch a fixture or distractor lifted clear of it)"
                     if run.get("fixture_clearance", "none") != "none" else "")
-                 + f", hand model `{_hand(run)}` ({HAND_TEXT[_hand(run)]})" + "; "
+                 + f", hand model `{_hand(run)}` ({HAND_TEXT.get(_hand(run), 'unknown to this version')})" + "; "
                  "original / new scenes, mean ± std over trials x scenes (n in the JSON); metrics on each "
                  "method's executed-feasible plan.")
     lines.append("")
