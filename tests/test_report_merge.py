@@ -82,3 +82,42 @@ def test_a_file_that_is_not_a_results_file_is_refused(tmp_path, capsys):
     assert main(["eval", "report", str(other), "--markdown", str(tmp_path / "b.md")]) == 2
     assert "is not a results file of `opa eval adaptation`" in capsys.readouterr().err
     assert not (tmp_path / "b.md").exists()
+
+
+def _new_scene_successes(path):
+    """(successes, plans) of a file's new scenes, counted from its cells directly."""
+    recs = [s for c in json.loads(path.read_text())["cells"].values() for s in c["scenes"] if s["kind"] == "new"]
+    return sum(bool(s["preference_success"]) for s in recs), len(recs)
+
+
+@pytest.mark.parametrize("goal", [0.5, 1.0])
+def test_a_seed_spread_counts_every_seeds_new_scenes(files, goal, tmp_path, capsys):
+    md, js = tmp_path / "seeds.md", tmp_path / "seeds.json"
+    assert main(["eval", "seeds", str(files["star"]), str(files["seed1"]), "--markdown", str(md), "--json", str(js),
+                 "--goal", str(goal)]) == 0
+    got = json.loads(js.read_text())["tasks"][TASK]
+    assert got["seeds"] == [0, 1] and got["protocol"]["hand_model"] == "hull" and "seed" not in got["protocol"]
+    (row,) = got["rows"]
+    counts = {0: _new_scene_successes(files["star"]), 1: _new_scene_successes(files["seed1"])}
+    assert {int(s): (v["successes"], v["plans"]) for s, v in row["per_seed"].items()} == counts
+    assert (row["successes"], row["plans"]) == tuple(map(sum, zip(*counts.values())))
+    rates = {s: ok / n for s, (ok, n) in counts.items()}
+    assert row["lowest_rate"] == min(rates.values()) and rates[row["lowest_seed"]] == row["lowest_rate"]
+    assert row["seeds_below_goal"] == [s for s in (0, 1) if rates[s] < goal]
+    text = md.read_text()
+    assert f"## {TASK} over run seeds 0, 1" in text
+    assert f"| Online* | 0.2 | 2 | {row['successes']} / {row['plans']} = " in text
+    assert f"| Online* | 0.2 | {counts[0][0]} / {counts[0][1]} | {counts[1][0]} / {counts[1][1]} |" in text
+
+
+@pytest.mark.parametrize("which, args, message", [
+    (("star", "lift"), [], "only the run seed may differ between the files of one spread"),
+    (("seed1", "spheres"), [], "differ in ['hand_model']: {'hand_model': 'hull'} vs {'hand_model': 'spheres'}"),
+    (("star", "star"), [], "is in both"),  # one seed's cells twice: `opa eval report`'s rule
+    (("star", "seed1"), ["--goal", "80"], "--goal 80.0: expected a success rate in [0, 1]"),
+])
+def test_a_seed_spread_of_other_protocols_is_refused(files, which, args, message, tmp_path, capsys):
+    md = tmp_path / "out" / "seeds.md"
+    assert main(["eval", "seeds", *(str(files[w]) for w in which), "--markdown", str(md), *args]) == 2
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()

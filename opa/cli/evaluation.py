@@ -1,5 +1,5 @@
 """`opa eval adaptation` (the paper's comparison of adaptation methods, docs/baselines.md), `opa eval
-robustness` and `opa eval report` (docs/benchmark.md)."""
+robustness`, `opa eval report` and `opa eval seeds` (docs/benchmark.md)."""
 from __future__ import annotations
 
 import argparse
@@ -284,6 +284,34 @@ def _report_run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _seeds_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("results", nargs="+", help="results files of `opa eval adaptation` of one protocol and several run "
+                   "seeds (a --task all file: its per-task files)")
+    p.add_argument("--markdown", required=True, help="the tables (one per task: pooled, lowest seed, per seed)")
+    p.add_argument("--json", default=None, help="also write the figures to this JSON file")
+    p.add_argument("--goal", type=float, default=0.8, help="success rate a seed is counted below (default 0.8)")
+
+
+def _seeds_run(args: argparse.Namespace) -> int:
+    from opa.cli.framework import write_json
+    from opa.evaluation.merge import load_results
+    from opa.evaluation.seed_spread import markdown, spread, to_json
+
+    check_output_file(args.markdown, "--markdown")
+    check_output_file(args.json, "--json")
+    if not 0.0 <= args.goal <= 1.0:
+        raise ValueError(f"--goal {args.goal}: expected a success rate in [0, 1]")
+    spreads = spread(load_results(args.results))  # every file read and checked before anything is written
+    md = Path(args.markdown)
+    md.parent.mkdir(parents=True, exist_ok=True)
+    md.write_text(markdown(spreads, args.goal))
+    if args.json:
+        write_json(args.json, to_json(spreads, args.goal))
+    print(md.read_text())
+    print(f"markdown: {md}" + (f"; json: {args.json}" if args.json else ""))
+    return 0
+
+
 def _stats_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--task", default="all", help="task id or 'all' (default all)")
     p.add_argument("--n", type=int, default=50, help="seeded new scenes per task (default 50)")
@@ -364,6 +392,8 @@ COMMANDS = [
             "(position, rotation, missing objects) on ground-truth scene graphs", _robustness_args, _robustness_run),
     Command("eval", "report", "merge results files of one protocol (methods, runs, pipelines) into one table per task",
             _report_args, _report_run),
+    Command("eval", "seeds", "one protocol's results over several run seeds: pooled success, the lowest seed, the "
+            "seeds below a goal, per task, method and budget", _seeds_args, _seeds_run),
     Command("eval", "calibrate", "measure the work-clock unit costs (WORK_COST_S) of every method on this machine",
             _calibrate_args, _calibrate_run),
 ]
