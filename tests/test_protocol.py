@@ -108,6 +108,46 @@ def test_fixture_clearance_lifts_plans_clear_of_obstacles_but_never_of_the_targe
     assert m.collided and m.collision_object == "inspector"
 
 
+@pytest.fixture(scope="module")
+def scan_train():
+    (sc,), _ = build_scenes("OPA-ScanItem-v1", 0, 0, "gt", None, steps=30)
+    return sc
+
+
+def test_fixture_clearance_never_scores_a_plan_worse_than_without_it(scan_train):
+    """Plans out of the printer's frame and over the bin at random heights (ScanItem: the frame's
+    top bar, print head and spool overhang the bed): the lifted plan is the protocol's waypoints
+    (the projection does not resample it), and as the metrics densify it, it collides nowhere the
+    plan did not, with no more colliding poses, while plans that hit a fixture are lifted clear."""
+    from opa.evaluation.clearance import lift_clear, obstacle_poses
+    from opa.evaluation.metrics import densify
+    from opa_tasks.collision import check_path
+
+    sc, cat = scan_train, task_class("OPA-ScanItem-v1").CATALOGUE
+    steps = sc.planning.steps
+
+    def colliding(plan):
+        way = plan if len(plan) == steps else resample(list(plan.poses()), steps)  # as metrics.executable_plan
+        d = densify(way)
+        return check_path(d.positions, d.rotations, sc.planning.carried_offset, cat, sc.gt_poses).collided
+
+    obstacles = obstacle_poses(sc, cat)
+    assert set(obstacles) == {"printer", "bin"}
+    rng = np.random.default_rng(0)
+    cleared = 0
+    for name in ("printer", "bin"):
+        frame = obstacles[name]
+        for _ in range(12):
+            local = np.array([rng.uniform(-0.12, 0.2), rng.uniform(-0.15, 0.15), rng.uniform(0.0, 0.3)])
+            plan = _via(sc, frame.transform_points(local[None])[0])
+            lifted = lift_clear(plan, sc, cat)
+            before, after = colliding(plan), colliding(lifted)
+            assert lifted is plan or len(lifted) == steps
+            assert not (after & ~before).any() and after.sum() <= before.sum(), (name, local, before.sum(), after.sum())
+            cleared += int(before.any() and not after.any())
+    assert cleared >= 3  # the layer does lift plans clear, not just leave them
+
+
 def test_fixture_clearance_is_part_of_a_runs_identity_and_checked():
     from opa.cli.framework import CLEARANCE_MODES as CLI_MODES
     from opa.evaluation.config import CLEARANCE_MODES
