@@ -48,7 +48,8 @@ def test_runs_of_one_protocol_merge_into_one_table_per_task(files, tmp_path, cap
 
 @pytest.mark.parametrize("which, message", [
     (("star", "seed1"), "are results of different protocols of OPA-CanInspection-v1 (differ in ['seed']"),
-    (("star", "lift"), "differ in ['fixture_clearance']: {'fixture_clearance': 'lift'} vs {'fixture_clearance': 'none'}"),
+    (("star", "lift"), "differ in ['fixture_clearance', 'clearance_rule']: {'fixture_clearance': 'lift', 'clearance_rule': 2} "
+                       "vs {'fixture_clearance': 'none', 'clearance_rule': None}"),
     (("star", "spheres"), "differ in ['hand_model']: {'hand_model': 'spheres'} vs {'hand_model': 'hull'}"),
     (("star", "star"), "is in both"),
 ])
@@ -74,6 +75,27 @@ def test_a_merged_table_says_which_rules_scored_it(files, which, said, by_defaul
         assert by_default in text
     else:
         assert said.split(" `")[0] not in text
+
+
+def test_a_lift_file_of_the_first_lift_rule_is_refused_on_resume_and_in_a_merge(files, tmp_path, capsys):
+    """The lift rule changed (issue 11's twenty-third round): a lift file that names no rule was scored
+    by the first one, so resuming it is refused, and so is merging it with one of the rule of now."""
+    from opa.evaluation.config import CLEARANCE_RULE
+
+    assert CLEARANCE_RULE == 2 and json.loads(files["lift"].read_text())["config"]["clearance_rule"] == 2
+    old = tmp_path / "old_lift.json"
+    doc = json.loads(files["lift"].read_text())
+    del doc["config"]["clearance_rule"]
+    old.write_text(json.dumps(doc))
+    before = old.read_bytes()
+    cfg = EvalConfig(task=TASK, methods=("unified",), budgets=(0.2,), scenes=1, trials=1, steps=20, fixture_clearance="lift")
+    with pytest.raises(ValueError, match="another configuration"):
+        run(cfg, old, progress=False, log=lambda *_: None)
+    assert old.read_bytes() == before
+    md = tmp_path / "out" / "board.md"
+    assert main(["eval", "report", str(files["lift"]), str(old), "--markdown", str(md)]) == 2
+    assert "differ in ['clearance_rule']: {'clearance_rule': 1} vs {'clearance_rule': 2}" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
 
 
 def test_a_file_that_is_not_a_results_file_is_refused(tmp_path, capsys):

@@ -15,6 +15,10 @@ POSES = ("gt", "perception")
 PROTOCOL = 2
 NOISE_KEYS = ("noise_pos_mm", "noise_rot_deg", "drop_rate")  # of EvalConfig.pose_noise
 CLEARANCE_MODES = ("none", "lift")  # EvalConfig.fixture_clearance (opa.evaluation.clearance)
+# Version of the "lift" rule (opa.evaluation.clearance), in a lift run's identity. 2: the protocol's
+# waypoints lifted and the lifted plan checked (issue 11's twenty-third round); a lift file that names
+# none was scored by rule 1 (dense poses lifted, then resampled) and is refused on resume and in a merge.
+CLEARANCE_RULE = 2
 HAND_MODELS = ("spheres", "hull")  # EvalConfig.hand_model (opa.evaluation.hand_model)
 # The protocol's hand since issue 11's twenty-second round: the simulator's hulls
 DEFAULT_HAND_MODEL = "hull"
@@ -136,7 +140,8 @@ class EvalConfig:
                 "adapt_objects": list(self.adapt_objects) if self.adapt_objects is not None else None,
                 **({} if self.pose_noise is None else {"pose_noise": dict(zip(NOISE_KEYS, map(float, self.pose_noise)))}),
                 # only when on: files written before the option existed keep their identity
-                **({} if self.fixture_clearance == "none" else {"fixture_clearance": self.fixture_clearance}),
+                **({} if self.fixture_clearance == "none" else {"fixture_clearance": self.fixture_clearance,
+                                                                 "clearance_rule": CLEARANCE_RULE}),
                 # named unless "spheres", the hand of every file written before the option existed
                 **({} if self.hand_model == UNNAMED_HAND_MODEL else {"hand_model": self.hand_model})}
 

@@ -19,10 +19,11 @@ from typing import Dict, List, Optional, Sequence, Tuple
 from opa.evaluation.config import UNNAMED_HAND_MODEL, canonical_json, cell_key
 
 PROTOCOL_KEYS = ("protocol", "task", "scenes", "seed", "preference", "clock", "perturbations", "steps", "scene_set",
-                 "fixture_clearance", "hand_model")
+                 "fixture_clearance", "clearance_rule", "hand_model")
 # what a run's identity means when it leaves a key out (files from before the option keep their
-# identity): no clearance, and the spheres, the hand before `EvalConfig.hand_model`'s default became the hull
-PROTOCOL_DEFAULTS = {"fixture_clearance": "none", "hand_model": UNNAMED_HAND_MODEL}
+# identity): no clearance (whose rule is then none), and the spheres, the hand before
+# `EvalConfig.hand_model`'s default became the hull; `_protocol` gives a lift file without a rule rule 1
+PROTOCOL_DEFAULTS = {"fixture_clearance": "none", "clearance_rule": None, "hand_model": UNNAMED_HAND_MODEL}
 
 
 @dataclass
@@ -81,7 +82,10 @@ def row_label(method: str, identity: dict, run: dict) -> str:
 
 def _protocol(doc: dict) -> dict:
     """The protocol part of a results file's stored identity (`PROTOCOL_KEYS`, defaults filled in)."""
-    return {k: doc["config"].get(k, PROTOCOL_DEFAULTS.get(k)) for k in PROTOCOL_KEYS}
+    proto = {k: doc["config"].get(k, PROTOCOL_DEFAULTS.get(k)) for k in PROTOCOL_KEYS}
+    if proto["fixture_clearance"] != "none" and proto["clearance_rule"] is None:
+        proto["clearance_rule"] = 1  # written before the rule was versioned (`config.CLEARANCE_RULE`)
+    return proto
 
 
 def merge(files: List[Tuple[str, dict]]) -> List[Merged]:
