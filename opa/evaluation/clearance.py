@@ -19,8 +19,8 @@ method's plan is lifted clear of them before it is scored, by the same rule for 
   target among them) than the plan did; the waypoints of a segment that still breaks that are
   raised one LIFT_STEP_M more (up to MAX_LIFT_M), and of every lift tried, the plan as it was
   included, the one kept has the fewest poses in collision as the metrics count them (deeper than
-  TOLERANCE_M), then the fewest touching, then the least lift. So the layer never scores a plan
-  worse than without it. Before (nineteenth to twenty-second rounds) it raised dense poses and the
+  TOLERANCE_M), then the fewest touching, then the least lift. So, as planned, the layer never
+  makes a plan collide where it did not. Before (nineteenth to twenty-second rounds) it raised dense poses and the
   projection resampled the lifted path by arc length, which put waypoints off the cleared heights,
   and it did not check the lifted plan: a ScanItem plan that grazed the printer by under 5 mm (a
   success) came back 1.2 cm inside the printer's frame (run seed 2, new-3001);
@@ -30,9 +30,13 @@ method's plan is lifted clear of them before it is scored, by the same rule for 
   before the executability projection, which moves the waypoints the arm cannot reach, so a graze
   is lifted while the layer can see it.
 
-What the projection itself puts into an obstacle is out of the layer's reach: ScanItem new-42006
+What the executability projection then moves is out of the layer's reach: ScanItem new-42006
 (run seed 41, `randomize_preference` draw 305) touches nothing as planned, and the 8 waypoints the
-projection moves take the hand 1 cm into the printer in two of three trials, with or without it.
+projection moves take the hand 1 cm into the printer in two of three trials, with or without it;
+and a lift may take waypoints out of the arm's reach: CupLowTable new-1007 (run seed 0, Unified at
+120 s) touches a fixture as planned; lifted, it leaves 7 waypoints unreachable (1 before), and their
+projection puts the hand 2 cm into the middle table, the target (a success without the layer). A
+lift also moves the pass, so it can change whether the preference is met.
 
 The lifted plan then goes through the same executability projection and metrics as any plan. The
 scene sets do not change (feasibility is checked without the layer), so a run with and without it
