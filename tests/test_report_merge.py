@@ -20,6 +20,15 @@ def _run(tmp_path, name, **kw):
     return path
 
 
+def _file(files, which, tmp_path):
+    """A fixture file, or "<name> copy": the same cells in another file."""
+    if not which.endswith(" copy"):
+        return files[which]
+    copy = tmp_path / f"{which.replace(' ', '_')}.json"
+    copy.write_bytes(files[which.split()[0]].read_bytes())
+    return copy
+
+
 @pytest.fixture(scope="module")
 def files(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("merge")
@@ -51,11 +60,11 @@ def test_runs_of_one_protocol_merge_into_one_table_per_task(files, tmp_path, cap
     (("star", "lift"), "differ in ['fixture_clearance', 'clearance_rule']: {'fixture_clearance': 'lift', 'clearance_rule': 2} "
                        "vs {'fixture_clearance': 'none', 'clearance_rule': None}"),
     (("star", "spheres"), "differ in ['hand_model']: {'hand_model': 'spheres'} vs {'hand_model': 'hull'}"),
-    (("star", "star"), "is in both"),
+    (("star", "star copy"), "is in both"),
 ])
 def test_other_protocols_and_the_same_cells_twice_are_refused(files, which, message, tmp_path, capsys):
     md = tmp_path / "out" / "board.md"
-    assert main(["eval", "report", *(str(files[w]) for w in which), "--markdown", str(md)]) == 2
+    assert main(["eval", "report", *(str(_file(files, w, tmp_path)) for w in which), "--markdown", str(md)]) == 2
     assert message in capsys.readouterr().err
     assert not (tmp_path / "out").exists()
 
@@ -98,6 +107,26 @@ def test_a_lift_file_of_the_first_lift_rule_is_refused_on_resume_and_in_a_merge(
     assert not (tmp_path / "out").exists()
 
 
+@pytest.mark.parametrize("command", ["report", "seeds"])
+def test_a_runs_folder_glob_counts_each_file_once_and_leaves_out_perturbation_records(files, command, tmp_path, capsys):
+    """`runs/name*.json` matches a --task all run's combined file, its per-task files and their
+    `.perturbations.json` records: each results file is read once, the records are left out (and
+    said so), and the table is the one of the per-task file alone."""
+    from pathlib import Path
+
+    star = files["star"]
+    pert = tmp_path / "star.perturbations.json"  # a record the harness wrote (docs/results), beside the run
+    pert.write_bytes((Path(__file__).parents[1] / "docs/results/gt_hull_can_inspection.perturbations.json").read_bytes())
+    combined = tmp_path / "star_all.json"  # what `--task all` writes beside its per-task files
+    combined.write_text(json.dumps({"format": 2, "kind": "combined", "tasks": {TASK: {"json": str(star)}}}))
+    alone, globbed = tmp_path / "alone.md", tmp_path / "globbed.md"
+    assert main(["eval", command, str(star), "--markdown", str(alone)]) == 0
+    capsys.readouterr()
+    assert main(["eval", command, str(combined), str(star), str(star), str(pert), "--markdown", str(globbed)]) == 0
+    assert f"left out 1 perturbation record(s), not results files: {pert}" in capsys.readouterr().out
+    assert globbed.read_text() == alone.read_text()
+
+
 def test_a_file_that_is_not_a_results_file_is_refused(tmp_path, capsys):
     other = tmp_path / "other.json"
     other.write_text(json.dumps({"format": 1, "rows": []}))
@@ -135,11 +164,11 @@ def test_a_seed_spread_counts_every_seeds_new_scenes(files, goal, tmp_path, caps
 @pytest.mark.parametrize("which, args, message", [
     (("star", "lift"), [], "only the run seed may differ between the files of one spread"),
     (("seed1", "spheres"), [], "differ in ['hand_model']: {'hand_model': 'hull'} vs {'hand_model': 'spheres'}"),
-    (("star", "star"), [], "is in both"),  # one seed's cells twice: `opa eval report`'s rule
+    (("star", "star copy"), [], "is in both"),  # one seed's cells twice: `opa eval report`'s rule
     (("star", "seed1"), ["--goal", "80"], "--goal 80.0: expected a success rate in [0, 1]"),
 ])
 def test_a_seed_spread_of_other_protocols_is_refused(files, which, args, message, tmp_path, capsys):
     md = tmp_path / "out" / "seeds.md"
-    assert main(["eval", "seeds", *(str(files[w]) for w in which), "--markdown", str(md), *args]) == 2
+    assert main(["eval", "seeds", *(str(_file(files, w, tmp_path)) for w in which), "--markdown", str(md), *args]) == 2
     assert message in capsys.readouterr().err
     assert not (tmp_path / "out").exists()

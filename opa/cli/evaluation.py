@@ -277,11 +277,19 @@ def _report_run(args: argparse.Namespace) -> int:
     check_output_file(args.markdown, "--markdown")
     if args.plots:
         check_output_dir(args.plots, "--plots")
-    merged = merge(load_results(args.results))  # every file read and checked before anything is written
+    skipped: list = []
+    merged = merge(load_results(args.results, skipped=skipped))  # every file read and checked before anything is written
     outs = write_merged(merged, Path(args.markdown), Path(args.plots) if args.plots else None)
     print(Path(args.markdown).read_text())
-    print("; ".join(f"{k}: {v}" for k, v in outs.items()))
+    print("; ".join(f"{k}: {v}" for k, v in outs.items()) + _skipped_note(skipped))
     return 0
+
+
+def _skipped_note(skipped) -> str:
+    if not skipped:
+        return ""
+    return (f"; left out {len(skipped)} perturbation record(s), not results files: {', '.join(skipped[:3])}"
+            + (", ..." if len(skipped) > 3 else ""))
 
 
 def _seeds_args(p: argparse.ArgumentParser) -> None:
@@ -301,14 +309,15 @@ def _seeds_run(args: argparse.Namespace) -> int:
     check_output_file(args.json, "--json")
     if not 0.0 <= args.goal <= 1.0:
         raise ValueError(f"--goal {args.goal}: expected a success rate in [0, 1]")
-    spreads = spread(load_results(args.results))  # every file read and checked before anything is written
+    skipped: list = []
+    spreads = spread(load_results(args.results, who="opa eval seeds", skipped=skipped))  # all read and checked first
     md = Path(args.markdown)
     md.parent.mkdir(parents=True, exist_ok=True)
     md.write_text(markdown(spreads, args.goal))
     if args.json:
         write_json(args.json, to_json(spreads, args.goal))
     print(md.read_text())
-    print(f"markdown: {md}" + (f"; json: {args.json}" if args.json else ""))
+    print(f"markdown: {md}" + (f"; json: {args.json}" if args.json else "") + _skipped_note(skipped))
     return 0
 
 

@@ -35,36 +35,59 @@ class Merged:
     sources: Dict[str, List[str]]  # row label -> files
 
 
-def _read(path: Path) -> dict:
+def _read(path: Path, who: str) -> dict:
     try:
         doc = json.loads(Path(path).read_text())
     except (OSError, json.JSONDecodeError) as exc:
-        raise ValueError(f"opa eval report: {path} is not a readable JSON file ({exc})") from None
+        raise ValueError(f"{who}: {path} is not a readable JSON file ({exc})") from None
     if not isinstance(doc, dict):
-        raise ValueError(f"opa eval report: {path} is not a results file (expected a JSON object)")
+        raise ValueError(f"{who}: {path} is not a results file (expected a JSON object)")
     return doc
 
 
-def load_results(paths: Sequence[str]) -> List[Tuple[str, dict]]:
-    """(path, results document) of every file; a `--task all` combined file and an `opa eval
-    robustness` summary stand for the results files they list. ValueError for anything else."""
+def is_perturbation_record(path, doc: dict) -> bool:
+    """A run's record of its corrections (`perturbations.save_perturbations`, `<stem>_<task>.perturbations.json`
+    beside the results file): what a glob over a runs folder also picks up."""
+    return str(path).endswith(".perturbations.json") and set(doc) == {"source", "trials"}
+
+
+def load_results(paths: Sequence[str], who: str = "opa eval report", skipped: Optional[List[str]] = None
+                 ) -> List[Tuple[str, dict]]:
+    """(path, results document) of every file, each once (by resolved path: a `--task all`
+    combined file and its per-task files may both be given); a combined file and an `opa eval
+    robustness` summary stand for the results files they list. A run's perturbation record is
+    left out (appended to `skipped` when given). ValueError for anything else, naming `who`."""
     from opa.evaluation.results import FORMAT
 
-    out = []
-    for p in paths:
-        doc = _read(Path(p))
+    out, seen = [], set()
+
+    def add(p):
+        key = Path(p).resolve()
+        if key in seen:
+            return
+        seen.add(key)
+        doc = _read(Path(p), who)
         if doc.get("kind") == "combined":
-            out += load_results([t["json"] for t in doc.get("tasks", {}).values()])
-            continue
+            for t in doc.get("tasks", {}).values():
+                add(t["json"])
+            return
         if doc.get("kind") == "robustness":
-            out += load_results(list(doc.get("levels", {}).values()))
-            continue
+            for level in doc.get("levels", {}).values():
+                add(level)
+            return
+        if is_perturbation_record(p, doc):
+            if skipped is not None:
+                skipped.append(str(p))
+            return
         if doc.get("format") != FORMAT or "config" not in doc or "cells" not in doc:
-            raise ValueError(f"opa eval report: {p} is not a results file of `opa eval adaptation` (format {FORMAT} with "
+            raise ValueError(f"{who}: {p} is not a results file of `opa eval adaptation` (format {FORMAT} with "
                              f"'config' and 'cells'; got format {doc.get('format')!r})")
         out.append((str(p), doc))
+
+    for p in paths:
+        add(p)
     if not out:
-        raise ValueError("opa eval report: give at least one results file")
+        raise ValueError(f"{who}: give at least one results file")
     return out
 
 
