@@ -111,6 +111,17 @@ def _protocol(doc: dict) -> dict:
     return proto
 
 
+def check_same_protocol(task: str, path: str, doc: dict, ref_path: str, ref: dict, keys: Sequence[str], who: str,
+                        rule: str) -> None:
+    """ValueError naming both files and the fields of `keys` in which their protocols differ (`rule`: why they must not)."""
+    mine, theirs = _protocol(doc), _protocol(ref)
+    diff = [k for k in keys if canonical_json(mine[k]) != canonical_json(theirs[k])]
+    if diff:
+        raise ValueError(f"{who}: {path} and {ref_path} are results of different protocols of {task} "
+                         f"(differ in {diff}: { {k: mine[k] for k in diff} } vs { {k: theirs[k] for k in diff} }); "
+                         f"{rule}. Nothing was written")
+
+
 def merge(files: List[Tuple[str, dict]]) -> List[Merged]:
     """One `Merged` per task, in the order first met (ValueError: another protocol, a duplicate cell)."""
     from opa.evaluation.results import aggregate, failed_cells
@@ -127,12 +138,8 @@ def merge(files: List[Tuple[str, dict]]) -> List[Merged]:
         sources: Dict[str, List[str]] = {}
         budgets, trials = set(), 1
         for path, doc in group:
-            mine = _protocol(doc)
-            diff = [k for k in PROTOCOL_KEYS if canonical_json(mine[k]) != canonical_json(proto[k])]
-            if diff:
-                raise ValueError(f"opa eval report: {path} and {ref_path} are results of different protocols of {task} "
-                                 f"(differ in {diff}: { {k: mine[k] for k in diff} } vs { {k: proto[k] for k in diff} }); "
-                                 "only runs of the same protocol are comparable. Nothing was written")
+            check_same_protocol(task, path, doc, ref_path, ref, PROTOCOL_KEYS, "opa eval report",
+                                "only runs of the same protocol are comparable")
             ours, theirs = ((d.get("scenes") or {}).get("layouts_sha256") for d in (doc, ref))
             if ours and theirs and ours != theirs:
                 raise ValueError(f"opa eval report: {path} and {ref_path} were computed on different scenes of {task} "

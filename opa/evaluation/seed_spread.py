@@ -14,8 +14,7 @@ from collections import Counter
 from dataclasses import dataclass, field
 from typing import Dict, List, Sequence, Tuple
 
-from opa.evaluation.config import canonical_json
-from opa.evaluation.merge import PROTOCOL_KEYS, Merged, _protocol, merge
+from opa.evaluation.merge import PROTOCOL_KEYS, Merged, _protocol, check_same_protocol, merge
 from opa.evaluation.metrics import combined
 from opa.evaluation.report import LABELS, _hand, _ordered, _records, miss_cause
 
@@ -79,12 +78,8 @@ def _check_spread(task: str, seen: Dict[str, Tuple[str, dict]], path: str, doc: 
         seen[task] = (path, doc)
         return
     ref_path, ref = seen[task]
-    mine, theirs = _protocol(doc), _protocol(ref)
-    diff = [k for k in SPREAD_KEYS if canonical_json(mine[k]) != canonical_json(theirs[k])]
-    if diff:
-        raise ValueError(f"opa eval seeds: {path} and {ref_path} are results of different protocols of {task} "
-                         f"(differ in {diff}: { {k: mine[k] for k in diff} } vs { {k: theirs[k] for k in diff} }); "
-                         "only the run seed may differ between the files of one spread. Nothing was written")
+    check_same_protocol(task, path, doc, ref_path, ref, SPREAD_KEYS, "opa eval seeds",
+                        "only the run seed may differ between the files of one spread")
 
 
 def spread(files: Sequence[Tuple[str, dict]]) -> List[SeedSpread]:
