@@ -122,15 +122,20 @@ def lift_clear(tcp: Trajectory, scene, catalogue: TaskCatalogue, probe: Optional
     movable = np.ones(len(way), dtype=bool)
     movable[[0, -1]] = False
 
-    def bad(lift_dense, idx):
-        """Which of the dense poses `idx`, raised by `lift_dense`, touch an obstacle or go deeper into another object."""
-        o, n = depths(P[idx] + lift_dense[:, None] * _UP, R[idx])
-        return (o > tolerance_m) | (n > d_n0[idx] + 1e-9)
+    def judge(o, n, idx):
+        """Of the dense poses `idx` with obstacle depths `o` and other depths `n`: (in collision as the
+        metrics count it, touching: an obstacle, or deeper into another object than the plan went)."""
+        deeper = n > d_n0[idx] + 1e-9
+        return (o > TOLERANCE_M) | (deeper & (n > TOLERANCE_M)), (o > tolerance_m) | deeper
+
+    def raised(lift_dense, idx):
+        """`judge` of the dense poses `idx` raised by `lift_dense`."""
+        return judge(*depths(P[idx] + lift_dense[:, None] * _UP, R[idx]), idx)
 
     # the least raise that clears each touching pose on its own, for every candidate height in one check
     idx = np.flatnonzero(hit)
     raises = np.arange(1, int(round(MAX_LIFT_M / LIFT_STEP_M)) + 1) * LIFT_STEP_M
-    ok = ~bad(np.tile(raises, len(idx)), np.repeat(idx, len(raises))).reshape(len(idx), len(raises))
+    ok = ~raised(np.tile(raises, len(idx)), np.repeat(idx, len(raises)))[1].reshape(len(idx), len(raises))
     need = np.where(ok.any(axis=1), raises[ok.argmax(axis=1)], raises[-1])
     h = np.zeros(len(way))
     for j, r in zip(idx, need):
@@ -138,18 +143,16 @@ def lift_clear(tcp: Trajectory, scene, catalogue: TaskCatalogue, probe: Optional
         h[ends] = np.maximum(h[ends], r)
     every = np.flatnonzero(free)
 
-    def score(h):
+    def score(h, verdict):
         """(any pose in collision as the metrics count it, how many, how many touching, total lift), and the touching poses."""
-        o, n = depths(P[every] + (A[every] @ h)[:, None] * _UP, R[every])
-        deeper = n > d_n0[every] + 1e-9
-        deep = (o > TOLERANCE_M) | (deeper & (n > TOLERANCE_M))
-        touch = (o > tolerance_m) | deeper
+        deep, touch = verdict
         return (bool(deep.any()), int(deep.sum()), int(touch.sum()), float(h.sum())), every[touch]
 
-    best, (best_key, _) = np.zeros(len(way)), score(np.zeros(len(way)))  # the plan as it is competes too
+    best = np.zeros(len(way))  # the plan as it is competes too, judged on the depths already measured
+    best_key, _ = score(best, judge(d_o[every], d_n0[every], every))
     stale = 0
     for _ in range(max_rounds):
-        key, still = score(h)
+        key, still = score(h, raised(A[every] @ h, every))
         if key < best_key:
             best, best_key, stale = h.copy(), key, 0
         else:
