@@ -69,67 +69,77 @@ def test_a_plan_through_the_preference_object_collides_and_fails(train, ik):
 
 
 def test_fixture_clearance_lifts_plans_clear_of_obstacles_but_never_of_the_target(train, ik):
-    """`--fixture-clearance lift`: a plan through a distractor is lifted clear of it (a graze within
-    the metrics' tolerance too), one through the preference object still collides, and a plan that
-    touches nothing is scored exactly as without the layer."""
+    """`--fixture-clearance lift`: a plan whose execution goes through a distractor is lifted clear
+    of it (a graze within the metrics' tolerance too), and a plan whose execution touches nothing
+    is scored exactly as without the layer (the inspector, the target, is out of the arm's reach
+    here: ScanItem's scanner is the target the layer must not lift a plan out of, below)."""
     from opa.evaluation.clearance import MAX_LIFT_M, lift_clear, obstacle_poses
-    from opa.evaluation.metrics import densify
+    from opa.evaluation.metrics import densify, executable_plan
     from opa_tasks.collision import TOLERANCE_M, check_path
 
-    cat = CLS.CATALOGUE
+    cat, steps = CLS.CATALOGUE, train.planning.steps
     obstacles = obstacle_poses(train, cat)
     assert "gauge_block" in obstacles and "inspector" not in obstacles  # a distractor; the target is none
     # a control-step plan (not the protocol's waypoint count): resampling it alone would move its waypoints
-    line = straight_line(train.planning.start, train.planning.goal, 4 * train.planning.steps + 7)
-    assert lift_clear(line, train, cat) is line
+    line = straight_line(train.planning.start, train.planning.goal, 4 * steps + 7)
+    kept = lift_clear(line, train, cat, ik)
+    assert kept.plan is line and kept.lift_m == 0.0
+    assert np.array_equal(kept.executed.positions, executable_plan(line, ik, steps, train.start_qpos)[0].positions)
     block = obstacles["gauge_block"].p
 
-    def gauge_depth(plan):
-        d = densify(resample(list(plan.poses()), train.planning.steps))
+    def gauge_depth(executed):
+        d = densify(executed)
         return check_path(d.positions, d.rotations, train.planning.carried_offset, cat,
                           {"gauge_block": obstacles["gauge_block"]}, tolerance_m=0.0).max_depth_m
 
-    # over the block, lower and lower: the first plan that touches it does so within the tolerance
+    def execute(plan):
+        return executable_plan(plan, ik, steps, train.start_qpos)[0]
+
+    # over the block, lower and lower: the first plan whose execution touches it does so within the tolerance
     grazes = [_via(train, block + np.array([0.0, 0.0, dz])) for dz in np.arange(0.20, 0.0, -0.002)]
-    graze = next(g for g in grazes if gauge_depth(g) > 0.0)
-    assert 0.0 < gauge_depth(graze) <= TOLERANCE_M
-    assert gauge_depth(lift_clear(graze, train, cat)) == 0.0
+    graze = next(g for g in grazes if gauge_depth(execute(g)) > 0.0)
+    assert 0.0 < gauge_depth(execute(graze)) <= TOLERANCE_M
+    assert gauge_depth(lift_clear(graze, train, cat, ik).executed) == 0.0
     through = _via(train, block + np.array([0.0, 0.0, 0.02]))
-    assert gauge_depth(through) > TOLERANCE_M
-    m, _ = _score(train, ik, through, project=False)
+    m, _ = _score(train, ik, through)
     assert m.collided and m.collision_object == "gauge_block", m.to_dict()
-    lifted = lift_clear(through, train, cat)
-    m, _ = _score(train, ik, lifted, project=False)
-    assert not m.collided, m.to_dict()
-    rise = lifted.positions[:, 2] - resample(list(through.poses()), len(lifted)).positions[:, 2]
-    assert np.allclose(lifted.positions[[0, -1]], through.positions[[0, -1]]) and 0.0 < rise.max() <= MAX_LIFT_M + 1e-9
-    inspector = train.gt_poses["inspector"]
-    m, _ = _score(train, ik, lift_clear(_via(train, inspector.p), train, cat), project=False)
-    assert m.collided and m.collision_object == "inspector"
+    lifted = lift_clear(through, train, cat, ik)
+    # the layer hands the metrics the execution of its plan: the one the projection makes of it
+    assert np.array_equal(lifted.executed.positions, execute(lifted.plan).positions)
+    m, _ = _score(train, ik, lifted.executed, project=False)
+    assert not m.collided and m.goal_reached, m.to_dict()
+    assert len(through) == steps  # so the layer lifts its waypoints as they are
+    rise = lifted.plan.positions[:, 2] - through.positions[:, 2]
+    assert np.allclose(lifted.plan.positions[[0, -1]], through.positions[[0, -1]])
+    assert 0.0 < rise.max() <= MAX_LIFT_M + 1e-9 and rise.max() == pytest.approx(lifted.lift_m)
 
 
 @pytest.fixture(scope="module")
 def scan_train():
     (sc,), _ = build_scenes("OPA-ScanItem-v1", 0, 0, "gt", None, steps=30)
-    return sc
+    return sc, PandaIK(sc.robot_base)
 
 
 def test_fixture_clearance_never_scores_a_plan_worse_than_without_it(scan_train):
     """Plans out of the printer's frame and over the bin at random heights (ScanItem: the frame's
-    top bar, print head and spool overhang the bed): the lifted plan is the protocol's waypoints
-    (the projection does not resample it), and as the metrics densify it, it collides nowhere the
-    plan did not, with no more colliding poses, while plans that hit a fixture are lifted clear."""
+    top bar, print head and spool overhang the bed; the highest out of the arm's reach, so the
+    projection moves them): as the arm executes the kept plan, it collides nowhere the plan's
+    execution did not, with no more colliding poses, and reaches the goal where that did, while
+    plans that hit a fixture are lifted clear."""
     from opa.evaluation.clearance import lift_clear, obstacle_poses
-    from opa.evaluation.metrics import densify
+    from opa.evaluation.metrics import densify, executable_plan
     from opa_tasks.collision import check_path
+    from opa_tasks.preference import GOAL_RADIUS_M
 
-    sc, cat = scan_train, task_class("OPA-ScanItem-v1").CATALOGUE
+    (sc, ik), cat = scan_train, task_class("OPA-ScanItem-v1").CATALOGUE
     steps = sc.planning.steps
 
-    def colliding(plan):
-        way = plan if len(plan) == steps else resample(list(plan.poses()), steps)  # as metrics.executable_plan
-        d = densify(way)
+    def colliding(executed):
+        d = densify(executed)
         return check_path(d.positions, d.rotations, sc.planning.carried_offset, cat, sc.gt_poses).collided
+
+    def reaches(executed):
+        return np.linalg.norm(executed.positions[-1] - sc.planning.goal.p) <= GOAL_RADIUS_M
 
     obstacles = obstacle_poses(sc, cat)
     assert set(obstacles) == {"printer", "bin"}
@@ -140,12 +150,20 @@ def test_fixture_clearance_never_scores_a_plan_worse_than_without_it(scan_train)
         for _ in range(12):
             local = np.array([rng.uniform(-0.12, 0.2), rng.uniform(-0.15, 0.15), rng.uniform(0.0, 0.3)])
             plan = _via(sc, frame.transform_points(local[None])[0])
-            lifted = lift_clear(plan, sc, cat)
-            before, after = colliding(plan), colliding(lifted)
-            assert lifted is plan or len(lifted) == steps
+            lifted = lift_clear(plan, sc, cat, ik)
+            executed0 = executable_plan(plan, ik, steps, sc.start_qpos)[0]
+            before, after = colliding(executed0), colliding(lifted.executed)
+            assert lifted.plan is plan or len(lifted.plan) == steps
             assert not (after & ~before).any() and after.sum() <= before.sum(), (name, local, before.sum(), after.sum())
+            assert reaches(lifted.executed) or not reaches(executed0), (name, local)
             cleared += int(before.any() and not after.any())
     assert cleared >= 3  # the layer does lift plans clear, not just leave them
+    # the target is never an obstacle: a plan whose execution goes through the scanner still does
+    through = _via(sc, sc.gt_poses["scanner"].p - np.array([0.0, 0.0, 0.1]))
+    executed0 = executable_plan(through, ik, steps, sc.start_qpos)[0]
+    assert "scanner" not in obstacles and colliding(executed0).any()
+    lifted = lift_clear(through, sc, cat, ik)
+    assert lifted.plan is through and colliding(lifted.executed).any()
 
 
 def test_fixture_clearance_is_part_of_a_runs_identity_and_checked():

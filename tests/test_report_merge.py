@@ -57,7 +57,7 @@ def test_runs_of_one_protocol_merge_into_one_table_per_task(files, tmp_path, cap
 
 @pytest.mark.parametrize("which, message", [
     (("star", "seed1"), "are results of different protocols of OPA-CanInspection-v1 (differ in ['seed']"),
-    (("star", "lift"), "differ in ['fixture_clearance', 'clearance_rule']: {'fixture_clearance': 'lift', 'clearance_rule': 2} "
+    (("star", "lift"), "differ in ['fixture_clearance', 'clearance_rule']: {'fixture_clearance': 'lift', 'clearance_rule': 3} "
                        "vs {'fixture_clearance': 'none', 'clearance_rule': None}"),
     (("star", "spheres"), "differ in ['hand_model']: {'hand_model': 'spheres'} vs {'hand_model': 'hull'}"),
     (("star", "star copy"), "is in both"),
@@ -86,15 +86,20 @@ def test_a_merged_table_says_which_rules_scored_it(files, which, said, by_defaul
         assert said.split(" `")[0] not in text
 
 
-def test_a_lift_file_of_the_first_lift_rule_is_refused_on_resume_and_in_a_merge(files, tmp_path, capsys):
-    """The lift rule changed (issue 11's twenty-third round): a lift file that names no rule was scored
-    by the first one, so resuming it is refused, and so is merging it with one of the rule of now."""
+@pytest.mark.parametrize("rule", [None, 1, 2])
+def test_a_lift_file_of_an_earlier_lift_rule_is_refused_on_resume_and_in_a_merge(files, rule, tmp_path, capsys):
+    """The lift rule changed (issue 11's twenty-third and twenty-fourth rounds): a lift file of an
+    earlier rule (one that names none was scored by the first) is refused on resume, and so is
+    merging it with one of the rule of now; the file is left as it was."""
     from opa.evaluation.config import CLEARANCE_RULE
 
-    assert CLEARANCE_RULE == 2 and json.loads(files["lift"].read_text())["config"]["clearance_rule"] == 2
+    assert json.loads(files["lift"].read_text())["config"]["clearance_rule"] == CLEARANCE_RULE == 3
     old = tmp_path / "old_lift.json"
     doc = json.loads(files["lift"].read_text())
-    del doc["config"]["clearance_rule"]
+    if rule is None:
+        del doc["config"]["clearance_rule"]
+    else:
+        doc["config"]["clearance_rule"] = rule
     old.write_text(json.dumps(doc))
     before = old.read_bytes()
     cfg = EvalConfig(task=TASK, methods=("unified",), budgets=(0.2,), scenes=1, trials=1, steps=20, fixture_clearance="lift")
@@ -103,7 +108,7 @@ def test_a_lift_file_of_the_first_lift_rule_is_refused_on_resume_and_in_a_merge(
     assert old.read_bytes() == before
     md = tmp_path / "out" / "board.md"
     assert main(["eval", "report", str(files["lift"]), str(old), "--markdown", str(md)]) == 2
-    assert "differ in ['clearance_rule']: {'clearance_rule': 1} vs {'clearance_rule': 2}" in capsys.readouterr().err
+    assert f"differ in ['clearance_rule']: {{'clearance_rule': {rule or 1}}} vs {{'clearance_rule': 3}}" in capsys.readouterr().err
     assert not (tmp_path / "out").exists()
 
 

@@ -8,42 +8,45 @@ method's plan is lifted clear of them before it is scored, by the same rule for 
 - the obstacles are the catalogue objects whose role is in `OBSTACLE_ROLES`, at the poses the
   method saw (`PlanningScene.graph`: ground truth or perception); the preference's candidates
   (its target among them) are never obstacles, so a plan through the target still collides;
-- the plan is resampled to the protocol's waypoints and densified as the metrics are; every
-  dense pose whose carried object or hand (`opa_tasks.collision`) touches an obstacle asks for
-  the least multiple of LIFT_STEP_M that leaves it touching nothing (at most MAX_LIFT_M), and
-  the waypoints either side of it are raised by that much, so the path goes up before the
-  obstacle and down after it; start and goal stay;
-- the lifted plan is checked again where the metrics will check it (its own waypoints, densified:
-  the layer returns the protocol's waypoint count, so the executability projection does not
-  resample it). A lifted pose must touch no obstacle and go no deeper into any other object (the
-  target among them) than the plan did; the waypoints of a segment that still breaks that are
-  raised one LIFT_STEP_M more (up to MAX_LIFT_M), and of every lift tried, the plan as it was
-  included, the one kept has the fewest poses in collision as the metrics count them (deeper than
-  TOLERANCE_M), then the fewest touching, then the least lift. So, as planned, the layer never
-  makes a plan collide where it did not. Before (nineteenth to twenty-second rounds) it raised dense poses and the
-  projection resampled the lifted path by arc length, which put waypoints off the cleared heights,
-  and it did not check the lifted plan: a ScanItem plan that grazed the printer by under 5 mm (a
-  success) came back 1.2 cm inside the printer's frame (run seed 2, new-3001);
-- a plan that touches no obstacle is scored exactly as without the layer (resampling alone moved a
-  reach-limited CanInspection plan's closest approach by 1.4 cm, new-1002: success to failure with
-  nothing lifted). A graze within the metrics' TOLERANCE_M is lifted too: the layer sees the plan
-  before the executability projection, which moves the waypoints the arm cannot reach, so a graze
-  is lifted while the layer can see it.
+- the plan is resampled to the protocol's waypoints and executed once as the metrics will execute
+  it (`metrics.executable_plan`: the waypoints the arm cannot reach replaced by the poses it
+  reaches), and that execution is densified as the metrics densify it. Every executed dense pose
+  whose carried object or hand (`opa_tasks.collision`) touches an obstacle asks for the least
+  multiple of LIFT_STEP_M that leaves it touching nothing (at most MAX_LIFT_M), and the planned
+  waypoints either side of it are raised by that much, so the path goes up before the obstacle and
+  down after it; start and goal stay;
+- each lifted plan is executed again, and its execution is judged where the metrics judge it: a
+  pose must touch no obstacle and go no deeper into any other object (the target among them) than
+  the execution of the plan as it was; the waypoints of a segment that still breaks that are raised
+  one LIFT_STEP_M more (up to MAX_LIFT_M, at most `max_rounds` executions, stopping after `patience`
+  rounds without a better one). Of every lift tried, the plan as it was included, the one kept
+  first still ends at the goal (within `GOAL_RADIUS_M` of the plan's end, where the plan as it was
+  may not), then has the fewest poses in collision as the metrics count them (deeper than
+  TOLERANCE_M), then the fewest touching, then the least lift. So, at the poses the method saw,
+  the layer never makes a plan's execution collide, or miss the goal, where it did not;
+- a plan whose execution touches no obstacle is scored exactly as without the layer (the same
+  execution: resampling alone moved a reach-limited CanInspection plan's closest approach by
+  1.4 cm, new-1002, so the plan is never replaced by its resampling when nothing is lifted).
 
-What the executability projection then moves is out of the layer's reach: ScanItem new-42006
-(run seed 41, `randomize_preference` draw 305) touches nothing as planned, and the 8 waypoints the
-projection moves take the hand 1 cm into the printer in two of three trials, with or without it;
-and a lift may take waypoints out of the arm's reach: CupLowTable new-1007 (run seed 0, Unified at
-120 s) touches a fixture as planned; lifted, it leaves 7 waypoints unreachable (1 before), and their
-projection puts the hand 2 cm into the middle table, the target (a success without the layer). A
-lift also moves the pass, so it can change whether the preference is met.
+Rule 3 (`config.CLEARANCE_RULE`, issue 11's twenty-fourth round) judges the execution; rule 2
+(twenty-third round) judged the planned waypoints, so it could not see what the projection then
+moved: CupLowTable new-1007 (run seed 0, Unified at 120 s) touched a fixture as planned; lifted by
+rule 2 it left 7 waypoints unreachable (1 before), and their projection put the hand 2 cm into the
+middle table, the target (a success without the layer); ScanItem new-42006 (run seed 41,
+`randomize_preference` draw 305) touched nothing as planned, and the projection took the hand 1 cm
+into the printer, which rule 2 never saw. Rule 1 (nineteenth to twenty-second rounds) raised dense
+poses, which the projection resampled off the cleared heights, and checked nothing after. A lift
+still moves the pass, so it can change whether the preference is met, and what the arm executes
+is still only as good as the projection's reach.
 
-The lifted plan then goes through the same executability projection and metrics as any plan. The
-scene sets do not change (feasibility is checked without the layer), so a run with and without it
-compare scene by scene. "none" (the default) leaves every plan as it is (`config.CLEARANCE_MODES`).
+The kept plan's execution is scored by the same metrics as any plan (`score_executed` with the
+layer's execution, so it is projected once). The scene sets do not change (feasibility is checked
+without the layer), so a run with and without it compare scene by scene. "none" (the default)
+leaves every plan as it is (`config.CLEARANCE_MODES`).
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Optional
 
 import numpy as np
@@ -83,26 +86,43 @@ def _interpolation(n: int, per_segment: int) -> np.ndarray:
     return A
 
 
-def lift_clear(tcp: Trajectory, scene, catalogue: TaskCatalogue, probe: Optional[CollisionProbe] = None,
-               tolerance_m: float = 0.0, max_rounds: int = 30, patience: int = 6) -> Trajectory:
+@dataclass(frozen=True)
+class Lifted:
+    """What the layer hands the metrics: `plan`, the method's plan (lifted, or as it was) as the
+    protocol's waypoints, and `executed`, `plan` through the executability projection with `moved`
+    waypoints the arm could not reach (`metrics.executable_plan`), so the plan is projected once."""
+
+    plan: Trajectory
+    executed: Trajectory
+    moved: int
+    lift_m: float = 0.0  # the highest waypoint's lift (0: the plan as it was)
+
+
+def lift_clear(tcp: Trajectory, scene, catalogue: TaskCatalogue, ik, probe: Optional[CollisionProbe] = None,
+               tolerance_m: float = 0.0, max_rounds: int = 30, patience: int = 6) -> Lifted:
     """`tcp` (a method's TCP plan in an `opa.evaluation.scenes.EvalScene`) lifted clear of the
-    scene's obstacles (see the module docstring), as the protocol's waypoints; a plan that touches
-    none comes back as it is (the same object). tolerance_m: the depth a pose may have in an
-    obstacle without being lifted, and a lifted pose still; 0 (touching nothing) leaves the
-    metrics' TOLERANCE_M as the margin for what the projection moves. max_rounds: checks of the
-    lifted plan, each raising the waypoints of the segments that still touch; patience: rounds
-    without a better lift before it stops."""
-    from opa.evaluation.metrics import DENSIFY, densify
+    scene's obstacles where the arm executes it (see the module docstring); a plan whose execution
+    touches none comes back as it is (`Lifted.plan` the same object). ik: the protocol's
+    `policies.planning.ik.PandaIK` (the executability projection). tolerance_m: the depth a pose may
+    have in an obstacle without being lifted, and a lifted pose still; 0 (touching nothing) leaves the
+    metrics' TOLERANCE_M as a margin. max_rounds: projections of lifted plans, each raising the
+    waypoints of the segments that still touch; patience: rounds without a better lift before it stops."""
+    from opa.evaluation.metrics import DENSIFY, densify, executable_plan
+    from opa_tasks.preference import GOAL_RADIUS_M
     from policies.baselines.base import resample
 
-    obstacles = obstacle_poses(scene, catalogue)
-    if not obstacles:
-        return tcp
-    probe = probe or collision_probe(catalogue)  # the protocol's hand
     steps = scene.planning.steps
     way = tcp if len(tcp) == steps else resample(list(tcp.poses()), steps)  # as `metrics.executable_plan`
-    dense = densify(way)
-    P, R = dense.positions, dense.rotations
+
+    def execute(plan):
+        return executable_plan(plan, ik, steps, scene.start_qpos)
+
+    executed0, moved0 = execute(way)
+    unchanged = Lifted(tcp, executed0, moved0)
+    obstacles = obstacle_poses(scene, catalogue)
+    if not obstacles:
+        return unchanged
+    probe = probe or collision_probe(catalogue)  # the protocol's hand
     offset = scene.planning.carried_offset
     others = _other_poses(scene, catalogue)
 
@@ -112,30 +132,31 @@ def lift_clear(tcp: Trajectory, scene, catalogue: TaskCatalogue, probe: Optional
         d_n = check_path(points, rots, offset, catalogue, others, probe, tolerance_m).depth_m if others else np.zeros(len(points))
         return d_o, d_n
 
-    d_o, d_n0 = depths(P, R)
-    free = np.ones(len(P), dtype=bool)
+    dense0 = densify(executed0)
+    d_o0, d_n0 = depths(dense0.positions, dense0.rotations)
+    free = np.ones(len(d_o0), dtype=bool)
     free[[0, -1]] = False  # start and goal are where the task puts them
-    hit = (d_o > tolerance_m) & free
+    hit = (d_o0 > tolerance_m) & free
     if not hit.any():
-        return tcp
+        return unchanged
     A = _interpolation(len(way), DENSIFY)
     movable = np.ones(len(way), dtype=bool)
     movable[[0, -1]] = False
+    end = way.positions[-1]
+    end0 = bool(np.linalg.norm(executed0.positions[-1] - end) > GOAL_RADIUS_M)
 
     def judge(o, n, idx):
         """Of the dense poses `idx` with obstacle depths `o` and other depths `n`: (in collision as the
-        metrics count it, touching: an obstacle, or deeper into another object than the plan went)."""
+        metrics count it, touching: an obstacle, or deeper into another object than the execution of the plan as it was)."""
         deeper = n > d_n0[idx] + 1e-9
         return (o > TOLERANCE_M) | (deeper & (n > TOLERANCE_M)), (o > tolerance_m) | deeper
 
-    def raised(lift_dense, idx):
-        """`judge` of the dense poses `idx` raised by `lift_dense`."""
-        return judge(*depths(P[idx] + lift_dense[:, None] * _UP, R[idx]), idx)
-
-    # the least raise that clears each touching pose on its own, for every candidate height in one check
+    # the least raise that clears each touching executed pose on its own, every candidate height in one check
     idx = np.flatnonzero(hit)
     raises = np.arange(1, int(round(MAX_LIFT_M / LIFT_STEP_M)) + 1) * LIFT_STEP_M
-    ok = ~raised(np.tile(raises, len(idx)), np.repeat(idx, len(raises)))[1].reshape(len(idx), len(raises))
+    P = np.repeat(dense0.positions[idx], len(raises), axis=0) + np.tile(raises, len(idx))[:, None] * _UP
+    R = np.repeat(dense0.rotations[idx], len(raises), axis=0)
+    ok = ~judge(*depths(P, R), np.repeat(idx, len(raises)))[1].reshape(len(idx), len(raises))
     need = np.where(ok.any(axis=1), raises[ok.argmax(axis=1)], raises[-1])
     h = np.zeros(len(way))
     for j, r in zip(idx, need):
@@ -143,18 +164,24 @@ def lift_clear(tcp: Trajectory, scene, catalogue: TaskCatalogue, probe: Optional
         h[ends] = np.maximum(h[ends], r)
     every = np.flatnonzero(free)
 
-    def score(h, verdict):
-        """(any pose in collision as the metrics count it, how many, how many touching, total lift), and the touching poses."""
-        deep, touch = verdict
-        return (bool(deep.any()), int(deep.sum()), int(touch.sum()), float(h.sum())), every[touch]
+    def score(h, executed):
+        """(the goal lost, any pose in collision as the metrics count it, how many, how many touching,
+        total lift) of an execution, and its touching poses."""
+        d = densify(executed)
+        deep, touch = judge(*depths(d.positions[every], d.rotations[every]), every)
+        lost = bool(np.linalg.norm(executed.positions[-1] - end) > GOAL_RADIUS_M)
+        return (lost, bool(deep.any()), int(deep.sum()), int(touch.sum()), float(h.sum())), every[touch]
 
-    best = np.zeros(len(way))  # the plan as it is competes too, judged on the depths already measured
-    best_key, _ = score(best, judge(d_o[every], d_n0[every], every))
+    # the plan as it was competes too, judged on the depths already measured
+    deep0, touch0 = judge(d_o0[every], d_n0[every], every)
+    best, best_key = unchanged, (end0, bool(deep0.any()), int(deep0.sum()), int(touch0.sum()), 0.0)
     stale = 0
     for _ in range(max_rounds):
-        key, still = score(h, raised(A[every] @ h, every))
+        plan = Trajectory(way.positions + h[:, None] * _UP, way.rotations)
+        executed, moved = execute(plan)
+        key, still = score(h, executed)
         if key < best_key:
-            best, best_key, stale = h.copy(), key, 0
+            best, best_key, stale = Lifted(plan, executed, moved, float(h.max())), key, 0
         else:
             stale += 1
         if not len(still) or stale > patience:
@@ -163,6 +190,4 @@ def lift_clear(tcp: Trajectory, scene, catalogue: TaskCatalogue, probe: Optional
         if not grow.any():
             break
         h = np.where(grow, np.minimum(h + LIFT_STEP_M, MAX_LIFT_M), h)
-    if not best.any():
-        return tcp
-    return Trajectory(way.positions + best[:, None] * _UP, way.rotations)
+    return best

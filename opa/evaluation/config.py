@@ -15,10 +15,12 @@ POSES = ("gt", "perception")
 PROTOCOL = 2
 NOISE_KEYS = ("noise_pos_mm", "noise_rot_deg", "drop_rate")  # of EvalConfig.pose_noise
 CLEARANCE_MODES = ("none", "lift")  # EvalConfig.fixture_clearance (opa.evaluation.clearance)
-# Version of the "lift" rule (opa.evaluation.clearance), in a lift run's identity. 2: the protocol's
-# waypoints lifted and the lifted plan checked (issue 11's twenty-third round); a lift file that names
-# none was scored by rule 1 (dense poses lifted, then resampled) and is refused on resume and in a merge.
-CLEARANCE_RULE = 2
+# Version of the "lift" rule (opa.evaluation.clearance), in a lift run's identity. 3: the plan's
+# execution (the executability projection) lifted and judged (issue 11's twenty-fourth round); 2: the
+# protocol's waypoints lifted and the lifted plan checked as planned (twenty-third round); a lift file
+# that names none was scored by rule 1 (dense poses lifted, then resampled). A file of another rule is
+# refused on resume and in a merge.
+CLEARANCE_RULE = 3
 HAND_MODELS = ("spheres", "hull")  # EvalConfig.hand_model (opa.evaluation.hand_model)
 # The protocol's hand since issue 11's twenty-second round: the simulator's hulls
 DEFAULT_HAND_MODEL = "hull"

@@ -128,10 +128,11 @@ def executable_plan(tcp: Trajectory, ik, steps: int, q_start=None) -> tuple:
 
 
 def score_executed(tcp: Trajectory, scene, ik, catalogue: TaskCatalogue, tolerances: Tolerances,
-                   probe: Optional[CollisionProbe] = None) -> TrajectoryMetrics:
+                   probe: Optional[CollisionProbe] = None, executable: Optional[tuple] = None) -> TrajectoryMetrics:
     """The protocol's score of a method's plan in an `opa.evaluation.scenes.EvalScene`: made
-    executable (the scene's waypoint count, from the arm's joints at reset), then measured."""
-    plan, moved = executable_plan(tcp, ik, scene.planning.steps, scene.start_qpos)
+    executable (the scene's waypoint count, from the arm's joints at reset), then measured.
+    executable: `executable_plan`'s (plan, moved) of `tcp` where the caller has it already."""
+    plan, moved = executable if executable is not None else executable_plan(tcp, ik, scene.planning.steps, scene.start_qpos)
     return trajectory_metrics(plan, scene.planning.carried_offset, scene.gt_poses, scene.preference,
                               scene.goal_carried, catalogue, tolerances, probe, unreachable=moved)
 
