@@ -49,9 +49,11 @@ def _args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--clock", default="work", choices=CLOCKS,
                    help="budget clock: 'work' (deterministic, calibrated seconds; default) or 'wall' (wall-clock time)")
     p.add_argument("--fixture-clearance", default="none", choices=CLEARANCE_MODES,
-                   help="'lift': every method's plan that touches an object the preference is not about "
-                        "(a fixture or distractor) is lifted clear of it before it is scored, the same rule for "
-                        "all, and a plan that touches none is scored as planned; 'none': scored as planned (default)")
+                   help="'lift': every method's plan whose execution (the executability projection) touches an "
+                        "object the preference is not about (a fixture or distractor) is lifted clear of it before "
+                        "it is scored, the same rule for all, keeping the plan as it was where no lift executes "
+                        "better, and a plan whose execution touches none is scored as planned; 'none': scored as "
+                        "planned (default)")
     p.add_argument("--hand-model", default=DEFAULT_HAND_MODEL, choices=HAND_MODELS,
                    help="what the collision check takes the gripper to be (the same for every method and for the "
                         "feasibility screen): 'hull' (default), the simulator's collision hulls of the hand and "

@@ -30,14 +30,13 @@ method's plan is lifted clear of them before it is scored, by the same rule for 
 
 Rule 3 (`config.CLEARANCE_RULE`, issue 11's twenty-fourth round) judges the execution; rule 2
 (twenty-third round) judged the planned waypoints, so it could not see what the projection then
-moved: CupLowTable new-1007 (run seed 0, Unified at 120 s) touched a fixture as planned; lifted by
-rule 2 it left 7 waypoints unreachable (1 before), and their projection put the hand 2 cm into the
-middle table, the target (a success without the layer); ScanItem new-42006 (run seed 41,
-`randomize_preference` draw 305) touched nothing as planned, and the projection took the hand 1 cm
-into the printer, which rule 2 never saw. Rule 1 (nineteenth to twenty-second rounds) raised dense
-poses, which the projection resampled off the cleared heights, and checked nothing after. A lift
-still moves the pass, so it can change whether the preference is met, and what the arm executes
-is still only as good as the projection's reach.
+moved: in CanInspection run seed 0, three of Unified's plans at 120 s are executed into the bottle,
+a distractor (new-1000 in trials 0 and 1, new-1004 in trial 0); rule 2 left them there, rule 3
+lifts them clear. Rule 1 (nineteenth to twenty-second rounds) raised dense poses, which the
+projection resampled off the cleared heights, and checked nothing after. A lift still moves the
+pass, so it can change whether the preference is met, and what the arm executes is still only as
+good as the projection's reach. CupLowTable has no fixture or distractor, so the layer leaves
+every plan of it as it is.
 
 The kept plan's execution is scored by the same metrics as any plan (`score_executed` with the
 layer's execution, so it is projected once). The scene sets do not change (feasibility is checked

@@ -103,8 +103,8 @@ class EvalConfig:
     # `opa eval robustness`: (position mm, rotation deg, drop rate) of the noise put on the gt scene
     # graphs (opa.evaluation.robustness); None: none (zero noise is None, the plain gt run)
     pose_noise: Optional[Tuple[float, float, float]] = None
-    # "lift": a plan that touches an object the preference is not about is lifted clear of it before
-    # it is scored, whatever the method (opa.evaluation.clearance); "none": plans are scored as they are (the default)
+    # "lift": a plan whose execution touches an object the preference is not about is lifted clear of it
+    # before it is scored, whatever the method (opa.evaluation.clearance); "none": plans are scored as they are (the default)
     fixture_clearance: str = "none"
     # what the collision check takes the gripper to be: "hull", the hand's and link 7's collision hulls
     # as well as the spheres (the default), or "spheres" on the TCP's axis only (opa.evaluation.hand_model)
