@@ -20,8 +20,8 @@ method's plan is lifted clear of them before it is scored, by the same rule for 
   the execution of the plan as it was; the waypoints of a segment that still breaks that are raised
   one LIFT_STEP_M more (up to MAX_LIFT_M, at most `max_rounds` executions, stopping after `patience`
   rounds without a better one). Of every lift tried, the plan as it was included, the one kept
-  first still ends at the goal (within `GOAL_RADIUS_M` of the plan's end, where the plan as it was
-  may not), then has the fewest poses in collision as the metrics count them (deeper than
+  first still ends at the goal (within the task's goal radius of the plan's end, where the plan as
+  it was may not), then has the fewest poses in collision as the metrics count them (deeper than
   TOLERANCE_M), then the fewest touching, then the least lift. So, at the poses the method saw,
   the layer never makes a plan's execution collide, or miss the goal, where it did not;
 - a plan whose execution touches no obstacle is scored exactly as without the layer (the same
@@ -53,6 +53,7 @@ import numpy as np
 from opa.evaluation.hand_model import collision_probe
 from opa_tasks.catalogue import TaskCatalogue
 from opa_tasks.collision import TOLERANCE_M, CollisionProbe, check_path
+from opa_tasks.preference import GOAL_RADIUS_M
 from policies.planning.trajopt import Trajectory
 
 OBSTACLE_ROLES = ("fixture", "distractor")
@@ -98,16 +99,18 @@ class Lifted:
 
 
 def lift_clear(tcp: Trajectory, scene, catalogue: TaskCatalogue, ik, probe: Optional[CollisionProbe] = None,
-               tolerance_m: float = 0.0, max_rounds: int = 30, patience: int = 6) -> Lifted:
+               tolerance_m: float = 0.0, max_rounds: int = 30, patience: int = 6,
+               goal_radius_m: float = GOAL_RADIUS_M) -> Lifted:
     """`tcp` (a method's TCP plan in an `opa.evaluation.scenes.EvalScene`) lifted clear of the
     scene's obstacles where the arm executes it (see the module docstring); a plan whose execution
     touches none comes back as it is (`Lifted.plan` the same object). ik: the protocol's
     `policies.planning.ik.PandaIK` (the executability projection). tolerance_m: the depth a pose may
     have in an obstacle without being lifted, and a lifted pose still; 0 (touching nothing) leaves the
     metrics' TOLERANCE_M as a margin. max_rounds: projections of lifted plans, each raising the
-    waypoints of the segments that still touch; patience: rounds without a better lift before it stops."""
+    waypoints of the segments that still touch; patience: rounds without a better lift before it stops.
+    goal_radius_m: the task's goal radius (`metrics.Tolerances.goal_radius_m`): an execution that ends
+    farther than this from the plan's end has lost the goal."""
     from opa.evaluation.metrics import DENSIFY, densify, executable_plan
-    from opa_tasks.preference import GOAL_RADIUS_M
     from policies.baselines.base import resample
 
     steps = scene.planning.steps
@@ -141,8 +144,9 @@ def lift_clear(tcp: Trajectory, scene, catalogue: TaskCatalogue, ik, probe: Opti
     A = _interpolation(len(way), DENSIFY)
     movable = np.ones(len(way), dtype=bool)
     movable[[0, -1]] = False
-    end = way.positions[-1]
-    end0 = bool(np.linalg.norm(executed0.positions[-1] - end) > GOAL_RADIUS_M)
+
+    def lost(executed) -> bool:
+        return bool(np.linalg.norm(executed.positions[-1] - way.positions[-1]) > goal_radius_m)
 
     def judge(o, n, idx):
         """Of the dense poses `idx` with obstacle depths `o` and other depths `n`: (in collision as the
@@ -163,17 +167,20 @@ def lift_clear(tcp: Trajectory, scene, catalogue: TaskCatalogue, ik, probe: Opti
         h[ends] = np.maximum(h[ends], r)
     every = np.flatnonzero(free)
 
-    def score(h, executed):
+    def rank(executed, verdict, h) -> tuple:
         """(the goal lost, any pose in collision as the metrics count it, how many, how many touching,
-        total lift) of an execution, and its touching poses."""
+        total lift) of an execution with `judge`'s verdict on its free poses: lower is better."""
+        deep, touch = verdict
+        return lost(executed), bool(deep.any()), int(deep.sum()), int(touch.sum()), float(h.sum())
+
+    def score(h, executed):
+        """`rank` of an execution of the plan lifted by `h`, and its touching poses."""
         d = densify(executed)
         deep, touch = judge(*depths(d.positions[every], d.rotations[every]), every)
-        lost = bool(np.linalg.norm(executed.positions[-1] - end) > GOAL_RADIUS_M)
-        return (lost, bool(deep.any()), int(deep.sum()), int(touch.sum()), float(h.sum())), every[touch]
+        return rank(executed, (deep, touch), h), every[touch]
 
     # the plan as it was competes too, judged on the depths already measured
-    deep0, touch0 = judge(d_o0[every], d_n0[every], every)
-    best, best_key = unchanged, (end0, bool(deep0.any()), int(deep0.sum()), int(touch0.sum()), 0.0)
+    best, best_key = unchanged, rank(executed0, judge(d_o0[every], d_n0[every], every), np.zeros(len(way)))
     stale = 0
     for _ in range(max_rounds):
         plan = Trajectory(way.positions + h[:, None] * _UP, way.rotations)

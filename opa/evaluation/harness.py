@@ -117,7 +117,7 @@ def score_plan(traj, sc, work: Workload) -> dict:
 
     ik, catalogue, tol, probe = _scoring(work)
     if work.config.fixture_clearance == "lift":
-        lifted = lift_clear(traj, sc, catalogue, ik, probe)
+        lifted = lift_clear(traj, sc, catalogue, ik, probe, goal_radius_m=tol.goal_radius_m)
         return score_executed(lifted.plan, sc, ik, catalogue, tol, probe, (lifted.executed, lifted.moved)).to_dict()
     return score_executed(traj, sc, ik, catalogue, tol, probe).to_dict()
 
